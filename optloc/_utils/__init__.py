@@ -1,0 +1,1 @@
+"""Private helpers: input checks, seeds, sparse index helpers."""

@@ -1,0 +1,67 @@
+"""Input checks shared by every public function ("expected ..., got ...")."""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+from ..exceptions import InputError
+
+__all__ = ["as_float_array", "check_finite", "check_rotations", "as_seed_rng", "choice"]
+
+
+def as_float_array(value, name: str, shape: tuple | None = None) -> np.ndarray:
+    """Convert ``value`` to a float array, checking the shape (``-1`` = any)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected an array of numbers, got {value!r:.80}") from exc
+    if shape is not None:
+        ok = arr.ndim == len(shape) and all(s == -1 or s == a for s, a in zip(shape, arr.shape))
+        if not ok:
+            want = "(" + ", ".join("*" if s == -1 else str(s) for s in shape) + ")"
+            raise InputError(f"{name}: expected shape {want}, got {arr.shape}")
+    return arr
+
+
+def check_finite(arr: np.ndarray, name: str, labels=None, allow_nan_rows: bool = False) -> None:
+    """Raise if ``arr`` holds NaN or inf, naming the first offending row."""
+    bad = ~np.isfinite(arr)
+    if allow_nan_rows and arr.ndim == 2:
+        nan_rows = np.isnan(arr).all(axis=1)
+        bad = bad & ~nan_rows[:, None]
+    if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        who = labels[row] if labels is not None and arr.ndim >= 1 else row
+        raise InputError(f"{name}: non-finite value (NaN or inf) at node {who!r}")
+
+
+def check_rotations(frames: np.ndarray, labels, atol: float = 1e-6) -> None:
+    """Raise unless every ``frames[i]`` is a proper rotation (orthogonal, det +1)."""
+    eye = np.eye(3)
+    ortho_err = np.abs(np.einsum("nij,nkj->nik", frames, frames) - eye).max(axis=(1, 2))
+    det = np.linalg.det(frames)
+    bad = np.flatnonzero((ortho_err > atol) | (np.abs(det - 1.0) > atol))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"frame of node {labels[i]!r}: expected a rotation matrix (Q^T Q = I, det Q = +1), "
+            f"got orthogonality error {ortho_err[i]:.2e} and det {det[i]:.4f}"
+        )
+
+
+def as_seed_rng(seed) -> np.random.Generator:
+    """Normalize ``seed`` (None, int or Generator) to a ``numpy.random.Generator``."""
+    if isinstance(seed, np.random.Generator):
+        return seed
+    if seed is None or isinstance(seed, numbers.Integral):
+        return np.random.default_rng(seed)
+    raise TypeError(f"seed: expected None, an int or a numpy.random.Generator, got {type(seed).__name__}")
+
+
+def choice(value: str, name: str, allowed) -> str:
+    """Check that a ``method=`` style string is one of ``allowed``."""
+    if value not in allowed:
+        raise InputError(f"{name}: expected one of {sorted(allowed)}, got {value!r}")
+    return value

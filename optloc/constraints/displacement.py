@@ -1,0 +1,281 @@
+"""Displacement constraints from mixed local measurements.
+
+fang2020-mixed-measurements section IV-B.  A displacement constraint of node
+``i`` is ``sum_j mu_ij e_ij = 0`` (4), i.e. scalar weights
+``(-sum_j mu_ij, mu_ij, ...)`` on ``(p_i, p_j, ...)``.
+
+* Case 1 (``i`` measures relative positions): ``mu`` spans the null space of
+  the measured ``3 x d`` matrix ``[e_ij^i]`` (30); the rotation ``Q_i`` drops
+  out.
+* Case 2.1 (``i`` has a relative-position neighbour ``j``): ``i`` reuses the
+  constraint ``j`` builds in Case 1 anyway (32)-(33).  It enters the system
+  once; ``routes`` records the reuse.
+* Case 2.2 (no relative-position neighbour): the ratio-of-distance matrix of
+  ``i`` and mutually adjacent neighbours (:func:`~optloc.constraints.ratios.ratio_matrix`),
+  then Algorithm 3.
+
+Two enumerations are offered:
+
+``mode="combinations"``
+    The papers' sets: every 4-combination of neighbours (C(d, 4) per node,
+    with i, j, k, h, l mutual neighbours in Case 2.2), plus, with
+    ``coplanar=True``, the 3-combinations that are coplanar (Assumptions 2
+    and 3 of the technical details).
+``mode="nullspace"`` (default)
+    The same information with far fewer constraints: for a relative-position
+    node the whole null space of its ``3 x d`` matrix (``d - rank`` rows
+    instead of ``C(d, 4)``, orthonormal, so well conditioned); in Case 2.2,
+    for each maximal clique of the neighbourhood, an MDS embedding of the
+    clique from its ratio matrix and the null space of the embedded relative
+    positions.  Every 4-combination constraint lies in the span of these, and
+    noise-free they determine the same positions.  Degenerate (coplanar,
+    colinear) neighbourhoods need no special branch: the null space simply
+    grows.  A clique whose whole ratio matrix is not fixed by the measurements
+    falls back to its 4- and 3-combinations.
+
+Builders read only measurements and the graph, never true positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import networkx as nx
+import numpy as np
+
+from .._utils.checks import choice
+from ..exceptions import InputError
+from ..geometry import DEGENERACY_TOL, classical_mds, null_space_batch
+from ..measurements import Measurements
+from .algorithm3 import algorithm3, coplanar_constraint
+from .base import ConstraintBatch
+from .ratios import ratio_matrix
+
+__all__ = ["displacement_constraints", "DisplacementResult"]
+
+MODES = ("nullspace", "combinations")
+
+
+@dataclass
+class DisplacementResult:
+    """Constraints built from measurements, with how each node was served.
+
+    Attributes
+    ----------
+    batches : list of ConstraintBatch
+        The constraints (each enters once).
+    routes : dict
+        Node index -> how its constraints came about (``"case 1"``,
+        ``"case 2.1 via <label>"``, ``"case 2.2"``, or ``"none: <reason>"``).
+    branches : dict
+        Algorithm 3 branch counts (``"non-coplanar"``, ``"coplanar"``, ``"colinear"``).
+    """
+
+    batches: list = field(default_factory=list)
+    routes: dict = field(default_factory=dict)
+    branches: dict = field(default_factory=dict)
+
+    @property
+    def n_constraints(self) -> int:
+        """Total number of constraints."""
+        return sum(b.m for b in self.batches)
+
+
+def displacement_constraints(
+    measurements: Measurements,
+    *,
+    mode: str = "nullspace",
+    tol: float = DEGENERACY_TOL,
+    case_2_2: str = "auto",
+    coplanar: bool = True,
+) -> DisplacementResult:
+    """Build the displacement constraints of every node that measures.
+
+    Parameters
+    ----------
+    measurements : Measurements
+        Local-frame measurements (the builder never reads true positions).
+    mode : {"nullspace", "combinations"}
+        Enumeration of constraints (see the module docstring).
+    tol : float
+        Relative thickness below which a neighbourhood is coplanar/colinear.
+    case_2_2 : {"auto", "always"}
+        ``"auto"`` (the paper): a node with a relative-position neighbour uses
+        Case 2.1 only; ``"always"`` builds Case 2.2 constraints for it as well
+        (more redundancy under noise).
+    coplanar : bool
+        In ``"combinations"`` mode, also add the relaxed coplanar 4-node
+        constraints.
+
+    Returns
+    -------
+    DisplacementResult
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(40, seed=0)
+    >>> res = displacement_constraints(simulate(net, seed=0))
+    >>> res.n_constraints > 0
+    True
+    """
+    choice(mode, "mode", MODES)
+    choice(case_2_2, "case_2_2", ("auto", "always"))
+    if not (0 < tol < 1):
+        raise InputError(f"tol: expected a value in (0, 1), got {tol!r}")
+    net = measurements.network
+    out = DisplacementResult()
+    rp = measurements.tables.get("relative_position")
+    r_nodes = np.unique(rp.at) if rp is not None else np.empty(0, np.int64)
+    if rp is not None:
+        out.batches += _case1(measurements, r_nodes, mode, tol, coplanar)
+        for i in r_nodes.tolist():
+            out.routes[i] = "case 1"
+    measured_by_r = _measured_by(rp, net.n)
+    others = [i for i in range(net.n) if i not in set(r_nodes.tolist()) and _measures(measurements, i)]
+    case22 = []
+    for i in others:
+        lenders = measured_by_r.get(i, [])
+        if lenders:
+            out.routes[i] = f"case 2.1 via {net.labels[lenders[0]]!r}"
+            if case_2_2 == "auto":
+                continue
+        case22.append(i)
+    rows: dict = {}
+    for i in case22:
+        n_before = sum(len(v) for v in rows.values())
+        reason = _case22(measurements, i, mode, tol, coplanar, rows, out.branches)
+        built = sum(len(v) for v in rows.values()) - n_before
+        if i not in out.routes:
+            out.routes[i] = "case 2.2" if built else f"none: {reason}"
+    for (src, k), items in rows.items():
+        nodes = np.array([t[0] for t in items])
+        weights = np.array([t[1] for t in items])
+        owner = np.array([t[2] for t in items])
+        out.batches.append(ConstraintBatch(nodes, weights=weights, source=src, owner=owner))
+    for i in range(net.n):
+        out.routes.setdefault(i, "none: no measurements")
+    return out
+
+
+def _measures(meas: Measurements, i: int) -> bool:
+    loc = meas.local(i)
+    return bool(loc["vectors"] or loc["distance"] or loc["angle"] or loc["ratio"])
+
+
+def _measured_by(rp, n: int) -> dict:
+    """Node -> relative-position nodes that measured it."""
+    out: dict = {}
+    if rp is None:
+        return out
+    for a, b in zip(rp.at.tolist(), rp.to.tolist()):
+        out.setdefault(b, []).append(a)
+    return out
+
+
+# ------------------------------------------------------------------ Case 1
+def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplanar: bool) -> list:
+    """Case 1, vectorized over relative-position nodes of equal degree."""
+    t = meas.tables["relative_position"]
+    n = meas.network.n
+    rows_of = [t.rows_at(i, n) for i in nodes.tolist()]
+    deg = np.array([r.size for r in rows_of])
+    batches = []
+    for d in np.unique(deg):
+        group = np.flatnonzero(deg == d)
+        rows = np.stack([rows_of[g] for g in group])  # (b, d)
+        owner = nodes[group]
+        nbrs = t.to[rows]  # (b, d)
+        e = np.transpose(t.value[rows], (0, 2, 1))  # (b, 3, d)
+        if mode == "nullspace":
+            subsets = [np.arange(d)]
+        else:
+            subsets = [np.array(c) for c in combinations(range(d), 4)]
+            if coplanar:
+                subsets += [np.array(c) for c in combinations(range(d), 3)]
+        by_size: dict = {}
+        for sub in subsets:
+            by_size.setdefault(sub.size, []).append(sub)
+        for size, subs in by_size.items():
+            idx = np.stack(subs)  # (c, size)
+            mats = e[:, :, idx].transpose(0, 2, 1, 3).reshape(-1, 3, size)  # (b*c, 3, size)
+            basis, mask = null_space_batch(mats, tol)
+            which, col = np.nonzero(mask)
+            if not which.size:
+                continue
+            mu = basis[which, :, col]  # (q, size)
+            node_rows = which // len(subs)
+            sub_rows = which % len(subs)
+            nb = nbrs[node_rows[:, None], idx[sub_rows]]
+            w = np.concatenate([-mu.sum(axis=1, keepdims=True), mu], axis=1)
+            all_nodes = np.concatenate([owner[node_rows][:, None], nb], axis=1)
+            src = "relative_position/" + ("nullspace" if mode == "nullspace" else f"combination{size}")
+            batches.append(ConstraintBatch(all_nodes, weights=w, source=src, owner=owner[node_rows]))
+    return batches
+
+
+# ---------------------------------------------------------------- Case 2.2
+def _case22(meas, i, mode, tol, coplanar, rows, branches) -> str:
+    """Append Case 2.2 constraints of node ``i`` to ``rows``; returns a reason if none."""
+    net = meas.network
+    nbrs = net.neighbors(i).tolist()
+    if len(nbrs) < 3:
+        return f"{len(nbrs)} neighbours (need at least 3, or 4 off a plane)"
+    sub = net.graph.subgraph(nbrs) if not net.directed else net.graph.subgraph(nbrs).to_undirected()
+    cliques = [sorted(c) for c in nx.find_cliques(sub) if len(c) >= 3]
+    if not cliques:
+        return "no three mutually adjacent neighbours"
+    before = sum(len(v) for v in rows.values())
+    for clique in cliques:
+        if mode == "nullspace":
+            d2 = ratio_matrix(meas, [i] + clique)
+            if d2 is not None:
+                _clique_nullspace(i, clique, d2, tol, rows)
+                continue
+        _clique_combinations(meas, i, clique, tol, coplanar or mode == "nullspace", rows, branches)
+    if sum(len(v) for v in rows.values()) == before:
+        return "measurements do not fix the neighbourhood's ratio-of-distance matrix"
+    return ""
+
+
+def _add(rows, src, nodes, w, owner) -> None:
+    # Degenerate branches give zero weights (e.g. the colinear constraint (29)
+    # leaves i and l out); dropping those nodes lets equal constraints reached
+    # by different routes be recognized as one.
+    w = np.asarray(w, float)
+    keep = np.abs(w) > 1e-14 * np.abs(w).max()
+    nodes = [v for v, k in zip(nodes, keep) if k]
+    rows.setdefault((src, len(nodes)), []).append((nodes, w[keep], owner))
+
+
+def _clique_nullspace(i, clique, d2, tol, rows) -> None:
+    q, _ = classical_mds(d2)
+    e = (q[1:] - q[0]).T[None]  # (1, 3, c)
+    basis, mask = null_space_batch(e, tol)
+    for mu in basis[0][:, mask[0]].T:
+        _add(rows, "mixed/nullspace", [i] + clique, np.concatenate([[-mu.sum()], mu]), i)
+
+
+def _clique_combinations(meas, i, clique, tol, coplanar, rows, branches) -> None:
+    labels = meas.network.labels
+    for four in combinations(clique, 4):
+        nodes = [i, *four]
+        d2 = ratio_matrix(meas, nodes)
+        if d2 is None:
+            continue
+        w, branch = algorithm3(d2, tol, labels=[labels[v] for v in nodes])
+        branches[branch] = branches.get(branch, 0) + 1
+        _add(rows, f"mixed/algorithm3-{branch}", nodes, w, i)
+    if not coplanar:
+        return
+    for three in combinations(clique, 3):
+        nodes = [i, *three]
+        d2 = ratio_matrix(meas, nodes)
+        if d2 is None:
+            continue
+        w, branch = coplanar_constraint(d2, tol, labels=[labels[v] for v in nodes])
+        if w is not None:
+            branches[branch + "-4node"] = branches.get(branch + "-4node", 0) + 1
+            _add(rows, f"mixed/coplanar-{branch}", nodes, w, i)

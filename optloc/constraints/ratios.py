@@ -1,0 +1,144 @@
+"""Ratio-of-distance matrices from mixed measurements (Case 2.2).
+
+fang2020-mixed-measurements section IV-B, Case 2.2, builds the matrix
+``D_r = D / d_ij^2`` (34) of a node and its neighbours from the triangles
+among them: two angles of a triangle give its shape by the sine rule
+((a1), (a2), (b1), (b2)), two side ratios give it directly ((a3), (a4),
+(b3), (b4)).  Here every available fact becomes a linear equation on the
+logarithms of the side lengths and the equations of all triangles in the set
+are solved together by least squares, which fixes every ratio when the facts
+connect all sides and averages redundant facts under noise.
+
+The printed sine-rule ratios have slips.  In the triangle ``(i, j, l)`` with
+angle ``t_i`` at ``i`` (between the rays to ``j`` and ``l``) and so on, the
+sine rule gives ``d_il / d_ij = sin t_j / sin t_l`` and
+``d_jl / d_ij = sin t_i / sin t_l``; the paper prints the second as
+``sin t_j / sin t_j`` (case (a1)/(b2)) and ``sin t_i / sin t_j`` (case (b1)).
+A bearing node knows ``cos t_i = g_ij^T g_il`` (a cosine, not the angle the
+paper writes): ``t_i = arccos(g_ij^T g_il)``.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+
+from ..measurements import Measurements
+
+__all__ = ["ratio_matrix", "MIN_SINE"]
+
+#: Triangles whose sine-rule denominators fall below this are colinear as far
+#: as angles can tell, and give no ratio (angles of a flat triangle carry no
+#: shape information).
+MIN_SINE = 1e-9
+
+
+def _angle(local: dict, b: int, c: int) -> float | None:
+    vec = local["vectors"]
+    if b in vec and c in vec:
+        u, v = vec[b], vec[c]
+        cos = float(u @ v) / float(np.linalg.norm(u) * np.linalg.norm(v))
+        return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+    key = (b, c) if b < c else (c, b)
+    return local["angle"].get(key)
+
+
+def _log_ratio(local: dict, b: int, c: int) -> float | None:
+    """``log(d_ab / d_ac)`` from what vertex ``a`` measured, if anything."""
+    vec, dist = local["vectors"], local["distance"]
+    if local["kind"] == "relative_position" and b in vec and c in vec:
+        return float(np.log(np.linalg.norm(vec[b]) / np.linalg.norm(vec[c])))
+    if b in dist and c in dist:
+        return float(np.log(dist[b] / dist[c]))
+    if b < c and (b, c) in local["ratio"]:
+        return float(np.log(local["ratio"][(b, c)]))
+    if c < b and (c, b) in local["ratio"]:
+        return -float(np.log(local["ratio"][(c, b)]))
+    return None
+
+
+def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
+    """Squared-distance matrix of ``nodes`` up to scale, from measurements only.
+
+    Parameters
+    ----------
+    measurements : Measurements
+        The network's measurements.
+    nodes : sequence of int
+        A set of mutually adjacent nodes.
+
+    Returns
+    -------
+    numpy.ndarray or None
+        ``(s, s)`` matrix ``d_ab^2 / d_01^2`` (``D_r`` of eq. (34)), or None
+        when the measurements do not fix every ratio.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(30, sensors="distance", seed=3)
+    >>> i = int(net.free[0]); nb = net.neighbors(i)[:1].tolist()
+    >>> ratio_matrix(simulate(net, seed=0), [i] + nb)[0, 1]
+    1.0
+    """
+    nodes = list(nodes)
+    s = len(nodes)
+    pairs = list(combinations(range(s), 2))
+    col = {p: c for c, p in enumerate(pairs)}
+
+    def edge(a: int, b: int) -> int:
+        return col[(a, b) if a < b else (b, a)]
+
+    rows: list[tuple[int, int, float]] = []  # x_e1 - x_e2 = value
+    locals_ = [measurements.local(v) for v in nodes]
+    angles = {}
+    for a in range(s):
+        others = [b for b in range(s) if b != a]
+        for b, c in combinations(others, 2):
+            lr = _log_ratio(locals_[a], nodes[b], nodes[c])
+            if lr is not None:
+                rows.append((edge(a, b), edge(a, c), lr))
+            th = _angle(locals_[a], nodes[b], nodes[c])
+            if th is not None:
+                angles[(a, b, c)] = angles[(a, c, b)] = th
+                if lr is not None:  # side-angle-side at one vertex
+                    rho = np.exp(-lr)  # d_ac / d_ab
+                    third = 1.0 + rho * rho - 2.0 * rho * np.cos(th)
+                    if third > MIN_SINE:
+                        rows.append((edge(b, c), edge(a, b), 0.5 * float(np.log(third))))
+    for a, b, c in combinations(range(s), 3):
+        th = [angles.get((a, b, c)), angles.get((b, a, c)), angles.get((c, a, b))]
+        known = [t is not None for t in th]
+        if sum(known) < 2:
+            continue
+        if all(known):
+            shift = (sum(th) - np.pi) / 3.0
+            th = [t - shift for t in th]
+        else:
+            missing = known.index(False)
+            th[missing] = np.pi - sum(t for t in th if t is not None)
+        sines = np.sin(np.asarray(th, dtype=float))
+        if min(th) <= 0 or sines.min() < MIN_SINE:
+            continue
+        # side opposite a is (b, c), opposite b is (a, c), opposite c is (a, b)
+        rows.append((edge(b, c), edge(a, b), float(np.log(sines[0] / sines[2]))))
+        rows.append((edge(a, c), edge(a, b), float(np.log(sines[1] / sines[2]))))
+    if not rows:
+        return None if s > 1 else np.zeros((1, 1))
+    n_e = len(pairs)
+    a_mat = np.zeros((len(rows) + 1, n_e))
+    rhs = np.zeros(len(rows) + 1)
+    for r, (e1, e2, v) in enumerate(rows):
+        a_mat[r, e1] += 1.0
+        a_mat[r, e2] -= 1.0
+        rhs[r] = v
+    a_mat[-1, 0] = 1.0  # gauge: d_01 = 1
+    if np.linalg.matrix_rank(a_mat) < n_e:
+        return None
+    x = np.linalg.lstsq(a_mat, rhs, rcond=None)[0]
+    d2 = np.zeros((s, s))
+    for (a, b), c in col.items():
+        d2[a, b] = d2[b, a] = np.exp(2.0 * x[c])
+    return d2

@@ -1,0 +1,94 @@
+"""Exceptions and warnings of optloc.
+
+Input errors (bad data, bad files, bad arguments) are kept apart from
+outcomes (a network that cannot be localized, a solver that fails).  Every
+class also derives from the matching built-in so that ``except ValueError``
+keeps working for callers that do not know optloc.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+__all__ = [
+    "OptlocError",
+    "InputError",
+    "ProblemFileError",
+    "CollocatedNodesError",
+    "DegenerateNeighbourhoodError",
+    "MeasurementError",
+    "ConstraintError",
+    "NotLocalizableError",
+    "SolverError",
+    "ConvergenceError",
+    "OptlocWarning",
+    "IllConditionedWarning",
+]
+
+
+class OptlocError(Exception):
+    """Base class of every error raised by optloc."""
+
+
+# ---------------------------------------------------------------- bad input
+class InputError(OptlocError, ValueError):
+    """A value given to optloc is invalid (wrong shape, NaN, unknown node...)."""
+
+
+class ProblemFileError(InputError):
+    """A problem file is malformed; the message names the file field at fault."""
+
+
+class CollocatedNodesError(InputError):
+    """Two nodes share a position (within the collocation tolerance)."""
+
+    def __init__(self, message: str, nodes: Sequence = ()) -> None:
+        super().__init__(message)
+        self.nodes = list(nodes)
+
+
+class DegenerateNeighbourhoodError(InputError):
+    """A neighbourhood is too degenerate to build a constraint from."""
+
+
+class MeasurementError(InputError):
+    """A measurement record is invalid or inconsistent with the network."""
+
+
+class ConstraintError(InputError):
+    """A linear constraint is malformed (weights do not sum to zero, NaN...)."""
+
+
+# ----------------------------------------------------------------- outcomes
+class NotLocalizableError(OptlocError, RuntimeError):
+    """The constraints do not determine some free nodes uniquely.
+
+    Attributes
+    ----------
+    nodes : list
+        Labels of the free nodes that cannot be located.
+    nullity : int
+        Dimension of the null space of ``R_f`` (the freedom left).
+    """
+
+    def __init__(self, message: str, nodes: Sequence = (), nullity: int = 0) -> None:
+        super().__init__(message)
+        self.nodes = list(nodes)
+        self.nullity = int(nullity)
+
+
+class SolverError(OptlocError, RuntimeError):
+    """A numerical solver failed or returned an unusable status."""
+
+
+class ConvergenceError(SolverError):
+    """An iterative method did not converge within its budget."""
+
+
+# ----------------------------------------------------------------- warnings
+class OptlocWarning(UserWarning):
+    """Base class of optloc warnings."""
+
+
+class IllConditionedWarning(OptlocWarning):
+    """A numerical answer is close to a rank or singularity tolerance."""

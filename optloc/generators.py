@@ -1,0 +1,121 @@
+"""Random and paper networks (every random choice from ``seed``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ._utils.checks import as_seed_rng
+from .exceptions import InputError
+from .network import SENSOR_KINDS, Network
+
+__all__ = ["random_network", "random_geometric_edges"]
+
+
+def random_geometric_edges(points: np.ndarray, degree: float, min_degree: int = 0) -> np.ndarray:
+    """Edges of the geometric graph whose radius gives about ``degree`` neighbours.
+
+    The radius comes from the volume of the points' bounding box and is then
+    adjusted from the realized mean degree (boundary nodes have fewer
+    neighbours).  Each node is also joined to its ``min_degree`` nearest
+    points, so boundary nodes are not left with too few neighbours.
+    """
+    n = len(points)
+    tree = cKDTree(points)
+    vol = float(np.prod(np.ptp(points, axis=0)))
+    r = (3.0 * degree * vol / (4.0 * np.pi * max(n - 1, 1))) ** (1.0 / 3.0)
+    for _ in range(3):
+        pairs = tree.query_pairs(r, output_type="ndarray")
+        mean = 2.0 * len(pairs) / n
+        if mean <= 0:
+            r *= 2.0
+            continue
+        r *= (degree / mean) ** (1.0 / 3.0)
+    pairs = tree.query_pairs(r, output_type="ndarray")
+    if min_degree > 0:
+        _, nn = tree.query(points, k=min(min_degree, n - 1) + 1)
+        knn = np.stack([np.repeat(np.arange(n), nn.shape[1] - 1), nn[:, 1:].ravel()], axis=1)
+        pairs = np.unique(np.sort(np.concatenate([pairs.reshape(-1, 2), knn]), axis=1), axis=0)
+    return pairs
+
+
+def random_network(
+    n_free: int,
+    *,
+    n_anchors: int = 4,
+    degree: float = 10.0,
+    min_degree: int = 6,
+    sensors: str | Mapping[str, float] = "mixed",
+    seed=None,
+    size: float = 100.0,
+) -> Network:
+    """A random geometric network in a cube with random local frames.
+
+    Parameters
+    ----------
+    n_free : int
+        Number of free nodes.
+    n_anchors : int
+        Number of anchors (at least 4: displacement constraints are invariant
+        under every affine map, so anchors must not be coplanar).  Anchors are
+        the nodes nearest to the cube's corners, so they are spread out and
+        not coplanar.
+    degree : float
+        Target mean degree.
+    min_degree : int
+        Every node is joined to at least its ``min_degree`` nearest nodes.
+    sensors : str or mapping
+        ``"mixed"`` (the five kinds in equal shares), one kind for all nodes,
+        or a mapping kind -> share.
+    seed : None, int or numpy.random.Generator
+        Source of positions, sensor kinds and frames.
+    size : float
+        Edge length of the cube.
+
+    Returns
+    -------
+    Network
+
+    Examples
+    --------
+    >>> net = random_network(50, seed=0)
+    >>> net.n, int(net.anchors.sum())
+    (54, 4)
+    """
+    if n_free < 1:
+        raise InputError(f"n_free: expected at least 1, got {n_free}")
+    if n_anchors < 4:
+        raise InputError(f"n_anchors: expected at least 4 non-coplanar anchors, got {n_anchors}")
+    rng = as_seed_rng(seed)
+    n = n_free + n_anchors
+    pos = rng.uniform(0.0, size, (n, 3))
+    # first the four corners of a regular tetrahedron, then the other four
+    corners = size * np.array([[0, 0, 0], [1, 1, 0], [1, 0, 1], [0, 1, 1],
+                               [1, 1, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    targets = np.concatenate([corners, rng.uniform(0, size, (max(n_anchors - 8, 0), 3))])[:n_anchors]
+    anchors = np.zeros(n, bool)
+    for t in targets:
+        d = np.linalg.norm(pos - t, axis=1)
+        d[anchors] = np.inf
+        anchors[int(np.argmin(d))] = True
+    edges = random_geometric_edges(pos, degree, min_degree)
+    kinds = _sensor_kinds(sensors, n, rng)
+    return Network(pos, edges, anchors=anchors, sensors=kinds, seed=rng)
+
+
+def _sensor_kinds(sensors, n: int, rng: np.random.Generator) -> list:
+    if isinstance(sensors, str) and sensors != "mixed":
+        if sensors not in SENSOR_KINDS:
+            raise InputError(f"sensors: expected 'mixed', a kind in {list(SENSOR_KINDS)} or a mapping, got {sensors!r}")
+        return [sensors] * n
+    shares = dict.fromkeys(SENSOR_KINDS, 1.0) if sensors == "mixed" else dict(sensors)
+    bad = set(shares) - set(SENSOR_KINDS)
+    if bad:
+        raise InputError(f"sensors: unknown kind {sorted(bad)[0]!r}")
+    kinds = list(shares)
+    p = np.array([shares[k] for k in kinds], float)
+    if (p < 0).any() or p.sum() <= 0:
+        raise InputError("sensors: shares must be non-negative and not all zero")
+    return [kinds[c] for c in rng.choice(len(kinds), size=n, p=p / p.sum())]

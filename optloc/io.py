@@ -1,0 +1,310 @@
+"""Problem files (JSON, ``"format": "optloc-problem"``) and networkx conversion.
+
+The format is documented in the README.  Every error names the file field at
+fault, e.g. ``nodes[3].frame`` or ``edges[12]``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+
+from .constraints.base import ConstraintBatch, constraints_from_dicts
+from .exceptions import InputError, OptlocError, ProblemFileError
+from .measurements import Measurements
+from .network import SENSOR_KINDS, Network
+
+__all__ = ["Problem", "load_problem", "save_problem", "problem_from_dict", "problem_to_dict",
+           "to_networkx", "from_networkx", "FORMAT", "VERSION"]
+
+FORMAT = "optloc-problem"
+VERSION = 1
+_NODE_FIELDS = {"id", "position", "anchor", "sensor", "knows_z", "frame", "initial", "label"}
+_TOP_FIELDS = {"format", "version", "name", "description", "nodes", "edges", "directed", "noise", "seed",
+               "measurements", "constraints"}
+
+
+@dataclass
+class Problem:
+    """A localization problem as read from a file.
+
+    Attributes
+    ----------
+    network : Network
+    measurements : Measurements or None
+        Given records; None means "simulate from the network".
+    constraints : list of ConstraintBatch
+        Constraints given directly (added to whatever measurements give).
+    noise : dict
+        Noise sigma per kind for simulation.
+    seed : int or None
+        Seed for simulation.
+    initial : numpy.ndarray or None
+        ``(n, 3)`` initial estimates (NaN rows where none).
+    name : str
+    """
+
+    network: Network
+    measurements: Measurements | None = None
+    constraints: list = field(default_factory=list)
+    noise: dict = field(default_factory=dict)
+    seed: int | None = None
+    initial: np.ndarray | None = None
+    name: str = ""
+    description: str = ""
+
+
+def _fail(where: str, msg: str) -> None:
+    raise ProblemFileError(f"{where}: {msg}")
+
+
+def _vector(value, where: str, shape) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        _fail(where, f"expected numbers of shape {shape}, got {value!r:.60}")
+    if arr.shape != shape:
+        _fail(where, f"expected shape {shape}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        _fail(where, "NaN or infinite value")
+    return arr
+
+
+def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
+    """Build a :class:`Problem` from the parsed JSON object.
+
+    Raises
+    ------
+    ProblemFileError
+        On any malformed field (the message names it).
+    """
+    if not isinstance(data, Mapping):
+        _fail(source, "expected a JSON object at the top level")
+    if data.get("format") != FORMAT:
+        _fail(f"{source}.format", f"expected {FORMAT!r}, got {data.get('format')!r}")
+    if data.get("version") != VERSION:
+        _fail(f"{source}.version", f"expected {VERSION}, got {data.get('version')!r}")
+    unknown = set(data) - _TOP_FIELDS
+    if unknown:
+        _fail(source, f"unknown field {sorted(unknown)[0]!r}; expected fields among {sorted(_TOP_FIELDS)}")
+    nodes = data.get("nodes")
+    if not isinstance(nodes, list) or not nodes:
+        _fail(f"{source}.nodes", "expected a non-empty list of node objects")
+    n = len(nodes)
+    labels, pos, anchors, sensors, knows_z = [], np.full((n, 3), np.nan), np.zeros(n, bool), [], []
+    frames = np.zeros((n, 3, 3))
+    has_frame = np.zeros(n, bool)
+    initial = np.full((n, 3), np.nan)
+    for k, nd in enumerate(nodes):
+        where = f"nodes[{k}]"
+        if not isinstance(nd, Mapping):
+            _fail(where, "expected an object")
+        extra = set(nd) - _NODE_FIELDS
+        if extra:
+            _fail(where, f"unknown field {sorted(extra)[0]!r}")
+        if "id" not in nd:
+            _fail(where, "missing field 'id'")
+        nid = nd["id"]
+        if isinstance(nid, bool) or not isinstance(nid, (int, str)):
+            _fail(f"{where}.id", f"expected an integer or a string, got {nid!r}")
+        labels.append(nid)
+        anchor = nd.get("anchor", False)
+        if not isinstance(anchor, bool):
+            _fail(f"{where}.anchor", f"expected true or false, got {anchor!r}")
+        anchors[k] = anchor
+        if nd.get("position") is not None:
+            pos[k] = _vector(nd["position"], f"{where}.position", (3,))
+        elif anchor:
+            _fail(f"{where}.position", "an anchor needs a position")
+        s = nd.get("sensor")
+        if s is not None and s not in SENSOR_KINDS:
+            _fail(f"{where}.sensor", f"expected one of {list(SENSOR_KINDS)} or null, got {s!r}")
+        sensors.append(s)
+        kz = nd.get("knows_z", False)
+        if not isinstance(kz, bool):
+            _fail(f"{where}.knows_z", f"expected true or false, got {kz!r}")
+        knows_z.append(kz)
+        if nd.get("frame") is not None:
+            frames[k] = _vector(nd["frame"], f"{where}.frame", (3, 3))
+            has_frame[k] = True
+        if nd.get("initial") is not None:
+            initial[k] = _vector(nd["initial"], f"{where}.initial", (3,))
+    if len(set(labels)) != n:
+        dup = next(x for x in labels if labels.count(x) > 1)
+        _fail(f"{source}.nodes", f"duplicate node id {dup!r}")
+    index = {lab: k for k, lab in enumerate(labels)}
+    edges = data.get("edges", [])
+    if not isinstance(edges, list):
+        _fail(f"{source}.edges", "expected a list of [i, j] pairs")
+    for k, e in enumerate(edges):
+        if not isinstance(e, list) or len(e) != 2:
+            _fail(f"edges[{k}]", f"expected a pair [i, j], got {e!r}")
+        for v in e:
+            if isinstance(v, bool) or not isinstance(v, (int, str)) or v not in index:
+                _fail(f"edges[{k}]", f"unknown node id {v!r}")
+        if e[0] == e[1]:
+            _fail(f"edges[{k}]", f"self-loop at node {e[0]!r}")
+    directed = data.get("directed", False)
+    if not isinstance(directed, bool):
+        _fail(f"{source}.directed", f"expected true or false, got {directed!r}")
+    seed = data.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        _fail(f"{source}.seed", f"expected an integer, got {seed!r}")
+    rng = np.random.default_rng(seed)
+    if not has_frame.all():
+        from .geometry import random_rotations
+
+        frames[~has_frame] = random_rotations(int((~has_frame).sum()), rng)
+    noise = data.get("noise") or {}
+    if not isinstance(noise, Mapping):
+        _fail(f"{source}.noise", "expected an object {kind: sigma}")
+    for kind, sigma in noise.items():
+        if kind not in SENSOR_KINDS:
+            _fail(f"{source}.noise", f"unknown kind {kind!r}; expected keys among {list(SENSOR_KINDS)}")
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
+            _fail(f"{source}.noise.{kind}", f"expected a finite number >= 0, got {sigma!r}")
+    try:
+        net = Network(pos, [tuple(e) for e in edges], anchors=anchors, sensors=sensors, frames=frames,
+                      knows_z=knows_z, labels=labels, directed=directed)
+    except ProblemFileError:
+        raise
+    except InputError as exc:
+        _fail(source, str(exc))
+    meas = None
+    if data.get("measurements") is not None:
+        if not isinstance(data["measurements"], list):
+            _fail(f"{source}.measurements", "expected a list of records")
+        try:
+            meas = Measurements.from_records(net, data["measurements"])
+        except OptlocError as exc:
+            _fail(source, str(exc))
+    cons: list[ConstraintBatch] = []
+    if data.get("constraints") is not None:
+        if not isinstance(data["constraints"], list):
+            _fail(f"{source}.constraints", "expected a list of {nodes, weights} objects")
+        try:
+            cons = constraints_from_dicts(data["constraints"], net.index)
+        except OptlocError as exc:
+            _fail(source, str(exc))
+    return Problem(net, meas, cons, dict(noise), seed, initial if np.isfinite(initial).any() else None,
+                   str(data.get("name", "")), str(data.get("description", "")))
+
+
+def load_problem(path) -> Problem:
+    """Read a problem file.
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> p = load_problem(Path(__file__).parent.parent / "problems" / "fang2020_fig4.json")
+    >>> p.network.n
+    7
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ProblemFileError(f"{path}: cannot read file ({exc.strerror})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ProblemFileError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    return problem_from_dict(data, source=str(path.name))
+
+
+def problem_to_dict(problem: Problem, *, include_measurements: bool = True) -> dict:
+    """The JSON object of a problem (inverse of :func:`problem_from_dict`)."""
+    net = problem.network
+    nodes = []
+    for k in range(net.n):
+        nd = {"id": net.labels[k], "anchor": bool(net.anchors[k])}
+        nd["position"] = None if np.isnan(net.positions[k]).any() else net.positions[k].tolist()
+        nd["sensor"] = net.sensors[k]
+        if net.knows_z[k]:
+            nd["knows_z"] = True
+        nd["frame"] = net.frames[k].tolist()
+        if problem.initial is not None and np.isfinite(problem.initial[k]).all():
+            nd["initial"] = problem.initial[k].tolist()
+        nodes.append(nd)
+    lab = net.labels
+    out = {"format": FORMAT, "version": VERSION}
+    if problem.name:
+        out["name"] = problem.name
+    if problem.description:
+        out["description"] = problem.description
+    out["nodes"] = nodes
+    out["edges"] = [[lab[a], lab[b]] for a, b in net.edges.tolist()]
+    if net.directed:
+        out["directed"] = True
+    out["noise"] = dict(problem.noise)
+    if problem.seed is not None:
+        out["seed"] = int(problem.seed)
+    if include_measurements and problem.measurements is not None:
+        out["measurements"] = problem.measurements.to_records()
+    if problem.constraints:
+        cons = []
+        for b in problem.constraints:
+            for c in b:
+                w = [float(c.blocks[j, 0, 0]) for j in range(len(c.nodes))] if b.is_scalar else c.blocks.tolist()
+                cons.append({"nodes": [lab[v] for v in c.nodes], "weights": w})
+        out["constraints"] = cons
+    return out
+
+
+def save_problem(problem: Problem, path, *, include_measurements: bool = True) -> None:
+    """Write a problem file (indented JSON)."""
+    Path(path).write_text(json.dumps(problem_to_dict(problem, include_measurements=include_measurements),
+                                     indent=1) + "\n")
+
+
+def to_networkx(network: Network) -> nx.Graph:
+    """networkx graph keyed by labels with ``position``, ``anchor``, ``sensor``,
+    ``knows_z`` and ``frame`` node attributes.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> net = random_network(10, seed=0)
+    >>> g = to_networkx(net)
+    >>> from_networkx(g).n == net.n
+    True
+    """
+    g = nx.DiGraph() if network.directed else nx.Graph()
+    for k, lab in enumerate(network.labels):
+        g.add_node(lab, position=network.positions[k].copy(), anchor=bool(network.anchors[k]),
+                   sensor=network.sensors[k], knows_z=bool(network.knows_z[k]), frame=network.frames[k].copy())
+    g.add_edges_from((network.labels[a], network.labels[b]) for a, b in network.edges.tolist())
+    return g
+
+
+def from_networkx(graph: nx.Graph, *, seed=None) -> Network:
+    """Network from a networkx graph with the attributes of :func:`to_networkx`.
+
+    Missing ``position`` means unknown (free nodes only); missing ``frame``
+    is drawn at random from ``seed``.
+    """
+    labels = list(graph.nodes)
+    n = len(labels)
+    pos = np.full((n, 3), np.nan)
+    frames = np.zeros((n, 3, 3))
+    has = np.zeros(n, bool)
+    for k, lab in enumerate(labels):
+        d = graph.nodes[lab]
+        if d.get("position") is not None:
+            pos[k] = d["position"]
+        if d.get("frame") is not None:
+            frames[k] = d["frame"]
+            has[k] = True
+    if not has.all():
+        from .geometry import random_rotations
+
+        frames[~has] = random_rotations(int((~has).sum()), seed)
+    return Network(pos, graph, anchors=[bool(graph.nodes[v].get("anchor", False)) for v in labels],
+                   sensors=[graph.nodes[v].get("sensor") for v in labels], frames=frames,
+                   knows_z=[bool(graph.nodes[v].get("knows_z", False)) for v in labels], labels=labels)

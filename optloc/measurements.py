@@ -1,0 +1,349 @@
+"""Local-frame measurements: records, validation and seeded simulation.
+
+A node measures its neighbours in its own frame ``Sigma_i``; with the
+local-to-global rotation ``Q_i`` of fang2020-mixed-measurements eq. (15),
+``e_ij = Q_i e_ij^i``.  Measurements are stored per kind as flat arrays so
+builders can work on whole batches; the simulator is the only code here that
+reads true positions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._utils.checks import as_seed_rng
+from .exceptions import InputError, MeasurementError
+from .network import SENSOR_KINDS, Network
+
+__all__ = ["Measurements", "MeasurementTable", "simulate", "VECTOR_KINDS", "PAIR_KINDS"]
+
+VECTOR_KINDS = ("relative_position", "bearing")
+SCALAR_KINDS = ("distance",)
+PAIR_KINDS = ("angle", "ratio")
+
+
+@dataclass
+class MeasurementTable:
+    """All records of one kind, as arrays.
+
+    ``at`` is the measuring node; ``to`` the measured node (``(m,)``) or, for
+    angles and ratios, the pair ``(j, k)`` (``(m, 2)``).  ``value`` is ``(m, 3)``
+    for vectors, ``(m,)`` otherwise; ``sigma`` is per record (NaN: not given).
+    """
+
+    kind: str
+    at: np.ndarray
+    to: np.ndarray
+    value: np.ndarray
+    sigma: np.ndarray
+    _order: np.ndarray | None = field(default=None, repr=False)
+    _ptr: np.ndarray | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return int(self.at.size)
+
+    def rows_at(self, i: int, n: int) -> np.ndarray:
+        """Row indices of the records measured at node ``i``."""
+        if self._ptr is None:
+            self._order = np.argsort(self.at, kind="stable")
+            self._ptr = np.searchsorted(self.at[self._order], np.arange(n + 1))
+        return self._order[self._ptr[i] : self._ptr[i + 1]]
+
+
+class Measurements:
+    """The measurements of a network, grouped by kind.
+
+    Build one with :func:`simulate` or :meth:`from_records`.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> net = random_network(20, seed=0)
+    >>> meas = simulate(net, seed=0)
+    >>> sorted(meas.kinds) == sorted(set(s for s in net.sensors if s))
+    True
+    """
+
+    def __init__(self, network: Network, tables: Mapping[str, MeasurementTable]) -> None:
+        self.network = network
+        self.tables = {k: t for k, t in tables.items() if len(t)}
+        for t in self.tables.values():
+            _validate_table(network, t)
+        self._cache: dict = {}
+
+    @property
+    def kinds(self) -> list[str]:
+        """Kinds present."""
+        return list(self.tables)
+
+    def __len__(self) -> int:
+        return sum(len(t) for t in self.tables.values())
+
+    # -------------------------------------------------------------- lookups
+    def local(self, i: int) -> dict:
+        """What node ``i`` measured, as small dictionaries (cached).
+
+        Keys: ``"vectors"`` (``j -> (3,)`` for relative positions or bearings),
+        ``"kind"``, ``"distance"`` (``j -> d``), ``"angle"`` and ``"ratio"``
+        (``(j, k) -> value`` with ``j < k``; ratio is ``d_ij / d_ik``).
+        """
+        if i in self._cache:
+            return self._cache[i]
+        out: dict = {"vectors": {}, "distance": {}, "angle": {}, "ratio": {}, "kind": None}
+        n = self.network.n
+        for kind, t in self.tables.items():
+            rows = t.rows_at(i, n)
+            if not rows.size:
+                continue
+            if kind in VECTOR_KINDS:
+                out["kind"] = kind
+                out["vectors"].update(zip(t.to[rows].tolist(), t.value[rows]))
+            elif kind == "distance":
+                out["distance"].update(zip(t.to[rows].tolist(), t.value[rows].tolist()))
+            elif kind in PAIR_KINDS:
+                d = out[kind]
+                for (j, k), v in zip(t.to[rows].tolist(), t.value[rows].tolist()):
+                    if j > k:
+                        j, k, v = k, j, (1.0 / v if kind == "ratio" else v)
+                    d[(j, k)] = v
+        self._cache[i] = out
+        return out
+
+    # ------------------------------------------------------------ records
+    @classmethod
+    def from_records(cls, network: Network, records: Iterable[Mapping]) -> Measurements:
+        """Build from file-style records (see the README for the format).
+
+        Raises
+        ------
+        MeasurementError
+            For an unknown kind, a missing field, a node id that is not in the
+            network, a pair that is not an edge, a NaN value, a duplicate.
+        """
+        buckets: dict[str, list] = {}
+        for k, rec in enumerate(records):
+            where = f"measurements[{k}]"
+            if not isinstance(rec, Mapping) or "kind" not in rec:
+                raise MeasurementError(f"{where}: expected an object with a 'kind' field, got {rec!r:.80}")
+            kind = rec["kind"]
+            if kind not in _RECORD_FIELDS:
+                raise MeasurementError(f"{where}.kind: expected one of {sorted(_RECORD_FIELDS)}, got {kind!r}")
+            for f in _RECORD_FIELDS[kind]:
+                if f not in rec:
+                    raise MeasurementError(f"{where}: missing field {f!r} for kind {kind!r}")
+            try:
+                at = network.index(rec["at"])
+                to = (
+                    [network.index(x) for x in rec["between"]]
+                    if kind in PAIR_KINDS
+                    else network.index(rec["to"])
+                )
+            except InputError as exc:
+                raise MeasurementError(f"{where}: {exc}") from None
+            if kind in PAIR_KINDS and len(to) != 2:
+                raise MeasurementError(f"{where}.between: expected two node ids, got {rec['between']!r}")
+            sigma = rec.get("sigma", np.nan)
+            try:
+                value = np.asarray(rec["value"], dtype=float)
+                sigma = float(np.nan if sigma is None else sigma)
+            except (TypeError, ValueError):
+                raise MeasurementError(f"{where}.value: expected numbers, got {rec['value']!r:.80}") from None
+            want = (3,) if kind in VECTOR_KINDS else ()
+            if value.shape != want:
+                raise MeasurementError(f"{where}.value: expected shape {want}, got {value.shape}")
+            buckets.setdefault(kind, []).append((at, to, value, sigma, k))
+        tables = {}
+        for kind, rows in buckets.items():
+            at = np.array([r[0] for r in rows], dtype=np.int64)
+            to = np.array([r[1] for r in rows], dtype=np.int64)
+            value = np.array([r[2] for r in rows], dtype=float)
+            sigma = np.array([r[3] for r in rows], dtype=float)
+            tables[kind] = MeasurementTable(kind, at, to, value, sigma)
+        return cls(network, tables)
+
+    def to_records(self) -> list[dict]:
+        """File-style records (labels, not indices)."""
+        lab = self.network.labels
+        out = []
+        for kind, t in self.tables.items():
+            for r in range(len(t)):
+                rec = {"kind": kind, "at": lab[t.at[r]]}
+                if kind in PAIR_KINDS:
+                    rec["between"] = [lab[t.to[r, 0]], lab[t.to[r, 1]]]
+                else:
+                    rec["to"] = lab[t.to[r]]
+                v = t.value[r]
+                rec["value"] = v.tolist() if np.ndim(v) else float(v)
+                if np.isfinite(t.sigma[r]):
+                    rec["sigma"] = float(t.sigma[r])
+                out.append(rec)
+        return out
+
+
+_RECORD_FIELDS = {
+    "relative_position": ("at", "to", "value"),
+    "bearing": ("at", "to", "value"),
+    "distance": ("at", "to", "value"),
+    "angle": ("at", "between", "value"),
+    "ratio": ("at", "between", "value"),
+}
+
+
+def _validate_table(net: Network, t: MeasurementTable) -> None:
+    """Check one table against the network; errors name the record's nodes."""
+    lab = net.labels
+
+    def fail(r: int, msg: str) -> None:
+        if t.to.ndim == 2:
+            who = f"{t.kind} at {lab[t.at[r]]!r} between {lab[t.to[r, 0]]!r} and {lab[t.to[r, 1]]!r}"
+        else:
+            who = f"{t.kind} at {lab[t.at[r]]!r} to {lab[t.to[r]]!r}"
+        raise MeasurementError(f"{who}: {msg}")
+
+    val = t.value.reshape(len(t), -1)
+    bad = np.flatnonzero(~np.isfinite(val).all(axis=1))
+    if bad.size:
+        fail(int(bad[0]), "value is NaN or infinite")
+    sensors = np.array([s or "" for s in net.sensors])
+    wrong = np.flatnonzero(sensors[t.at] != t.kind)
+    if wrong.size:
+        a = t.at[wrong[0]]
+        fail(int(wrong[0]), f"node {lab[a]!r} has sensor {net.sensors[a]!r}, not {t.kind!r}")
+    adj = net.adjacency
+    targets = t.to if t.to.ndim == 2 else t.to[:, None]
+    for c in range(targets.shape[1]):
+        hit = np.asarray(adj[t.at, targets[:, c]]).ravel()
+        bad = np.flatnonzero(hit == 0)
+        if bad.size:
+            fail(int(bad[0]), f"node {lab[targets[bad[0], c]]!r} is not a neighbour of {lab[t.at[bad[0]]]!r}")
+    if t.to.ndim == 2:
+        bad = np.flatnonzero(t.to[:, 0] == t.to[:, 1])
+        if bad.size:
+            fail(int(bad[0]), "the two rays are the same node")
+        key = np.column_stack([t.at, np.sort(t.to, axis=1)])
+    else:
+        key = np.column_stack([t.at, t.to])
+    _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        fail(int(first[np.argmax(counts > 1)]), "duplicate measurement (give one record per pair)")
+    if t.kind in VECTOR_KINDS:
+        norms = np.linalg.norm(t.value, axis=1)
+        bad = np.flatnonzero(norms <= 0)
+        if bad.size:
+            fail(int(bad[0]), "zero vector (collocated nodes?)")
+        if t.kind == "bearing":
+            t.value = t.value / norms[:, None]
+    elif t.kind in ("distance", "ratio"):
+        bad = np.flatnonzero(t.value <= 0)
+        if bad.size:
+            fail(int(bad[0]), f"expected a positive value, got {t.value[bad[0]]}")
+    elif t.kind == "angle":
+        bad = np.flatnonzero((t.value < 0) | (t.value > np.pi))
+        if bad.size:
+            fail(int(bad[0]), f"expected an angle in [0, pi] radians, got {t.value[bad[0]]}")
+
+
+def _pairs_by_node(net: Network, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All ``(at, (j, k))`` with ``j < k`` neighbours of ``at``, vectorized per degree."""
+    adj = net.adjacency
+    deg = np.diff(adj.indptr)
+    ats, pairs = [], []
+    for d in np.unique(deg[nodes]):
+        if d < 2:
+            continue
+        group = nodes[deg[nodes] == d]
+        a, b = np.triu_indices(d, 1)
+        nb = adj.indices[adj.indptr[group][:, None] + np.arange(d)[None, :]]
+        ats.append(np.repeat(group, a.size))
+        pairs.append(np.stack([nb[:, a], nb[:, b]], axis=-1).reshape(-1, 2))
+    if not ats:
+        return np.empty(0, np.int64), np.empty((0, 2), np.int64)
+    return np.concatenate(ats), np.concatenate(pairs)
+
+
+def simulate(network: Network, noise: Mapping[str, float] | None = None, seed=None) -> Measurements:
+    """Simulate every node's measurements in its local frame.
+
+    Parameters
+    ----------
+    network : Network
+        Network with known positions.
+    noise : mapping, optional
+        Standard deviation per kind: ``relative_position`` (length units per
+        component, Gaussian), ``distance`` (length, Gaussian), ``bearing``
+        (radians, a rotation about a random axis perpendicular to the ray),
+        ``angle`` (radians, Gaussian, clipped to [0, pi]) and ``ratio``
+        (relative, ``r (1 + N(0, s^2))``).  Missing kinds are noise-free.
+    seed : None, int or numpy.random.Generator
+        Source of the noise.
+
+    Returns
+    -------
+    Measurements
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> net = random_network(30, seed=1)
+    >>> len(simulate(net, {"distance": 0.01}, seed=2)) > 0
+    True
+    """
+    noise = dict(noise or {})
+    unknown = set(noise) - set(SENSOR_KINDS)
+    if unknown:
+        raise InputError(f"noise: unknown kind {sorted(unknown)[0]!r}; expected keys among {list(SENSOR_KINDS)}")
+    for k, s in noise.items():
+        if not np.isfinite(s) or s < 0:
+            raise InputError(f"noise[{k!r}]: expected a finite sigma >= 0, got {s!r}")
+    if not network.has_positions():
+        raise InputError("simulate: every node needs a known position")
+    rng = as_seed_rng(seed)
+    p, q = network.positions, network.frames
+    adj = network.adjacency
+    sensors = np.array([s or "" for s in network.sensors])
+    tables = {}
+    for kind in SENSOR_KINDS:
+        nodes = np.flatnonzero(sensors == kind)
+        sigma = float(noise.get(kind, 0.0))
+        if not nodes.size:
+            continue
+        if kind in PAIR_KINDS:
+            at, to = _pairs_by_node(network, nodes)
+            e1 = p[to[:, 0]] - p[at]
+            e2 = p[to[:, 1]] - p[at]
+            d1, d2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
+            if kind == "angle":
+                cos = np.clip(np.einsum("ij,ij->i", e1, e2) / (d1 * d2), -1.0, 1.0)
+                value = np.clip(np.arccos(cos) + sigma * rng.standard_normal(at.size), 0.0, np.pi)
+            else:
+                value = d1 / d2 * (1.0 + sigma * rng.standard_normal(at.size))
+                value = np.abs(value)
+        else:
+            deg = np.diff(adj.indptr)[nodes]
+            at = np.repeat(nodes, deg)
+            to = np.concatenate([adj.indices[adj.indptr[i] : adj.indptr[i + 1]] for i in nodes]) if at.size else at
+            e_local = np.einsum("nji,nj->ni", q[at], p[to] - p[at])  # Q_i^T e_ij
+            d = np.linalg.norm(e_local, axis=1)
+            if kind == "relative_position":
+                value = e_local + sigma * rng.standard_normal(e_local.shape)
+            elif kind == "distance":
+                value = np.abs(d + sigma * rng.standard_normal(d.size))
+            else:
+                g = e_local / d[:, None]
+                value = _perturb_directions(g, sigma, rng)
+        tables[kind] = MeasurementTable(kind, at, to, value, np.full(at.size, sigma))
+    return Measurements(network, tables)
+
+
+def _perturb_directions(g: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotate unit vectors by N(0, sigma^2) radians about random perpendicular axes."""
+    if sigma == 0 or not g.size:
+        return g.copy()
+    r = rng.standard_normal(g.shape)
+    u = r - np.einsum("ij,ij->i", r, g)[:, None] * g
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    a = sigma * rng.standard_normal(g.shape[0])[:, None]
+    return np.cos(a) * g + np.sin(a) * u

@@ -1,0 +1,257 @@
+"""ConstraintSystem: stacks constraints into the sparse matrix ``R``.
+
+Rows of ``R`` are constraint rows, columns the ``3 n`` coordinates (node ``i``
+at columns ``3i .. 3i+2``), so the cost is ``J(p) = ||R p||^2`` and the
+information matrix is ``M = R^T R`` (fang2020-mixed-measurements (39)).  When
+every constraint has scalar weights, ``R = C (x) I_3`` and ``M = K (x) I_3``
+with ``K = C^T C`` of size ``n x n``: solvers then factor ``K_ff`` once and
+solve three right-hand sides.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .constraints.base import ConstraintBatch
+from .exceptions import InputError
+
+__all__ = ["ConstraintSystem", "Partition"]
+
+#: Decimal digits kept when recognizing two constraints as the same.
+_DEDUPE_DIGITS = 10
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Free/anchor split of a system.
+
+    Attributes
+    ----------
+    free, anchors : numpy.ndarray
+        Node indices, increasing.
+    K_ff, K_fa : scipy.sparse.csc_matrix or None
+        Blocks of ``K`` (scalar systems only).
+    M_ff, M_fa : scipy.sparse.csc_matrix
+        Blocks of ``M`` (``3 n_f x 3 n_f`` and ``3 n_f x 3 n_a``).
+    """
+
+    free: np.ndarray
+    anchors: np.ndarray
+    K_ff: sp.csc_matrix | None
+    K_fa: sp.csc_matrix | None
+    M_ff: sp.csc_matrix
+    M_fa: sp.csc_matrix
+
+
+class ConstraintSystem:
+    """Stacked constraints over ``n`` nodes.
+
+    Parameters
+    ----------
+    batches : sequence of ConstraintBatch
+        Constraints from any builders, mixed freely.
+    n : int
+        Number of nodes.
+    labels : sequence, optional
+        Node labels (for messages).
+    dedupe : bool
+        Drop scalar constraints equal (up to scale and sign) to an earlier
+        one, so a constraint reached by two routes enters ``R`` once; the
+        number dropped is ``n_duplicates``.
+
+    Examples
+    --------
+    >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+    >>> s = ConstraintSystem([b], 3)
+    >>> s.R.shape, s.K.toarray().tolist()[0]
+    ((3, 9), [1.0, -2.0, 1.0])
+    """
+
+    def __init__(self, batches: Sequence[ConstraintBatch], n: int, *, labels=None, dedupe: bool = True) -> None:
+        self.n = int(n)
+        self.labels = list(range(self.n)) if labels is None else list(labels)
+        for b in batches:
+            if not isinstance(b, ConstraintBatch):
+                raise TypeError(f"batches: expected ConstraintBatch objects, got {type(b).__name__}")
+            b.validate(self.n)
+        self.n_duplicates = 0
+        batches = ConstraintBatch.concatenate(list(batches))
+        if dedupe:
+            batches = self._dedupe(batches)
+        self.batches = batches
+        self._cache: dict = {}
+
+    # ------------------------------------------------------------ dedupe
+    def _dedupe(self, batches: list[ConstraintBatch]) -> list[ConstraintBatch]:
+        scalar = [b for b in batches if b.is_scalar]
+        keys_by_k: dict = {}
+        for bi, b in enumerate(scalar):
+            order = np.argsort(b.nodes, axis=1)
+            nodes = np.take_along_axis(b.nodes, order, 1)
+            w = np.take_along_axis(b.weights, order, 1)
+            pivot = w[np.arange(b.m), np.abs(w).argmax(axis=1)]
+            wn = np.round(w / pivot[:, None], _DEDUPE_DIGITS) + 0.0
+            keys_by_k.setdefault(b.k, []).append((bi, np.concatenate([nodes, wn], axis=1)))
+        keep = {bi: np.ones(b.m, bool) for bi, b in enumerate(scalar)}
+        for items in keys_by_k.values():
+            allkeys = np.concatenate([k for _, k in items])
+            _, first = np.unique(allkeys, axis=0, return_index=True)
+            mask = np.zeros(len(allkeys), bool)
+            mask[first] = True
+            start = 0
+            for bi, k in items:
+                keep[bi] &= mask[start : start + len(k)]
+                start += len(k)
+        out = [b for b in batches if not b.is_scalar]
+        for bi, b in enumerate(scalar):
+            self.n_duplicates += int((~keep[bi]).sum())
+            out.append(b if keep[bi].all() else b.select(np.flatnonzero(keep[bi])))
+        return [b for b in out if b.m]
+
+    # ------------------------------------------------------------ shape
+    @property
+    def is_scalar(self) -> bool:
+        """True when every constraint has scalar weights (``M = K (x) I_3``)."""
+        return all(b.is_scalar for b in self.batches)
+
+    @property
+    def n_constraints(self) -> int:
+        """Number of constraints."""
+        return sum(b.m for b in self.batches)
+
+    @property
+    def n_rows(self) -> int:
+        """Number of rows of ``R``."""
+        return sum(b.m * b.r for b in self.batches)
+
+    def __repr__(self) -> str:
+        return f"ConstraintSystem(n={self.n}, constraints={self.n_constraints}, rows={self.n_rows}, scalar={self.is_scalar})"
+
+    # ------------------------------------------------------------ assembly
+    @property
+    def C(self) -> sp.csr_matrix:
+        """Scalar part: ``(m_s, n)`` weights of the scalar constraints."""
+        if "C" not in self._cache:
+            rows, cols, vals, off = [], [], [], 0
+            for b in self.batches:
+                if b.is_scalar:
+                    rows.append(np.repeat(np.arange(off, off + b.m), b.k))
+                    cols.append(b.nodes.ravel())
+                    vals.append(b.weights.ravel())
+                    off += b.m
+            self._cache["C"] = _coo(rows, cols, vals, (off, self.n))
+        return self._cache["C"]
+
+    @property
+    def G(self) -> sp.csr_matrix:
+        """Block part: rows of the non-scalar constraints, ``3 n`` columns."""
+        if "G" not in self._cache:
+            rows, cols, vals, off = [], [], [], 0
+            for b in self.batches:
+                if b.is_scalar:
+                    continue
+                m, k, r = b.m, b.k, b.r
+                rr = off + np.arange(m)[:, None, None, None] * r + np.arange(r)[None, None, :, None]
+                cc = 3 * b.nodes[:, :, None, None] + np.arange(3)[None, None, None, :]
+                rows.append(np.broadcast_to(rr, b.blocks.shape).ravel())
+                cols.append(np.broadcast_to(cc, b.blocks.shape).ravel())
+                vals.append(b.blocks.ravel())
+                off += m * r
+            self._cache["G"] = _coo(rows, cols, vals, (off, 3 * self.n))
+        return self._cache["G"]
+
+    @property
+    def R(self) -> sp.csr_matrix:
+        """The stacked ``(rows, 3 n)`` constraint matrix ``[C (x) I_3; G]``."""
+        if "R" not in self._cache:
+            parts = [sp.kron(self.C, sp.identity(3, format="csr"), format="csr")]
+            if self.G.shape[0]:
+                parts.append(self.G)
+            self._cache["R"] = sp.vstack(parts, format="csr")
+        return self._cache["R"]
+
+    @property
+    def K(self) -> sp.csr_matrix:
+        """``C^T C`` (``n x n``); equals the ``M`` of a scalar system up to ``(x) I_3``."""
+        if "K" not in self._cache:
+            c = self.C
+            self._cache["K"] = (c.T @ c).tocsr()
+        return self._cache["K"]
+
+    @property
+    def M(self) -> sp.csr_matrix:
+        """Information matrix ``M = R^T R`` (``3 n x 3 n``)."""
+        if "M" not in self._cache:
+            m = sp.kron(self.K, sp.identity(3, format="csr"), format="csr")
+            if self.G.shape[0]:
+                m = (m + (self.G.T @ self.G)).tocsr()
+            self._cache["M"] = m
+        return self._cache["M"]
+
+    def partition(self, anchors) -> Partition:
+        """Split by an anchor set (boolean mask or indices).
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+        >>> part = ConstraintSystem([b], 3).partition([0, 2])
+        >>> part.free.tolist(), part.M_ff.shape
+        ([1], (3, 3))
+        """
+        mask = np.zeros(self.n, bool)
+        a = np.asarray(anchors)
+        if a.dtype == bool:
+            if a.shape != (self.n,):
+                raise InputError(f"anchors: expected a mask of length {self.n}, got shape {a.shape}")
+            mask = a.copy()
+        else:
+            if a.size and (a.min() < 0 or a.max() >= self.n):
+                raise InputError(f"anchors: index out of range 0..{self.n - 1}")
+            mask[a.astype(int)] = True
+        key = ("part", mask.tobytes())
+        if key not in self._cache:
+            free, anc = np.flatnonzero(~mask), np.flatnonzero(mask)
+            k_ff = k_fa = None
+            if self.is_scalar:
+                kk = self.K.tocsc()
+                k_ff = kk[free][:, free].tocsc()
+                k_fa = kk[free][:, anc].tocsc()
+            fc = _coords(free)
+            ac = _coords(anc)
+            mm = self.M.tocsr()
+            self._cache[key] = Partition(free, anc, k_ff, k_fa, mm[fc][:, fc].tocsc(), mm[fc][:, ac].tocsc())
+        return self._cache[key]
+
+    def residuals(self, positions: np.ndarray) -> np.ndarray:
+        """``R p`` for positions of shape ``(n, 3)``."""
+        p = np.asarray(positions, float)
+        if p.shape != (self.n, 3):
+            raise InputError(f"positions: expected shape ({self.n}, 3), got {p.shape}")
+        return self.R @ p.reshape(-1)
+
+    def constrained_nodes(self) -> np.ndarray:
+        """Boolean mask of the nodes that appear with a non-zero weight."""
+        touched = np.zeros(self.n, bool)
+        c = self.C.tocsc()
+        touched |= np.diff(c.indptr) > 0
+        if self.G.shape[0]:
+            g = self.G.tocsc()
+            touched |= (np.diff(g.indptr).reshape(self.n, 3) > 0).any(axis=1)
+        return touched
+
+
+def _coords(nodes: np.ndarray) -> np.ndarray:
+    return (3 * nodes[:, None] + np.arange(3)[None, :]).ravel()
+
+
+def _coo(rows, cols, vals, shape) -> sp.csr_matrix:
+    if not rows:
+        return sp.csr_matrix(shape)
+    m = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape)
+    m = m.tocsr()
+    m.eliminate_zeros()
+    return m
