@@ -87,7 +87,7 @@ def displacement_constraints(
     *,
     mode: str = "nullspace",
     tol: float = DEGENERACY_TOL,
-    case_2_2: str = "auto",
+    case_2_2: str = "always",
     coplanar: bool = True,
 ) -> DisplacementResult:
     """Build the displacement constraints of every node that measures.
@@ -100,10 +100,13 @@ def displacement_constraints(
         Enumeration of constraints (see the module docstring).
     tol : float
         Relative thickness below which a neighbourhood is coplanar/colinear.
-    case_2_2 : {"auto", "always"}
-        ``"auto"`` (the paper): a node with a relative-position neighbour uses
-        Case 2.1 only; ``"always"`` builds Case 2.2 constraints for it as well
-        (more redundancy under noise).
+    case_2_2 : {"always", "auto"}
+        ``"auto"`` is the paper's literal rule: a node with a
+        relative-position neighbour relies on Case 2.1 only.  That often
+        leaves networks with few relative-position nodes unlocalizable (the
+        lenders' constraints alone do not pin their neighbours), so the
+        default ``"always"`` also builds the node's own Case 2.2 constraints
+        wherever its neighbourhood's measurements allow.
     coplanar : bool
         In ``"combinations"`` mode, also add the relaxed coplanar 4-node
         constraints.
