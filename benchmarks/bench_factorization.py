@@ -196,29 +196,59 @@ def _qdldl(K, B):
     return dict(setup=t1 - t0, solve=t2 - t1, X=X, _solver=s)
 
 
-def _amg_cg(K, B, maxiter, near_null=None, blocksize=None):
-    t0 = time.perf_counter()
-    A = K.tobsr(blocksize=(blocksize, blocksize)) if blocksize else K.tocsr()
-    ml = pyamg.smoothed_aggregation_solver(A, B=near_null)
-    M = ml.aspreconditioner(cycle="V")
-    t1 = time.perf_counter()
+class _OutOfTime(Exception):
+    pass
+
+
+def _pcg_columns(K, B, M, maxiter, budget):
+    """scipy cg (rtol=1e-12) column by column; stops at the time budget."""
     Bm = B.reshape(len(B), -1)
     X = np.zeros_like(Bm)
     its, flags = [], []
     Kc = K.tocsr()
+    deadline = time.perf_counter() + budget
     for k in range(Bm.shape[1]):
-        cnt = [0]
+        st = dict(n=0, x=None)
 
-        def cb(xk, cnt=cnt):
-            cnt[0] += 1
-        X[:, k], flag = spla.cg(Kc, Bm[:, k], rtol=1e-12, atol=0.0, maxiter=maxiter,
-                                M=M, callback=cb)
-        its.append(cnt[0])
+        def cb(xk, st=st):
+            st["n"] += 1
+            if time.perf_counter() > deadline:
+                st["x"] = xk.copy()
+                raise _OutOfTime
+        try:
+            X[:, k], flag = spla.cg(Kc, Bm[:, k], rtol=1e-12, atol=0.0, maxiter=maxiter,
+                                    M=M, callback=cb)
+        except _OutOfTime:
+            X[:, k], flag = st["x"], "time"
+        its.append(st["n"])
         flags.append(flag)
+        if flag == "time":
+            break
+    return X.reshape(B.shape), its, flags
+
+
+def _amg_cg(K, B, maxiter, budget, near_null=None, blocksize=None, evo=False):
+    t0 = time.perf_counter()
+    A = K.tobsr(blocksize=(blocksize, blocksize)) if blocksize else K.tocsr()
+    kw = dict(strength="evolution", smooth="energy") if evo else {}
+    ml = pyamg.smoothed_aggregation_solver(A, B=near_null, **kw)
+    M = ml.aspreconditioner(cycle="V")
+    t1 = time.perf_counter()
+    X, its, flags = _pcg_columns(K, B, M, maxiter, budget - (t1 - t0))
     t2 = time.perf_counter()
-    return dict(setup=t1 - t0, solve=t2 - t1, X=X.reshape(B.shape),
-                iters=its, info=f"levels={len(ml.levels)} op_cx={ml.operator_complexity():.2f}"
-                                 f" cg_flags={flags}")
+    return dict(setup=t1 - t0, solve=t2 - t1, X=X, iters=its,
+                info=f"levels={len(ml.levels)} op_cx={ml.operator_complexity():.2f}"
+                     f" cg_flags={flags}")
+
+
+def _jacobi_cg(K, B, maxiter, budget):
+    t0 = time.perf_counter()
+    dinv = 1.0 / K.diagonal()
+    M = spla.LinearOperator(K.shape, matvec=lambda v: dinv * v.ravel(), dtype=float)
+    t1 = time.perf_counter()
+    X, its, flags = _pcg_columns(K, B, M, maxiter, budget)
+    t2 = time.perf_counter()
+    return dict(setup=t1 - t0, solve=t2 - t1, X=X, iters=its, info=f"cg_flags={flags}")
 
 
 def _lsq(prob, which, maxiter):
@@ -254,7 +284,7 @@ def _cond(prob):
                      f" => cond2(C_f)~{math.sqrt(lmax / lmin):.3e}")
 
 
-def run_method(prob, name, maxiter):
+def run_method(prob, name, maxiter, budget):
     """Dispatch; returns (result dict, A, B, X_true) for accuracy evaluation."""
     K, B, Xt = prob["K"], prob["B"], prob["X_true"]
     blk = name.startswith("block:")
@@ -269,12 +299,15 @@ def run_method(prob, name, maxiter):
         res = _spsolve(K, B)
     elif name == "qdldl":
         res = _qdldl(K, B)
-    elif name == "amg_cg":
-        if blk:
+    elif name in ("amg_cg", "amg_cg_evo"):
+        evo = name == "amg_cg_evo"
+        if blk:  # node-wise aggregation, 3 rigid translations as near-null space
             nn = np.kron(np.ones((K.shape[0] // 3, 1)), np.eye(3))
-            res = _amg_cg(K, B, maxiter, near_null=nn, blocksize=3)
+            res = _amg_cg(K, B, maxiter, budget, near_null=nn, blocksize=3, evo=evo)
         else:
-            res = _amg_cg(K, B, maxiter)
+            res = _amg_cg(K, B, maxiter, budget, evo=evo)
+    elif name == "cg_jacobi":
+        res = _jacobi_cg(K, B, maxiter, budget)
     elif name in ("lsqr", "lsmr"):
         res = _lsq(prob, name, maxiter)
     elif name == "cond_eigsh":
@@ -308,7 +341,7 @@ def _malloc_trim():
         pass
 
 
-def _child(conn, name, maxiter, mem_gib):
+def _child(conn, name, maxiter, mem_gib, budget):
     try:
         import gc
         gc.collect()
@@ -322,7 +355,7 @@ def _child(conn, name, maxiter, mem_gib):
         lim = int(vm + mem_gib * 2 ** 30)
         resource.setrlimit(resource.RLIMIT_AS, (lim, lim))
         rss0 = _status_kb("VmRSS")
-        res, K, B, Xt = run_method(_PROB, name, maxiter)
+        res, K, B, Xt = run_method(_PROB, name, maxiter, budget)
         peak_mb = (_status_kb("VmHWM") - rss0) / 1024.0
         out = dict(name=name, setup=res["setup"], solve=res["solve"], peak_mb=peak_mb,
                    iters=res.get("iters"), info=res.get("info", ""))
@@ -346,7 +379,7 @@ def _child(conn, name, maxiter, mem_gib):
 def run_isolated(name, maxiter, timeout, mem_gib):
     ctx = mp.get_context("fork")
     parent, child = ctx.Pipe(duplex=False)
-    p = ctx.Process(target=_child, args=(child, name, maxiter, mem_gib))
+    p = ctx.Process(target=_child, args=(child, name, maxiter, mem_gib, 0.9 * timeout))
     t0 = time.perf_counter()
     p.start()
     child.close()
@@ -381,9 +414,16 @@ def machine_notes():
         pass
     return dict(nproc=os.cpu_count(), cpu=cpu, python=platform.python_version(),
                 numpy=np.__version__, scipy=scipy.__version__,
-                qdldl=getattr(qdldl, "__version__", None) if qdldl else None,
-                pyamg=pyamg.__version__ if pyamg else None,
+                qdldl=_dist_version("qdldl"), pyamg=_dist_version("pyamg"),
                 blas=_blas_info())
+
+
+def _dist_version(name):
+    try:
+        from importlib.metadata import version
+        return version(name)
+    except Exception:  # noqa: BLE001
+        return None
 
 
 def _blas_info():
@@ -399,6 +439,13 @@ def fmt(x, spec):
     return "-" if x is None else format(x, spec)
 
 
+DIRECT = ("splu_", "spsolve", "qdldl")
+
+
+def _is_direct(name):
+    return name.split(":")[-1].startswith(DIRECT)
+
+
 def main(argv=None):
     global _PROB
     ap = argparse.ArgumentParser(description=__doc__,
@@ -408,19 +455,31 @@ def main(argv=None):
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per method")
     ap.add_argument("--mem-gib", type=float, default=8.0, help="extra memory per method")
     ap.add_argument("--min-degree", type=int, default=6)
-    ap.add_argument("--cg-maxiter", type=int, default=3000)
+    ap.add_argument("--cg-maxiter", type=int, default=5000)
+    ap.add_argument("--jacobi-maxiter", type=int, default=50000)
+    ap.add_argument("--jacobi-max-size", type=int, default=10000)
     ap.add_argument("--lsq-maxiter", type=int, default=20000)
     ap.add_argument("--lsq-max-size", type=int, default=10000)
     ap.add_argument("--block-max-size", type=int, default=10000,
                     help="largest n_f for the 3n x 3n block variant")
+    ap.add_argument("--time-exponent", type=float, default=2.5,
+                    help="direct methods: skip if t_prev*(n/n_prev)**e > timeout")
+    ap.add_argument("--mem-exponent", type=float, default=1.7,
+                    help="direct methods: skip if peak_prev*(n/n_prev)**e > mem-gib")
+    ap.add_argument("--force", action="store_true", help="never skip by projection")
     ap.add_argument("--methods", nargs="*", default=None, help="restrict to these")
     ap.add_argument("--json", default=None, help="write all results to this file")
     args = ap.parse_args(argv)
 
     notes = machine_notes()
     print("# machine:", json.dumps(notes), flush=True)
+    print("# args:", json.dumps(vars(args)), flush=True)
+    print("| n_f | method | setup s | solve s | peak MB | rel resid | rel err | iters | info |")
+    print("|---|---|---|---|---|---|---|---|---|", flush=True)
     rng = np.random.default_rng(args.seed)
     all_rows = []
+    prev = {}  # method -> (n_f, seconds, peak_mb) or (n_f, None, None) if it failed
+    t_start = time.perf_counter()
     for n_f in args.sizes:
         t0 = time.perf_counter()
         prob = build_problem(n_f, rng, min_degree=args.min_degree,
@@ -438,7 +497,9 @@ def main(argv=None):
         _PROB = prob
 
         methods = ["splu_COLAMD", "splu_COLAMD_sym", "splu_MMD", "splu_MMD_sym",
-                   "spsolve", "qdldl", "amg_cg"]
+                   "spsolve", "qdldl", "amg_cg", "amg_cg_evo"]
+        if n_f <= args.jacobi_max_size:
+            methods += ["cg_jacobi"]
         if n_f <= args.lsq_max_size:
             methods += ["lsqr", "lsmr", "cond_eigsh"]
         if "K3" in prob:
@@ -448,12 +509,36 @@ def main(argv=None):
             methods = [m for m in methods if m in args.methods]
         results = []
         for name in methods:
-            out = run_isolated(name, args.cg_maxiter if "amg" in name else args.lsq_maxiter,
-                               args.timeout, args.mem_gib)
+            skip = None
+            if name in prev and not args.force and _is_direct(name):
+                n0, t_prev, m_prev = prev[name]
+                if t_prev is None:
+                    skip = f"skipped: failed/timed out at n_f={n0}"
+                else:
+                    ratio = n_f / n0
+                    t_proj = t_prev * ratio ** args.time_exponent
+                    m_proj = m_prev * ratio ** args.mem_exponent / 1024.0
+                    if t_proj > args.timeout or m_proj > args.mem_gib:
+                        skip = (f"skipped: projected {t_proj:.0f} s / {m_proj:.1f} GiB "
+                                f"from n_f={n0}")
+            if skip:
+                out = dict(name=name, error=skip)
+            else:
+                if name == "cg_jacobi":
+                    mi = args.jacobi_maxiter
+                elif "amg" in name:
+                    mi = args.cg_maxiter
+                else:
+                    mi = args.lsq_maxiter
+                out = run_isolated(name, mi, args.timeout, args.mem_gib)
+                if "error" in out:
+                    prev[name] = (n_f, None, None)
+                else:
+                    prev[name] = (n_f, out["setup"] + out["solve"], max(out["peak_mb"], 1.0))
             out["n_f"] = n_f
             results.append(out)
             if "error" in out:
-                print(f"| {n_f} | {name} | SKIPPED/FAILED: {out['error']} |", flush=True)
+                print(f"| {n_f} | {name} | - | - | - | - | - | - | {out['error']} |", flush=True)
             else:
                 its = out.get("iters")
                 print(f"| {n_f} | {name} | {out['setup']:.3f} | {out['solve']:.3f} | "
@@ -463,6 +548,7 @@ def main(argv=None):
         all_rows.append(dict(build=hdr, results=results))
         _PROB = None
         del prob
+    print(f"# total wall time {time.perf_counter() - t_start:.0f} s", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(dict(machine=notes, args=vars(args), sizes=all_rows), f, indent=1)
