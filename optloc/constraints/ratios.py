@@ -76,12 +76,13 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
 
     Examples
     --------
-    >>> from optloc.generators import random_network
+    >>> from optloc.network import Network
     >>> from optloc.measurements import simulate
-    >>> net = random_network(30, sensors="distance", seed=3)
-    >>> i = int(net.free[0]); nb = net.neighbors(i)[:1].tolist()
-    >>> ratio_matrix(simulate(net, seed=0), [i] + nb)[0, 1]
-    1.0
+    >>> net = Network([[0, 0, 0], [3, 0, 0], [0, 4, 0]], [(0, 1), (1, 2), (0, 2)],
+    ...               anchors=[0], sensors="angle", seed=0)
+    >>> d2 = ratio_matrix(simulate(net), [0, 1, 2])
+    >>> bool(np.allclose(d2[1, 2], 25 / 9))
+    True
     """
     nodes = list(nodes)
     s = len(nodes)
