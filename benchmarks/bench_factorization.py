@@ -45,11 +45,18 @@ import sys
 import time
 import traceback
 
-import numpy as np
-import scipy
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
-from scipy.spatial import cKDTree
+# All solvers compared here are single-threaded; a multi-threaded OpenBLAS was
+# measured to make small BLAS calls (pyamg coarse solves, SuperLU panels, dense
+# matmul) 3-60x slower and erratic on the 2-vCPU benchmark machine.  Pin BLAS to
+# one thread unless the caller explicitly set a value.  (Must precede numpy.)
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import numpy as np  # noqa: E402
+import scipy  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+import scipy.sparse.linalg as spla  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
 
 try:
     import qdldl
@@ -415,7 +422,8 @@ def machine_notes():
     return dict(nproc=os.cpu_count(), cpu=cpu, python=platform.python_version(),
                 numpy=np.__version__, scipy=scipy.__version__,
                 qdldl=_dist_version("qdldl"), pyamg=_dist_version("pyamg"),
-                blas=_blas_info())
+                blas=_blas_info(),
+                OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS"))
 
 
 def _dist_version(name):

@@ -137,7 +137,8 @@ def displacement_constraints(
         for i in r_nodes.tolist():
             out.routes[i] = "case 1"
     measured_by_r = _measured_by(rp, net.n)
-    others = [i for i in range(net.n) if i not in set(r_nodes.tolist()) and _measures(measurements, i)]
+    r_set = set(r_nodes.tolist())
+    others = [i for i in range(net.n) if i not in r_set and _measures(measurements, i)]
     case22 = []
     for i in others:
         lenders = measured_by_r.get(i, [])

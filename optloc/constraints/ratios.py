@@ -23,6 +23,8 @@ from __future__ import annotations
 from itertools import combinations
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from ..measurements import Measurements
 
@@ -128,17 +130,26 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
         rows.append((edge(a, c), edge(a, b), float(np.log(sines[1] / sines[2]))))
     if not rows:
         return None if s > 1 else np.zeros((1, 1))
+    # Every row reads x_e1 - x_e2 = v: an incidence matrix, so the normal
+    # matrix is the Laplacian of the graph on sides linked by a fact, and all
+    # ratios are fixed exactly when that graph is connected.
     n_e = len(pairs)
-    a_mat = np.zeros((len(rows) + 1, n_e))
-    rhs = np.zeros(len(rows) + 1)
-    for r, (e1, e2, v) in enumerate(rows):
-        a_mat[r, e1] += 1.0
-        a_mat[r, e2] -= 1.0
-        rhs[r] = v
-    a_mat[-1, 0] = 1.0  # gauge: d_01 = 1
-    if np.linalg.matrix_rank(a_mat) < n_e:
+    e1 = np.array([r[0] for r in rows])
+    e2 = np.array([r[1] for r in rows])
+    v = np.array([r[2] for r in rows])
+    lap = np.zeros((n_e, n_e))
+    np.add.at(lap, (e1, e1), 1.0)
+    np.add.at(lap, (e2, e2), 1.0)
+    np.add.at(lap, (e1, e2), -1.0)
+    np.add.at(lap, (e2, e1), -1.0)
+    ncomp, _ = connected_components(csr_matrix(lap != 0), directed=False)
+    if ncomp > 1:
         return None
-    x = np.linalg.lstsq(a_mat, rhs, rcond=None)[0]
+    b = np.zeros(n_e)
+    np.add.at(b, e1, v)
+    np.add.at(b, e2, -v)
+    x = np.zeros(n_e)
+    x[1:] = np.linalg.solve(lap[1:, 1:], b[1:])  # gauge: d_01 = 1
     d2 = np.zeros((s, s))
     for (a, b), c in col.items():
         d2[a, b] = d2[b, a] = np.exp(2.0 * x[c])
