@@ -468,12 +468,15 @@ def main(argv=None):
     ap.add_argument("--jacobi-max-size", type=int, default=10000)
     ap.add_argument("--lsq-maxiter", type=int, default=20000)
     ap.add_argument("--lsq-max-size", type=int, default=10000)
-    ap.add_argument("--block-max-size", type=int, default=10000,
+    ap.add_argument("--block-max-size", type=int, default=100000,
                     help="largest n_f for the 3n x 3n block variant")
     ap.add_argument("--time-exponent", type=float, default=2.5,
                     help="direct methods: skip if t_prev*(n/n_prev)**e > timeout")
-    ap.add_argument("--mem-exponent", type=float, default=1.7,
-                    help="direct methods: skip if peak_prev*(n/n_prev)**e > mem-gib")
+    ap.add_argument("--iter-time-exponent", type=float, default=1.5,
+                    help="iterative methods: skip if t_prev*(n/n_prev)**e > timeout")
+    ap.add_argument("--mem-exponent", type=float, default=4.0 / 3.0,
+                    help="direct methods: skip if peak_prev*(n/n_prev)**e > mem-gib "
+                         "(3-D fill ~ n^(4/3); the hard cap is RLIMIT_AS anyway)")
     ap.add_argument("--force", action="store_true", help="never skip by projection")
     ap.add_argument("--methods", nargs="*", default=None, help="restrict to these")
     ap.add_argument("--json", default=None, help="write all results to this file")
@@ -502,6 +505,9 @@ def main(argv=None):
             hdr["K3_n"] = int(prob["K3"].shape[0])
             hdr["K3_nnz"] = int(prob["K3"].nnz)
         print("## build:", json.dumps(hdr), flush=True)
+        if "K3" not in prob:
+            print(f"## block (3n x 3n) variant skipped at n_f={n_f} > --block-max-size="
+                  f"{args.block_max_size}", flush=True)
         _PROB = prob
 
         methods = ["splu_COLAMD", "splu_COLAMD_sym", "splu_MMD", "splu_MMD_sym",
@@ -512,20 +518,22 @@ def main(argv=None):
             methods += ["lsqr", "lsmr", "cond_eigsh"]
         if "K3" in prob:
             methods += ["block:splu_MMD_sym", "block:splu_COLAMD", "block:qdldl",
-                        "block:amg_cg"]
+                        "block:amg_cg", "block:amg_cg_evo"]
         if args.methods:
             methods = [m for m in methods if m in args.methods]
         results = []
         for name in methods:
             skip = None
-            if name in prev and not args.force and _is_direct(name):
+            if name in prev and not args.force:
                 n0, t_prev, m_prev = prev[name]
                 if t_prev is None:
                     skip = f"skipped: failed/timed out at n_f={n0}"
                 else:
                     ratio = n_f / n0
-                    t_proj = t_prev * ratio ** args.time_exponent
-                    m_proj = m_prev * ratio ** args.mem_exponent / 1024.0
+                    e_t = args.time_exponent if _is_direct(name) else args.iter_time_exponent
+                    e_m = args.mem_exponent if _is_direct(name) else 1.0
+                    t_proj = t_prev * ratio ** e_t
+                    m_proj = m_prev * ratio ** e_m / 1024.0
                     if t_proj > args.timeout or m_proj > args.mem_gib:
                         skip = (f"skipped: projected {t_proj:.0f} s / {m_proj:.1f} GiB "
                                 f"from n_f={n0}")
