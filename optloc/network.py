@@ -249,27 +249,25 @@ class Network:
         return bool(np.isfinite(self.positions[idx]).all())
 
     def transformed(self, matrix=None, translation=None) -> Network:
-        """Copy with positions ``p -> A p + t`` (frames rotated along for rotations)."""
+        """Copy with positions ``p -> A p + t``; frames turn with the rotation factor of ``A``
+
+        (so a similarity leaves every local measurement unchanged)."""
         a = np.eye(3) if matrix is None else np.asarray(matrix, float)
         t = np.zeros(3) if translation is None else np.asarray(translation, float)
         u, s, vt = np.linalg.svd(a)
         rot = u @ vt if np.linalg.det(u @ vt) > 0 else None
         frames = self.frames if rot is None else np.einsum("ij,njk->nik", rot, self.frames)
+        lab = self.labels
         return Network(
             self.positions @ a.T + t,
-            [tuple(e) for e in self.edges.tolist()],
+            [(lab[i], lab[j]) for i, j in self.edges.tolist()],
             anchors=self.anchors,
             sensors=self.sensors,
             frames=frames,
             knows_z=self.knows_z,
-            labels=None,
+            labels=lab,
             directed=self.directed,
-        )._relabel(self.labels)
-
-    def _relabel(self, labels) -> Network:
-        self.labels = list(labels)
-        self._index = {lab: k for k, lab in enumerate(self.labels)}
-        return self
+        )
 
     def __repr__(self) -> str:
         kind = "directed" if self.directed else "undirected"

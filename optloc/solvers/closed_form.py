@@ -158,16 +158,15 @@ def _solve_spd(a, rhs, fa, block, rtol, refine, system, free):
     else:
         lam_min, suspect = 0.0, True
     if suspect:
-        w, v = psd_nullspace(a, rtol)
-        if v.shape[1] == 0:  # Lanczos estimate was pessimistic: accept
-            pass
-        else:
+        _, v = psd_nullspace(a, rtol)
+        if v.shape[1]:  # an empty null space means the estimate was pessimistic
             weight = np.sqrt(np.bincount(node_of, weights=(v**2).sum(axis=1), minlength=nf))
             bad = np.flatnonzero(weight > NODE_TOL)
+            nullity = int(v.shape[1] * (3 // block))
             raise NotLocalizableError(
-                _message(lab, bad, f"M_ff has a null space of dimension {v.shape[1] * (3 // block)}"),
+                _message(lab, bad, f"M_ff has a null space of dimension {nullity}"),
                 nodes=[lab[b] for b in bad],
-                nullity=int(v.shape[1] * (3 // block)),
+                nullity=nullity,
             )
     if lu is None:
         raise SolverError("factorization of M_ff failed although it is not singular within tolerance")
