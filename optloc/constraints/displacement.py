@@ -41,16 +41,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from itertools import combinations
 
-import networkx as nx
 import numpy as np
 
 from .._utils.checks import choice
 from ..exceptions import InputError
-from ..geometry import DEGENERACY_TOL, classical_mds, null_space_batch
+from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
 from .algorithm3 import algorithm3, coplanar_constraint
 from .base import ConstraintBatch
 from .ratios import ratio_matrix
+from .ratios_batch import LocalFacts, embed_batch, ratio_matrices
 
 __all__ = ["displacement_constraints", "DisplacementResult"]
 
@@ -148,12 +148,15 @@ def displacement_constraints(
                 continue
         case22.append(i)
     rows: dict = {}
-    for i in case22:
-        n_before = sum(len(v) for v in rows.values())
-        reason = _case22(measurements, i, mode, tol, coplanar, rows, out.branches)
-        built = sum(len(v) for v in rows.values()) - n_before
-        if i not in out.routes:
-            out.routes[i] = "case 2.2" if built else f"none: {reason}"
+    if mode == "nullspace":
+        out.batches += _case22_batched(measurements, case22, tol, out.routes)
+    else:
+        for i in case22:
+            n_before = sum(len(v) for v in rows.values())
+            reason = _case22(measurements, i, tol, coplanar, rows, out.branches)
+            built = sum(len(v) for v in rows.values()) - n_before
+            if i not in out.routes:
+                out.routes[i] = "case 2.2" if built else f"none: {reason}"
     for (src, k), items in rows.items():
         nodes = np.array([t[0] for t in items])
         weights = np.array([t[1] for t in items])
@@ -221,27 +224,122 @@ def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplana
 
 
 # ---------------------------------------------------------------- Case 2.2
-def _case22(meas, i, mode, tol, coplanar, rows, branches) -> str:
-    """Append Case 2.2 constraints of node ``i`` to ``rows``; returns a reason if none."""
-    net = meas.network
+def _cliques(adj_sets: list, nbrs: list) -> list:
+    """Maximal cliques of the graph induced on ``nbrs`` (Bron-Kerbosch with pivot)."""
+    local = {u: adj_sets[u].intersection(nbrs) for u in nbrs}
+    out: list = []
+
+    def expand(r: list, p: set, x: set) -> None:
+        if not p and not x:
+            out.append(sorted(r))
+            return
+        pivot = max(p | x, key=lambda u: len(local[u] & p))
+        for u in list(p - local[pivot]):
+            expand(r + [u], p & local[u], x & local[u])
+            p = p - {u}
+            x = x | {u}
+
+    expand([], set(nbrs), set())
+    return out
+
+
+def _neighbour_cliques(net, adj_sets, i) -> tuple[list, str]:
     nbrs = net.neighbors(i).tolist()
     if len(nbrs) < 3:
-        return f"{len(nbrs)} neighbours (need at least 3, or 4 off a plane)"
-    sub = net.graph.subgraph(nbrs) if not net.directed else net.graph.subgraph(nbrs).to_undirected()
-    cliques = [sorted(c) for c in nx.find_cliques(sub) if len(c) >= 3]
-    if not cliques:
-        return "no three mutually adjacent neighbours"
+        return [], f"{len(nbrs)} neighbours (need at least 3, or 4 off a plane)"
+    cliques = [c for c in _cliques(adj_sets, nbrs) if len(c) >= 3]
+    return cliques, "" if cliques else "no three mutually adjacent neighbours"
+
+
+def _adjacency_sets(net) -> list:
+    adj = net.adjacency
+    if net.directed:
+        adj = ((adj + adj.T) > 0).tocsr()
+        adj.sort_indices()
+    return [set(adj.indices[adj.indptr[u] : adj.indptr[u + 1]].tolist()) for u in range(net.n)]
+
+
+def _case22(meas, i, tol, coplanar, rows, branches) -> str:
+    """Combinations mode: Algorithm 3 per 5-clique (and 4-node coplanar constraints)."""
+    if "adj_sets" not in meas._cache:
+        meas._cache["adj_sets"] = _adjacency_sets(meas.network)
+    cliques, reason = _neighbour_cliques(meas.network, meas._cache["adj_sets"], i)
     before = sum(len(v) for v in rows.values())
     for clique in cliques:
-        if mode == "nullspace":
-            d2 = ratio_matrix(meas, [i] + clique)
-            if d2 is not None:
-                _clique_nullspace(i, clique, d2, tol, rows)
-                continue
-        _clique_combinations(meas, i, clique, tol, coplanar or mode == "nullspace", rows, branches)
-    if sum(len(v) for v in rows.values()) == before:
+        _clique_combinations(meas, i, clique, tol, coplanar, rows, branches)
+    if cliques and sum(len(v) for v in rows.values()) == before:
         return "measurements do not fix the neighbourhood's ratio-of-distance matrix"
-    return ""
+    return reason
+
+
+#: Upper bound on triples held at once by the batched Case 2.2 (memory ~ 100 MB).
+_BATCH_TRIPLES = 2_000_000
+
+
+def _case22_batched(meas, nodes, tol, routes) -> list:
+    """Nullspace mode of Case 2.2, batched over all cliques of equal size.
+
+    A clique whose ratio matrix the measurements do not fix falls back to its
+    sets of ``i`` plus 4 and plus 3 clique members (processed the same way).
+    """
+    net = meas.network
+    adj_sets = _adjacency_sets(net)
+    facts = LocalFacts(meas)
+    reasons: dict = {}
+    first: dict = {}
+    for i in nodes:
+        cliques, reasons[i] = _neighbour_cliques(net, adj_sets, i)
+        for c in cliques:
+            first.setdefault(len(c) + 1, []).append([i, *c])
+    batches, failed = _nullspace_sets(facts, first, tol)
+    fallback: dict = {}
+    seen = set()
+    for row in failed:
+        i, clique = row[0], row[1:]
+        for size in (4, 3):
+            if len(clique) > size:
+                for sub in combinations(clique, size):
+                    key = (i, *sub)
+                    if key not in seen:
+                        seen.add(key)
+                        fallback.setdefault(size + 1, []).append(list(key))
+    more, _ = _nullspace_sets(facts, fallback, tol)
+    batches += more
+    built = set()
+    for b in batches:
+        built.update(np.unique(b.owner).tolist())
+    for i in nodes:
+        if i in built:
+            routes[i] = f"{routes[i]} and case 2.2" if i in routes else "case 2.2"
+        elif i not in routes:
+            routes[i] = "none: " + (reasons[i] or "measurements do not fix the neighbourhood's ratio-of-distance matrix")
+    return batches
+
+
+def _nullspace_sets(facts, sets_by_size: dict, tol: float) -> tuple[list, list]:
+    """Constraints from the null spaces of embedded sets; also the undetermined sets."""
+    batches, failed = [], []
+    for s, rows in sets_by_size.items():
+        arr = np.asarray(rows, dtype=np.int64)
+        step = max(1, _BATCH_TRIPLES // max(1, s * (s - 1) * (s - 2) // 2))
+        for start in range(0, len(arr), step):
+            chunk = arr[start : start + step]
+            d2, ok = ratio_matrices(facts, chunk)
+            failed += chunk[~ok].tolist()
+            if not ok.any():
+                continue
+            good = chunk[ok]
+            q = embed_batch(d2[ok])
+            e = np.transpose(q[:, 1:] - q[:, :1], (0, 2, 1))  # (b, 3, s - 1)
+            basis, mask = null_space_batch(e, tol)
+            which, col = np.nonzero(mask)
+            if not which.size:
+                continue
+            mu = basis[which, :, col]
+            w = np.concatenate([-mu.sum(axis=1, keepdims=True), mu], axis=1)
+            batches.append(ConstraintBatch(good[which], weights=w, source="mixed/nullspace",
+                                           owner=good[which, 0]))
+    return batches, failed
 
 
 def _add(rows, src, nodes, w, owner) -> None:
@@ -252,14 +350,6 @@ def _add(rows, src, nodes, w, owner) -> None:
     keep = np.abs(w) > 1e-14 * np.abs(w).max()
     nodes = [v for v, k in zip(nodes, keep) if k]
     rows.setdefault((src, len(nodes)), []).append((nodes, w[keep], owner))
-
-
-def _clique_nullspace(i, clique, d2, tol, rows) -> None:
-    q, _ = classical_mds(d2)
-    e = (q[1:] - q[0]).T[None]  # (1, 3, c)
-    basis, mask = null_space_batch(e, tol)
-    for mu in basis[0][:, mask[0]].T:
-        _add(rows, "mixed/nullspace", [i] + clique, np.concatenate([[-mu.sum()], mu]), i)
 
 
 def _clique_combinations(meas, i, clique, tol, coplanar, rows, branches) -> None:
