@@ -39,9 +39,9 @@ def run(n_free: int, degree: float, seed: int) -> dict:
     t["assemble"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     try:
-        sol = solve_closed_form(system, net.anchors, net.positions[net.anchors])
+        sol = solve_closed_form(system, net.anchors, net.positions[net.anchors], partial=True)
         rmse = sol.rmse(net.positions)
-        verdict = "localizable"
+        verdict = f"{len(sol.unlocalizable)} unlocalizable, rest solved" if sol.unlocalizable else "localizable"
         cond = sol.info.get("cond_estimate")
     except NotLocalizableError as exc:
         rmse, verdict, cond = None, f"{len(exc.nodes)} unlocalizable", None

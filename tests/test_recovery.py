@@ -120,3 +120,15 @@ def test_eq70_noisy_constraint_of_node5():
     mu = -mu / mu[3]
     # the printed coefficients 6201/61, 38449/380, -1103/551 agree to about 1e-3
     assert_allclose(mu[:3], [6201 / 61, 38449 / 380, -1103 / 551], rtol=2e-3)
+
+
+def test_partial_solve_locates_the_rest():
+    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1)
+    meas = simulate(net, seed=0)
+    system = ConstraintSystem(displacement_constraints(meas).batches, net.n + 1, labels=net.labels + ["lonely"])
+    anchors = np.append(net.anchors, False)
+    pos = np.vstack([net.positions, [[1e3, 1e3, 1e3]]])
+    sol = solve_closed_form(system, anchors, pos[anchors], partial=True)
+    assert sol.status == "partial" and sol.unlocalizable == ["lonely"]
+    assert np.isnan(sol.positions[-1]).all()
+    assert_allclose(sol.positions[:-1], net.positions, atol=1e-8 * np.ptp(net.positions))

@@ -27,7 +27,7 @@ from .._utils.checks import as_float_array, check_finite
 from .._utils.nullspace import psd_nullspace
 from ..exceptions import InputError, NotLocalizableError, SolverError
 from ..system import ConstraintSystem
-from .result import OPTIMAL, Solution
+from .result import OPTIMAL, PARTIAL, Solution
 
 __all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL"]
 
@@ -47,6 +47,7 @@ def solve_closed_form(
     *,
     rtol: float = RANK_RTOL,
     refine: bool = True,
+    partial: bool = False,
 ) -> Solution:
     """Locate the free nodes by the closed form.
 
@@ -63,6 +64,11 @@ def solve_closed_form(
         Relative eigenvalue tolerance of the singularity test.
     refine : bool
         One step of iterative refinement.
+    partial : bool
+        Instead of raising, locate the free nodes outside the components of
+        the constraint graph that no constraint ties to an anchor; those are
+        returned as NaN and listed in ``Solution.unlocalizable`` (status
+        ``"partial"``).  A numerically singular remainder still raises.
 
     Returns
     -------
@@ -101,44 +107,57 @@ def solve_closed_form(
     positions = np.full((system.n, 3), np.nan)
     positions[anc] = pa
     info = {"scalar": system.is_scalar, "n_free": int(free.size)}
+    dead_nodes = np.zeros(free.size, bool)
     if free.size:
         fa = part.K_fa if system.is_scalar else part.M_fa
-        x, extra = _solve_spd(a, rhs, fa, block, rtol, refine, system, free)
-        info.update(extra)
-        positions[free] = x.reshape(free.size, 3)
+        dead = _unanchored(a, fa)
+        if dead.any():
+            bad = np.unique(np.repeat(np.arange(free.size), block)[dead])
+            if not partial:
+                lab = [system.labels[i] for i in free]
+                raise NotLocalizableError(_message(lab, bad, "no constraint couples them to an anchor"),
+                                          nodes=[lab[b] for b in bad], nullity=int(dead.sum()) * (3 // block))
+            dead_nodes[bad] = True
+            alive = ~np.repeat(dead_nodes, block)
+            a, rhs = a[alive][:, alive], rhs[alive]
+        keep = free[~dead_nodes]
+        if keep.size:
+            x, extra = _solve_spd(a, rhs, block, rtol, refine, system, keep)
+            info.update(extra)
+            positions[keep] = x.reshape(keep.size, 3)
     res = float(np.linalg.norm(system.residuals(np.nan_to_num(positions)))) if system.n_rows else 0.0
     return Solution(
         positions=positions,
         free=free,
         labels=system.labels,
         method="closed_form",
-        status=OPTIMAL,
+        status=PARTIAL if dead_nodes.any() else OPTIMAL,
         residual_norm=res,
         solve_time=time.perf_counter() - t0,
         stop_reason="direct solve",
+        unlocalizable=[system.labels[i] for i in free[dead_nodes]],
         info=info,
     )
 
 
-def _solve_spd(a, rhs, fa, block, rtol, refine, system, free):
+def _unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
+    """Unknowns with no constraint, or in components of ``a`` with no anchor coupling.
+
+    ``a`` is block diagonal over the components of its graph, so these can be
+    set aside exactly and the rest solved alone.
+    """
+    ncomp, comp = csgraph.connected_components(a != 0, directed=False)
+    coupled = np.diff(fa.tocsr().indptr) > 0
+    anchored = np.zeros(ncomp, bool)
+    anchored[np.unique(comp[coupled])] = True
+    return (a.diagonal() <= 0) | ~anchored[comp]
+
+
+def _solve_spd(a, rhs, block, rtol, refine, system, free):
     nf = free.size
-    n_unk = a.shape[0]
     lab = [system.labels[i] for i in free]
-    # structural test: unknowns with no constraint, or coupled only among themselves
     node_of = np.repeat(np.arange(nf), block)
     diag = a.diagonal()
-    ncomp, comp = csgraph.connected_components(a != 0, directed=False)
-    anchored = np.zeros(ncomp, bool)
-    coupled = np.diff(fa.tocsr().indptr) > 0
-    anchored[np.unique(comp[coupled])] = True
-    dead = (diag <= 0) | ~anchored[comp]
-    if dead.any():
-        bad = np.unique(node_of[dead])
-        raise NotLocalizableError(
-            _message(lab, bad, "no constraint couples them to an anchor"),
-            nodes=[lab[b] for b in bad],
-            nullity=int(dead.sum()),
-        )
     scale = float(abs(a).sum(axis=0).max())
     a = a.tocsc()
     try:
