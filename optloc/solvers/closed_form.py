@@ -177,13 +177,16 @@ def _solve_spd(a, rhs, block, rtol, refine, system, free):
     else:
         lam_min, suspect = 0.0, True
     if suspect:
-        _, v = psd_nullspace(a, rtol)
+        _, v, complete = psd_nullspace(a, rtol)
         if v.shape[1]:  # an empty null space means the estimate was pessimistic
             weight = np.sqrt(np.bincount(node_of, weights=(v**2).sum(axis=1), minlength=nf))
             bad = np.flatnonzero(weight > NODE_TOL)
             nullity = int(v.shape[1] * (3 // block))
+            why = (f"M_ff has a null space of dimension {nullity}" if complete else
+                   f"M_ff has a null space of dimension at least {nullity}; only the nodes its first "
+                   f"{v.shape[1]} null vectors move are listed")
             raise NotLocalizableError(
-                _message(lab, bad, f"M_ff has a null space of dimension {nullity}"),
+                _message(lab, bad, why),
                 nodes=[lab[b] for b in bad],
                 nullity=nullity,
             )
