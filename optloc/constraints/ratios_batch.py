@@ -72,26 +72,34 @@ class LocalFacts:
 
     def flat(self, a, b, c) -> np.ndarray:
         """Index of the ``(b, c)`` entry of node ``a``'s pair table."""
-        pb = self.gpos(a, b) - self.indptr[a]
-        pc = self.gpos(a, c) - self.indptr[a]
-        return self.off2[a] + pb * self.deg[a] + pc
+        return self._flat(a, self.gpos(a, b), self.gpos(a, c))
+
+    def _flat(self, a, gab, gac) -> np.ndarray:
+        return self.off2[a] + (gab - self.indptr[a]) * self.deg[a] + (gac - self.indptr[a])
 
     def angle(self, a, b, c) -> np.ndarray:
         """Angle at ``a`` between the rays to ``b`` and ``c`` (NaN if unknown)."""
-        u, v = self.unit[self.gpos(a, b)], self.unit[self.gpos(a, c)]
-        cos = np.clip(np.einsum("...k,...k->...", u, v), -1.0, 1.0)
-        th = np.arccos(cos)
-        missing = ~np.isfinite(th)
-        if missing.any():
-            th[missing] = self.ang[self.flat(a[missing], b[missing], c[missing])]
-        return th
+        return self.angle_at(a, self.gpos(a, b), self.gpos(a, c))
 
     def log_ratio(self, a, b, c) -> np.ndarray:
         """``log(d_ab / d_ac)`` as measured at ``a`` (NaN if unknown)."""
-        out = self.logd[self.gpos(a, b)] - self.logd[self.gpos(a, c)]
+        return self.log_ratio_at(a, self.gpos(a, b), self.gpos(a, c))
+
+    def angle_at(self, a, gab, gac) -> np.ndarray:
+        """:meth:`angle` from CSR positions of ``(a, b)`` and ``(a, c)``."""
+        cos = np.clip(np.einsum("...k,...k->...", self.unit[gab], self.unit[gac]), -1.0, 1.0)
+        th = np.arccos(cos)
+        missing = ~np.isfinite(th)
+        if missing.any():
+            th[missing] = self.ang[self._flat(a[missing], gab[missing], gac[missing])]
+        return th
+
+    def log_ratio_at(self, a, gab, gac) -> np.ndarray:
+        """:meth:`log_ratio` from CSR positions."""
+        out = self.logd[gab] - self.logd[gac]
         missing = ~np.isfinite(out)
         if missing.any():
-            out[missing] = self.lr[self.flat(a[missing], b[missing], c[missing])]
+            out[missing] = self.lr[self._flat(a[missing], gab[missing], gac[missing])]
         return out
 
 
@@ -140,9 +148,13 @@ def ratio_matrices(facts: LocalFacts, sets: np.ndarray) -> tuple[np.ndarray, np.
     sets = np.asarray(sets, np.int64)
     nb, s = sets.shape
     trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb = _template(s)
-    ta, tb, tc = (sets[:, trip[:, k]] for k in range(3))
-    theta = facts.angle(ta, tb, tc)
-    lr = facts.log_ratio(ta, tb, tc)
+    # CSR position of every ordered pair of the set, looked up once (the
+    # diagonal is meaningless and never read)
+    gp = facts.gpos(sets[:, :, None], sets[:, None, :])
+    ta = sets[:, trip[:, 0]]
+    gab, gac = gp[:, trip[:, 0], trip[:, 1]], gp[:, trip[:, 0], trip[:, 2]]
+    theta = facts.angle_at(ta, gab, gac)
+    lr = facts.log_ratio_at(ta, gab, gac)
     # direct ratios at a vertex
     v1 = lr
     # side-angle-side at a vertex: d_bc / d_ab from rho = d_ac / d_ab and the angle
