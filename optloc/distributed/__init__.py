@@ -1,0 +1,9 @@
+"""Neighbour-only distributed methods; every one returns :class:`~optloc.solvers.result.Solution`.
+
+The shared base (:mod:`optloc.distributed.base`) counts messages and rounds
+and owns the stopping rules; see its docstring for the interface.
+"""
+
+from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable, prepare
+
+__all__ = ["Cost", "IterativeMethod", "NeighbourStructure", "check_localizable", "prepare"]

@@ -1,0 +1,392 @@
+"""Shared base of the neighbour-only methods: message counting and the iteration loop.
+
+Two pieces, used by every method in :mod:`optloc.distributed`:
+
+:class:`NeighbourStructure` -- who talks to whom
+    Built from a :class:`~optloc.system.ConstraintSystem` and the anchor set.
+    Constraint ``c`` (numbered across ``system.batches`` in order, batch ``b``
+    rows at ``offset[b] .. offset[b+1]``) has an **owner** -- the node that
+    built it, ``ConstraintBatch.owner``, or its first node when the owner is
+    -1 -- and **members** (the nodes it touches; the owner need not be one).
+    Two nodes are **neighbours** when one owns a constraint touching the
+    other (it measured it) or when ``edges`` joins them.  A constraint is
+    **local** when its free members are pairwise neighbours (anchor values
+    are constant and delivered at setup); otherwise values relay through its
+    owner.  Costs (:class:`Cost`: messages, rounds) count
+    one message per (sender, receiver) pair per round, however many numbers
+    it carries:
+
+    * :meth:`~NeighbourStructure.product_cost` -- one neighbour-only
+      evaluation of ``M_ff x + M_fa p_a`` (a gradient step): round 1, every
+      free node sends its value to the members of its local constraints and
+      to the owners of its non-local ones; round 2 (only if some constraint
+      is non-local), each such owner sends ``W_cj^T (sum_l W_cl x_l)`` back
+      to the free members.
+    * :meth:`~NeighbourStructure.owner_exchange_cost` -- free members send to
+      owners, owners send back (two rounds: one ADMM iteration).
+    * :meth:`~NeighbourStructure.setup_cost` -- anchors send their fixed
+      positions once to the members and owners of their constraints (one
+      round; a relay at setup counts as one message).
+    * :meth:`~NeighbourStructure.reduction_cost` -- a global sum or max over a
+      BFS spanning tree of the neighbour graph (up and down: ``2 depth``
+      rounds, ``2 (n - components)`` messages).
+
+    Stopping tests of :class:`IterativeMethod` are monitoring and are not
+    counted; a method whose *algorithm* needs a global quantity (e.g. a
+    spectral estimate) counts it with :meth:`~NeighbourStructure.reduction_cost`.
+
+:class:`IterativeMethod` -- the loop (after pymanopt's ``Optimizer``)
+    A subclass implements four hooks and inherits stopping rules, history,
+    error tracking, message counting and the shared
+    :class:`~optloc.solvers.result.Solution`:
+
+    * ``start(x0)``: set up the state from the ``(n_f, 3)`` initial free
+      estimate; may call ``self.count(cost)`` for one-off protocol costs and
+      fill ``self.info``;
+    * ``step() -> float``: one iteration; returns the stopping **measure**
+      (a relative quantity: relative change or residual; ``inf``/NaN means
+      broken);
+    * ``estimate() -> ndarray``: current ``(n_f, 3)`` free estimate;
+    * ``step_cost() -> Cost``: messages and rounds of one step (default
+      ``structure.product_cost()``).
+
+    Optionally ``converged(measure) -> bool`` (default
+    ``measure <= tolerance``).  :meth:`IterativeMethod.solve` stops on
+
+    * convergence -> status ``"optimal"``, stop_reason names the test;
+    * ``max_iterations`` -> status ``"max_iterations"``;
+    * divergence (non-finite estimate, or measure above ``divergence_factor``
+      times the first one) -> :class:`~optloc.exceptions.ConvergenceError`,
+      or status ``"diverged"`` plus an :class:`~optloc.exceptions.OptlocWarning`
+      when ``on_divergence="return"``: never silently.
+
+    ``Solution.info`` holds ``messages``, ``rounds`` (totals, setup included),
+    ``errors`` (RMS Euclidean error over the free nodes per iteration,
+    ``errors[0]`` for the initial estimate; only when ``truth`` is given),
+    ``measures`` (per step), ``cum_messages`` / ``cum_rounds`` (totals after
+    each iteration, index 0 = after setup), ``history_iterations`` and
+    whatever the subclass put in ``self.info``.  ``Solution.history`` holds
+    full ``(n, 3)`` position arrays every ``history_every`` iterations
+    (including iteration 0), or None when ``history_every=0``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+
+from .._utils.checks import as_float_array, check_finite, choice
+from ..exceptions import ConvergenceError, InputError, OptlocWarning
+from ..solvers.closed_form import solve_closed_form
+from ..solvers.result import OPTIMAL, Solution
+from ..system import ConstraintSystem, Partition
+
+__all__ = ["Cost", "NeighbourStructure", "IterativeMethod", "prepare", "check_localizable"]
+
+
+class Cost(NamedTuple):
+    """Messages and rounds of one protocol step."""
+
+    messages: int
+    rounds: int
+
+
+def prepare(system: ConstraintSystem, anchors, anchor_positions) -> tuple[Partition, np.ndarray]:
+    """Partition and checked ``(n_a, 3)`` anchor positions (as ``solve_closed_form`` reads them)."""
+    if not isinstance(system, ConstraintSystem):
+        raise TypeError(f"system: expected a ConstraintSystem, got {type(system).__name__}")
+    part = system.partition(anchors)
+    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
+    if pa.shape[0] == system.n and part.anchors.size != system.n:
+        pa = pa[part.anchors]
+    if pa.shape[0] != part.anchors.size:
+        raise InputError(f"anchor_positions: expected {part.anchors.size} rows (one per anchor), got {pa.shape[0]}")
+    check_finite(pa, "anchor_positions", [system.labels[a] for a in part.anchors])
+    return part, pa
+
+
+def check_localizable(system: ConstraintSystem, anchors, anchor_positions) -> Solution:
+    """The closed form's verdict: raises ``NotLocalizableError`` when ``M_ff`` is singular.
+
+    Returns the closed-form solution (a reference for tests; methods do not use it).
+    """
+    return solve_closed_form(system, anchors, anchor_positions)
+
+
+class NeighbourStructure:
+    """Owners, members, neighbours and protocol costs of a system (see module docstring).
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+    anchors : array_like
+        Boolean mask or anchor indices.
+    edges : array_like of int, shape (e, 2), optional
+        Extra neighbour pairs (e.g. ``Network.edges``, the measurement graph).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[1, 2, 3]], weights=[[1., -2, 1]], owner=[0])  # 0 measured 1, 2, 3
+    >>> s = NeighbourStructure(ConstraintSystem([b], 4), [0, 3])
+    >>> s.neighbours(0).tolist(), s.local.tolist()   # 1 and 2 are not neighbours: relay via 0
+    ([1, 2, 3], [False])
+    >>> s.product_cost()   # 1, 2 -> 0, then 0 -> 1, 2
+    Cost(messages=4, rounds=2)
+    """
+
+    def __init__(self, system: ConstraintSystem, anchors, *, edges=None) -> None:
+        self.n = system.n
+        mask = np.zeros(self.n, bool)
+        mask[system.partition(anchors).anchors] = True
+        self.anchor_mask = mask
+        self.free = np.flatnonzero(~mask)
+        self.offset = np.cumsum([0] + [b.m for b in system.batches])
+        owners, rows, cols = [], [], []
+        for b, off in zip(system.batches, self.offset):
+            own = np.where(b.owner >= 0, b.owner, b.nodes[:, 0])
+            owners.append(own)
+            rows.append(np.repeat(np.arange(off, off + b.m), b.k))
+            cols.append(b.nodes.ravel())
+        self.owner = np.concatenate(owners) if owners else np.zeros(0, np.int64)
+        nc = self.n_constraints
+        r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+        #: ``(n_constraints, n)`` 0/1 incidence of members.
+        self.incidence = sp.csr_matrix((np.ones(r.size), (r, c)), shape=(nc, self.n))
+        own_inc = sp.csr_matrix((np.ones(nc), (np.arange(nc), self.owner)), shape=(nc, self.n))
+        star = own_inc.T @ self.incidence
+        adj = star + star.T
+        if edges is not None:
+            e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+            if e.size and (e.min() < 0 or e.max() >= self.n):
+                raise InputError(f"edges: node index out of range 0..{self.n - 1}")
+            adj = adj + sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(self.n, self.n))
+            adj = adj + adj.T
+        adj = adj.tocsr()
+        adj.setdiag(0)
+        adj.eliminate_zeros()
+        #: Symmetric boolean ``(n, n)`` neighbour graph.
+        self.adjacency = (adj > 0).astype(np.int8).tocsr()
+        self.local = self._local_constraints(system)
+
+    @property
+    def n_constraints(self) -> int:
+        """Number of constraints."""
+        return int(self.owner.size)
+
+    def neighbours(self, i: int) -> np.ndarray:
+        """Neighbours of node ``i``."""
+        return self.adjacency.indices[self.adjacency.indptr[i]:self.adjacency.indptr[i + 1]]
+
+    def _local_constraints(self, system: ConstraintSystem) -> np.ndarray:
+        adj = self.adjacency
+        out = []
+        for b in system.batches:
+            ii, jj = np.triu_indices(b.k, 1)
+            a, c = b.nodes[:, ii].ravel(), b.nodes[:, jj].ravel()
+            # anchor values are constant and delivered once at setup: only free pairs matter
+            linked = (np.asarray(adj[a, c]).ravel() > 0) | self.anchor_mask[a] | self.anchor_mask[c]
+            linked = linked.reshape(b.m, -1)
+            out.append(linked.all(axis=1))
+        return np.concatenate(out) if out else np.zeros(0, bool)
+
+    def _pairs(self, senders: sp.csr_matrix, receivers: sp.csr_matrix) -> sp.csr_matrix:
+        """Distinct ordered (sender, receiver) pairs, sender != receiver, through shared constraints."""
+        pairs = (senders.T @ receivers).tocsr()
+        pairs.setdiag(0)
+        pairs.eliminate_zeros()
+        return pairs
+
+    def _rows(self, keep: np.ndarray) -> sp.csr_matrix:
+        return sp.diags(keep.astype(float)) @ self.incidence
+
+    def product_cost(self) -> Cost:
+        """Messages and rounds of one neighbour-only evaluation of ``M_ff x + M_fa p_a``."""
+        free_cols = sp.diags((~self.anchor_mask).astype(float))
+        loc = self._rows(self.local)
+        direct = self._pairs(loc @ free_cols, loc @ free_cols)
+        far = ~self.local
+        own = sp.csr_matrix((far.astype(float), (np.arange(self.n_constraints), self.owner)),
+                            shape=(self.n_constraints, self.n))
+        gather = self._pairs(self._rows(far) @ free_cols, own)
+        scatter = self._pairs(own, self._rows(far) @ free_cols)
+        round1 = ((direct + gather) > 0).sum()
+        return Cost(int(round1 + scatter.nnz), 1 + int(far.any()))
+
+    def owner_exchange_cost(self) -> Cost:
+        """Free members to owners and back: two rounds (one ADMM iteration)."""
+        free_cols = sp.diags((~self.anchor_mask).astype(float))
+        own = sp.csr_matrix((np.ones(self.n_constraints), (np.arange(self.n_constraints), self.owner)),
+                            shape=(self.n_constraints, self.n))
+        gather = self._pairs(self.incidence @ free_cols, own)
+        return Cost(2 * gather.nnz, 2 if gather.nnz else 0)
+
+    def setup_cost(self) -> Cost:
+        """Anchors send their positions once to every node sharing a constraint (or owning one)."""
+        anc_cols = sp.diags(self.anchor_mask.astype(float))
+        own = sp.csr_matrix((np.ones(self.n_constraints), (np.arange(self.n_constraints), self.owner)),
+                            shape=(self.n_constraints, self.n))
+        pairs = self._pairs(self.incidence @ anc_cols, self.incidence + own)
+        return Cost(int(pairs.nnz), 1 if pairs.nnz else 0)
+
+    def reduction_cost(self) -> Cost:
+        """One global sum/max by convergecast and broadcast over BFS spanning trees."""
+        ncomp, label = csgraph.connected_components(self.adjacency, directed=False)
+        depth = 0
+        for comp in range(ncomp):
+            root = int(np.flatnonzero(label == comp)[0])
+            dist = csgraph.shortest_path(self.adjacency, unweighted=True, indices=root)
+            depth = max(depth, int(dist[np.isfinite(dist)].max()))
+        return Cost(2 * (self.n - ncomp), 2 * depth)
+
+
+class IterativeMethod:
+    """Base of the neighbour-only iterations: stopping rules, history, counting.
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+    anchors : array_like
+        Boolean mask or anchor indices.
+    anchor_positions : array_like
+        ``(n_a, 3)`` or ``(n, 3)`` as in :func:`~optloc.solvers.solve_closed_form`.
+    max_iterations : int
+        Iteration budget.
+    tolerance : float
+        ``converged`` threshold on the step's relative measure.
+    divergence_factor : float
+        Divergence when the measure exceeds this multiple of the first one.
+    history_every : int
+        Record the estimate every this many iterations (0: no history).
+    truth : array_like, optional
+        ``(n, 3)`` positions; gives ``info["errors"]``.
+    edges : array_like, optional
+        Extra neighbour pairs for :class:`NeighbourStructure`.
+    on_divergence : {"raise", "return"}
+        Raise :class:`ConvergenceError`, or warn and return status ``"diverged"``.
+    callback : callable, optional
+        ``callback(iteration, estimate, measure)`` after each step.
+    """
+
+    method = "iterative"
+
+    def __init__(self, system: ConstraintSystem, anchors, anchor_positions, *, max_iterations: int = 10_000,
+                 tolerance: float = 1e-10, divergence_factor: float = 1e8, history_every: int = 0,
+                 truth=None, edges=None, on_divergence: str = "raise", callback=None) -> None:
+        self.system = system
+        self.part, self.pa = prepare(system, anchors, anchor_positions)
+        if int(max_iterations) < 1:
+            raise InputError(f"max_iterations: expected at least 1, got {max_iterations}")
+        if not tolerance >= 0:
+            raise InputError(f"tolerance: expected a non-negative number, got {tolerance}")
+        if not divergence_factor > 1:
+            raise InputError(f"divergence_factor: expected a number above 1, got {divergence_factor}")
+        if int(history_every) < 0:
+            raise InputError(f"history_every: expected a non-negative int, got {history_every}")
+        self.max_iterations, self.tolerance = int(max_iterations), float(tolerance)
+        self.divergence_factor, self.history_every = float(divergence_factor), int(history_every)
+        self.on_divergence = choice(on_divergence, "on_divergence", ("raise", "return"))
+        self.truth = None if truth is None else as_float_array(truth, "truth", (system.n, 3))[self.part.free]
+        self.structure = NeighbourStructure(system, self.part.anchors, edges=edges)
+        self.callback = callback
+        self.info: dict = {}
+        self.messages = self.rounds = 0
+
+    # ------------------------------------------------------------ hooks
+    def start(self, x0: np.ndarray) -> None:
+        """Set up the state from the ``(n_f, 3)`` initial estimate."""
+        raise NotImplementedError
+
+    def step(self) -> float:
+        """Advance one iteration; return the relative stopping measure."""
+        raise NotImplementedError
+
+    def estimate(self) -> np.ndarray:
+        """Current ``(n_f, 3)`` free estimate."""
+        raise NotImplementedError
+
+    def step_cost(self) -> Cost:
+        """Messages and rounds of one step."""
+        return self.structure.product_cost()
+
+    def converged(self, measure: float) -> bool:
+        """Stopping test on the step's measure."""
+        return measure <= self.tolerance
+
+    # ------------------------------------------------------------ loop
+    def count(self, cost: Cost) -> None:
+        """Add a protocol cost to the totals."""
+        self.messages += int(cost.messages)
+        self.rounds += int(cost.rounds)
+
+    def positions(self, x: np.ndarray) -> np.ndarray:
+        """Full ``(n, 3)`` positions from a free estimate."""
+        p = np.empty((self.system.n, 3))
+        p[self.part.anchors] = self.pa
+        p[self.part.free] = x
+        return p
+
+    def _error(self, x: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((x - self.truth) ** 2, axis=1)))) if x.size else 0.0
+
+    def solve(self, initial=None) -> Solution:
+        """Run from ``initial`` (``(n, 3)`` or ``(n_f, 3)``; default zeros) to a stop."""
+        t0 = time.perf_counter()
+        nf = self.part.free.size
+        x0 = np.zeros((nf, 3)) if initial is None else as_float_array(initial, "initial", (-1, 3))
+        if x0.shape[0] == self.system.n and nf != self.system.n:
+            x0 = x0[self.part.free]
+        if x0.shape != (nf, 3):
+            raise InputError(f"initial: expected shape ({self.system.n}, 3) or ({nf}, 3), got {x0.shape}")
+        check_finite(x0, "initial")
+        self.messages = self.rounds = 0
+        self.count(self.structure.setup_cost())
+        self.start(np.array(x0, float))
+        per_step = self.step_cost()
+        errors = [] if self.truth is None else [self._error(x0)]
+        history, hist_it = ([self.positions(x0)], [0]) if self.history_every else (None, [])
+        measures, cum_m, cum_r = [], [self.messages], [self.rounds]
+        status, reason, it = "max_iterations", f"reached max_iterations={self.max_iterations}", 0
+        for it in range(1, self.max_iterations + 1):
+            measure = float(self.step())
+            self.count(per_step)
+            x = self.estimate()
+            measures.append(measure)
+            cum_m.append(self.messages)
+            cum_r.append(self.rounds)
+            if self.truth is not None:
+                errors.append(self._error(x))
+            if self.history_every and it % self.history_every == 0:
+                history.append(self.positions(x))
+                hist_it.append(it)
+            if self.callback is not None:
+                self.callback(it, x, measure)
+            if not (np.isfinite(measure) and np.isfinite(x).all()) or \
+                    measure > self.divergence_factor * max(measures[0], np.finfo(float).tiny):
+                status, reason = "diverged", f"diverged at iteration {it} (measure {measure:.3g}, first {measures[0]:.3g})"
+                break
+            if self.converged(measure):
+                status, reason = OPTIMAL, self.info.get("stop_test", f"measure {measure:.3g} <= tolerance {self.tolerance:g}")
+                break
+        if status == "diverged":
+            msg = f"{self.method}: {reason}; check the step size / penalty and the spectral bounds"
+            if self.on_divergence == "raise":
+                raise ConvergenceError(msg)
+            warnings.warn(msg, OptlocWarning, stacklevel=2)
+        x = self.estimate()
+        pos = self.positions(x)
+        res = float(np.linalg.norm(self.system.residuals(pos))) if np.isfinite(pos).all() else float("inf")
+        info = dict(self.info, messages=self.messages, rounds=self.rounds, measures=measures,
+                    cum_messages=cum_m, cum_rounds=cum_r, history_iterations=hist_it,
+                    messages_per_step=per_step.messages, rounds_per_step=per_step.rounds)
+        if self.truth is not None:
+            info["errors"] = errors
+        return Solution(positions=pos, free=self.part.free, labels=self.system.labels, method=self.method,
+                        status=status, residual_norm=res, solve_time=time.perf_counter() - t0, iterations=it,
+                        stop_reason=reason, info=info, history=history)
