@@ -17,7 +17,7 @@ import numpy as np
 
 from .constraints.base import ConstraintBatch, constraints_from_dicts
 from .exceptions import InputError, OptlocError, ProblemFileError
-from .measurements import Measurements
+from .measurements import NOISE_KINDS, Measurements
 from .network import SENSOR_KINDS, Network
 
 __all__ = ["Problem", "load_problem", "save_problem", "problem_from_dict", "problem_to_dict",
@@ -25,9 +25,9 @@ __all__ = ["Problem", "load_problem", "save_problem", "problem_from_dict", "prob
 
 FORMAT = "optloc-problem"
 VERSION = 1
-_NODE_FIELDS = {"id", "position", "anchor", "sensor", "knows_z", "frame", "initial", "label"}
-_TOP_FIELDS = {"format", "version", "name", "description", "nodes", "edges", "directed", "noise", "seed",
-               "measurements", "constraints"}
+_NODE_FIELDS = {"id", "position", "anchor", "sensor", "knows_z", "knows_gravity", "frame", "initial", "label"}
+_TOP_FIELDS = {"format", "version", "name", "description", "nodes", "edges", "directed", "tetrahedra", "noise",
+               "seed", "measurements", "constraints"}
 
 
 @dataclass
@@ -98,6 +98,7 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
         _fail(f"{source}.nodes", "expected a non-empty list of node objects")
     n = len(nodes)
     labels, pos, anchors, sensors, knows_z = [], np.full((n, 3), np.nan), np.zeros(n, bool), [], []
+    knows_gravity = []
     frames = np.zeros((n, 3, 3))
     has_frame = np.zeros(n, bool)
     initial = np.full((n, 3), np.nan)
@@ -130,6 +131,10 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
         if not isinstance(kz, bool):
             _fail(f"{where}.knows_z", f"expected true or false, got {kz!r}")
         knows_z.append(kz)
+        kg = nd.get("knows_gravity", False)
+        if not isinstance(kg, bool):
+            _fail(f"{where}.knows_gravity", f"expected true or false, got {kg!r}")
+        knows_gravity.append(kg)
         if nd.get("frame") is not None:
             frames[k] = _vector(nd["frame"], f"{where}.frame", (3, 3))
             has_frame[k] = True
@@ -150,6 +155,15 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
                 _fail(f"edges[{k}]", f"unknown node id {v!r}")
         if e[0] == e[1]:
             _fail(f"edges[{k}]", f"self-loop at node {e[0]!r}")
+    tetrahedra = data.get("tetrahedra", [])
+    if not isinstance(tetrahedra, list):
+        _fail(f"{source}.tetrahedra", "expected a list of [z, a, b, c] node-id lists")
+    for k, t in enumerate(tetrahedra):
+        if not isinstance(t, list) or len(t) != 4:
+            _fail(f"tetrahedra[{k}]", f"expected four node ids [z, a, b, c], got {t!r:.60}")
+        for v in t:
+            if isinstance(v, bool) or not isinstance(v, (int, str)) or v not in index:
+                _fail(f"tetrahedra[{k}]", f"unknown node id {v!r}")
     directed = data.get("directed", False)
     if not isinstance(directed, bool):
         _fail(f"{source}.directed", f"expected true or false, got {directed!r}")
@@ -165,13 +179,14 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
     if not isinstance(noise, Mapping):
         _fail(f"{source}.noise", "expected an object {kind: sigma}")
     for kind, sigma in noise.items():
-        if kind not in SENSOR_KINDS:
-            _fail(f"{source}.noise", f"unknown kind {kind!r}; expected keys among {list(SENSOR_KINDS)}")
+        if kind not in NOISE_KINDS:
+            _fail(f"{source}.noise", f"unknown kind {kind!r}; expected keys among {list(NOISE_KINDS)}")
         if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
             _fail(f"{source}.noise.{kind}", f"expected a finite number >= 0, got {sigma!r}")
     try:
         net = Network(pos, [tuple(e) for e in edges], anchors=anchors, sensors=sensors, frames=frames,
-                      knows_z=knows_z, labels=labels, directed=directed)
+                      knows_z=knows_z, knows_gravity=knows_gravity, tetrahedra=tetrahedra, labels=labels,
+                      directed=directed)
     except ProblemFileError:
         raise
     except InputError as exc:
@@ -228,6 +243,8 @@ def problem_to_dict(problem: Problem, *, include_measurements: bool = True) -> d
         nd["sensor"] = net.sensors[k]
         if net.knows_z[k]:
             nd["knows_z"] = True
+        if net.knows_gravity[k]:
+            nd["knows_gravity"] = True
         nd["frame"] = net.frames[k].tolist()
         if problem.initial is not None and np.isfinite(problem.initial[k]).all():
             nd["initial"] = problem.initial[k].tolist()
@@ -242,6 +259,8 @@ def problem_to_dict(problem: Problem, *, include_measurements: bool = True) -> d
     out["edges"] = [[lab[a], lab[b]] for a, b in net.edges.tolist()]
     if net.directed:
         out["directed"] = True
+    if len(net.tetrahedra):
+        out["tetrahedra"] = [[lab[v] for v in t] for t in net.tetrahedra.tolist()]
     out["noise"] = dict(problem.noise)
     if problem.seed is not None:
         out["seed"] = int(problem.seed)
@@ -265,7 +284,8 @@ def save_problem(problem: Problem, path, *, include_measurements: bool = True) -
 
 def to_networkx(network: Network) -> nx.Graph:
     """networkx graph keyed by labels with ``position``, ``anchor``, ``sensor``,
-    ``knows_z`` and ``frame`` node attributes.
+    ``knows_z``, ``knows_gravity`` and ``frame`` node attributes; the
+    tetrahedra (labels) in ``graph.graph["tetrahedra"]``.
 
     Examples
     --------
@@ -278,7 +298,10 @@ def to_networkx(network: Network) -> nx.Graph:
     g = nx.DiGraph() if network.directed else nx.Graph()
     for k, lab in enumerate(network.labels):
         g.add_node(lab, position=network.positions[k].copy(), anchor=bool(network.anchors[k]),
-                   sensor=network.sensors[k], knows_z=bool(network.knows_z[k]), frame=network.frames[k].copy())
+                   sensor=network.sensors[k], knows_z=bool(network.knows_z[k]),
+                   knows_gravity=bool(network.knows_gravity[k]), frame=network.frames[k].copy())
+    if len(network.tetrahedra):
+        g.graph["tetrahedra"] = [[network.labels[v] for v in t] for t in network.tetrahedra.tolist()]
     g.add_edges_from((network.labels[a], network.labels[b]) for a, b in network.edges.tolist())
     return g
 
@@ -307,4 +330,6 @@ def from_networkx(graph: nx.Graph, *, seed=None) -> Network:
         frames[~has] = random_rotations(int((~has).sum()), seed)
     return Network(pos, graph, anchors=[bool(graph.nodes[v].get("anchor", False)) for v in labels],
                    sensors=[graph.nodes[v].get("sensor") for v in labels], frames=frames,
-                   knows_z=[bool(graph.nodes[v].get("knows_z", False)) for v in labels], labels=labels)
+                   knows_z=[bool(graph.nodes[v].get("knows_z", False)) for v in labels],
+                   knows_gravity=[bool(graph.nodes[v].get("knows_gravity", False)) for v in labels],
+                   tetrahedra=graph.graph.get("tetrahedra"), labels=labels)

@@ -18,11 +18,20 @@ from ._utils.checks import as_seed_rng
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
 
-__all__ = ["Measurements", "MeasurementTable", "simulate", "VECTOR_KINDS", "PAIR_KINDS"]
+__all__ = ["Measurements", "MeasurementTable", "simulate", "VECTOR_KINDS", "PAIR_KINDS", "EXTRA_KINDS",
+           "NOISE_KINDS"]
 
 VECTOR_KINDS = ("relative_position", "bearing")
 SCALAR_KINDS = ("distance",)
 PAIR_KINDS = ("angle", "ratio")
+#: Records that are not a sensor kind of their own: ``z_angle`` (angle between
+#: the global Z axis and a ray, at a ``knows_z`` node), ``ray_plane_angle``
+#: (arccos of ``b_ij . (b_ik x b_im) / ||b_ik x b_im||``, chen2022 section
+#: II-B) and ``gravity`` (the gravity direction in the node's frame, at a
+#: ``knows_gravity`` node; wu-gravity-relative-position section 4.2).
+EXTRA_KINDS = ("z_angle", "ray_plane_angle", "gravity")
+#: Keys accepted in a ``noise`` mapping.
+NOISE_KINDS = SENSOR_KINDS + EXTRA_KINDS
 
 
 @dataclass
@@ -30,8 +39,10 @@ class MeasurementTable:
     """All records of one kind, as arrays.
 
     ``at`` is the measuring node; ``to`` the measured node (``(m,)``) or, for
-    angles and ratios, the pair ``(j, k)`` (``(m, 2)``).  ``value`` is ``(m, 3)``
-    for vectors, ``(m,)`` otherwise; ``sigma`` is per record (NaN: not given).
+    angles and ratios, the pair ``(j, k)`` (``(m, 2)``); for ray-plane angles
+    ``(ray, k, m)`` (``(m, 3)``); for gravity nothing (``(m, 0)``).  ``value``
+    is ``(m, 3)`` for vectors and gravity, ``(m,)`` otherwise; ``sigma`` is per
+    record (NaN: not given).
     """
 
     kind: str
@@ -136,29 +147,27 @@ class Measurements:
                     raise MeasurementError(f"{where}: missing field {f!r} for kind {kind!r}")
             try:
                 at = network.index(rec["at"])
-                to = (
-                    [network.index(x) for x in rec["between"]]
-                    if kind in PAIR_KINDS
-                    else network.index(rec["to"])
-                )
+                to = _record_targets(network, rec, kind, where)
             except InputError as exc:
+                if isinstance(exc, MeasurementError):
+                    raise
                 raise MeasurementError(f"{where}: {exc}") from None
-            if kind in PAIR_KINDS and len(to) != 2:
-                raise MeasurementError(f"{where}.between: expected two node ids, got {rec['between']!r}")
             sigma = rec.get("sigma", np.nan)
             try:
                 value = np.asarray(rec["value"], dtype=float)
                 sigma = float(np.nan if sigma is None else sigma)
             except (TypeError, ValueError):
                 raise MeasurementError(f"{where}.value: expected numbers, got {rec['value']!r:.80}") from None
-            want = (3,) if kind in VECTOR_KINDS else ()
+            want = (3,) if kind in VECTOR_KINDS or kind == "gravity" else ()
             if value.shape != want:
                 raise MeasurementError(f"{where}.value: expected shape {want}, got {value.shape}")
+            if not np.isfinite(value).all():
+                raise MeasurementError(f"{where}.value: NaN or infinite value")
             buckets.setdefault(kind, []).append((at, to, value, sigma, k))
         tables = {}
         for kind, rows in buckets.items():
             at = np.array([r[0] for r in rows], dtype=np.int64)
-            to = np.array([r[1] for r in rows], dtype=np.int64)
+            to = np.array([r[1] for r in rows], dtype=np.int64).reshape(len(rows), *_TO_SHAPE.get(kind, ()))
             value = np.array([r[2] for r in rows], dtype=float)
             sigma = np.array([r[3] for r in rows], dtype=float)
             tables[kind] = MeasurementTable(kind, at, to, value, sigma)
@@ -173,7 +182,9 @@ class Measurements:
                 rec = {"kind": kind, "at": lab[t.at[r]]}
                 if kind in PAIR_KINDS:
                     rec["between"] = [lab[t.to[r, 0]], lab[t.to[r, 1]]]
-                else:
+                elif kind == "ray_plane_angle":
+                    rec["ray"], rec["plane"] = lab[t.to[r, 0]], [lab[t.to[r, 1]], lab[t.to[r, 2]]]
+                elif kind != "gravity":
                     rec["to"] = lab[t.to[r]]
                 v = t.value[r]
                 rec["value"] = v.tolist() if np.ndim(v) else float(v)
@@ -189,7 +200,29 @@ _RECORD_FIELDS = {
     "distance": ("at", "to", "value"),
     "angle": ("at", "between", "value"),
     "ratio": ("at", "between", "value"),
+    "z_angle": ("at", "to", "value"),
+    "ray_plane_angle": ("at", "ray", "plane", "value"),
+    "gravity": ("at", "value"),
 }
+_TO_SHAPE = {"angle": (2,), "ratio": (2,), "ray_plane_angle": (3,), "gravity": (0,)}
+_ANGLE_KINDS = ("angle", "z_angle", "ray_plane_angle")
+
+
+def _record_targets(network: Network, rec: Mapping, kind: str, where: str):
+    """Node indices a record refers to (besides ``at``), in the table's layout."""
+    if kind in PAIR_KINDS:
+        to = [network.index(x) for x in rec["between"]]
+        if len(to) != 2:
+            raise MeasurementError(f"{where}.between: expected two node ids, got {rec['between']!r}")
+        return to
+    if kind == "ray_plane_angle":
+        plane = rec["plane"]
+        if isinstance(plane, (str, bytes)) or not hasattr(plane, "__len__") or len(plane) != 2:
+            raise MeasurementError(f"{where}.plane: expected two node ids, got {plane!r}")
+        return [network.index(rec["ray"]), *(network.index(x) for x in plane)]
+    if kind == "gravity":
+        return []
+    return network.index(rec["to"])
 
 
 def _validate_table(net: Network, t: MeasurementTable) -> None:
@@ -197,21 +230,20 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
     lab = net.labels
 
     def fail(r: int, msg: str) -> None:
-        if t.to.ndim == 2:
-            who = f"{t.kind} at {lab[t.at[r]]!r} between {lab[t.to[r, 0]]!r} and {lab[t.to[r, 1]]!r}"
-        else:
-            who = f"{t.kind} at {lab[t.at[r]]!r} to {lab[t.to[r]]!r}"
+        who = f"{t.kind} at {lab[t.at[r]]!r}"
+        if t.kind == "ray_plane_angle":
+            who += f" ray {lab[t.to[r, 0]]!r} plane [{lab[t.to[r, 1]]!r}, {lab[t.to[r, 2]]!r}]"
+        elif t.to.ndim == 2 and t.to.shape[1] == 2:
+            who += f" between {lab[t.to[r, 0]]!r} and {lab[t.to[r, 1]]!r}"
+        elif t.to.ndim == 1:
+            who += f" to {lab[t.to[r]]!r}"
         raise MeasurementError(f"{who}: {msg}")
 
     val = t.value.reshape(len(t), -1)
     bad = np.flatnonzero(~np.isfinite(val).all(axis=1))
     if bad.size:
         fail(int(bad[0]), "value is NaN or infinite")
-    sensors = np.array([s or "" for s in net.sensors])
-    wrong = np.flatnonzero(sensors[t.at] != t.kind)
-    if wrong.size:
-        a = t.at[wrong[0]]
-        fail(int(wrong[0]), f"node {lab[a]!r} has sensor {net.sensors[a]!r}, not {t.kind!r}")
+    _check_sensor(net, t, fail)
     adj = net.adjacency
     targets = t.to if t.to.ndim == 2 else t.to[:, None]
     for c in range(targets.shape[1]):
@@ -219,31 +251,51 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
         bad = np.flatnonzero(hit == 0)
         if bad.size:
             fail(int(bad[0]), f"node {lab[targets[bad[0], c]]!r} is not a neighbour of {lab[t.at[bad[0]]]!r}")
-    if t.to.ndim == 2:
-        bad = np.flatnonzero(t.to[:, 0] == t.to[:, 1])
+    if targets.shape[1] >= 2:
+        srt = np.sort(targets, axis=1)
+        bad = np.flatnonzero((srt[:, 1:] == srt[:, :-1]).any(axis=1))
         if bad.size:
-            fail(int(bad[0]), "the two rays are the same node")
-        key = np.column_stack([t.at, np.sort(t.to, axis=1)])
+            fail(int(bad[0]), "two rays are the same node")
+    if t.kind == "ray_plane_angle":  # the plane's order fixes the sign: (k, m) and (m, k) are one record
+        key = np.column_stack([t.at, t.to[:, 0], np.sort(t.to[:, 1:], axis=1)])
     else:
-        key = np.column_stack([t.at, t.to])
+        key = np.column_stack([t.at, np.sort(targets, axis=1)])
     _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
     if (counts > 1).any():
         fail(int(first[np.argmax(counts > 1)]), "duplicate measurement (give one record per pair)")
-    if t.kind in VECTOR_KINDS:
+    if t.kind in VECTOR_KINDS or t.kind == "gravity":
         norms = np.linalg.norm(t.value, axis=1)
         bad = np.flatnonzero(norms <= 0)
         if bad.size:
-            fail(int(bad[0]), "zero vector (collocated nodes?)")
+            fail(int(bad[0]), "zero gravity vector" if t.kind == "gravity" else "zero vector (collocated nodes?)")
         if t.kind == "bearing":
             t.value = t.value / norms[:, None]
     elif t.kind in ("distance", "ratio"):
         bad = np.flatnonzero(t.value <= 0)
         if bad.size:
             fail(int(bad[0]), f"expected a positive value, got {t.value[bad[0]]}")
-    elif t.kind == "angle":
+    elif t.kind in _ANGLE_KINDS:
         bad = np.flatnonzero((t.value < 0) | (t.value > np.pi))
         if bad.size:
             fail(int(bad[0]), f"expected an angle in [0, pi] radians, got {t.value[bad[0]]}")
+
+
+def _check_sensor(net: Network, t: MeasurementTable, fail) -> None:
+    """A record needs the matching capability at its node."""
+    lab = net.labels
+    if t.kind == "z_angle" or t.kind == "gravity":
+        flag = "knows_z" if t.kind == "z_angle" else "knows_gravity"
+        wrong = np.flatnonzero(~getattr(net, flag)[t.at])
+        if wrong.size:
+            fail(int(wrong[0]), f"node {lab[t.at[wrong[0]]]!r} does not have {flag}")
+        return
+    if t.kind == "ray_plane_angle":
+        return  # any node measuring rays can form it (chen2022 section II-B)
+    sensors = np.array([s or "" for s in net.sensors])
+    wrong = np.flatnonzero(sensors[t.at] != t.kind)
+    if wrong.size:
+        a = t.at[wrong[0]]
+        fail(int(wrong[0]), f"node {lab[a]!r} has sensor {net.sensors[a]!r}, not {t.kind!r}")
 
 
 def _pairs_by_node(net: Network, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -275,8 +327,20 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed=No
         Standard deviation per kind: ``relative_position`` (length units per
         component, Gaussian), ``distance`` (length, Gaussian), ``bearing``
         (radians, a rotation about a random axis perpendicular to the ray),
-        ``angle`` (radians, Gaussian, clipped to [0, pi]) and ``ratio``
-        (relative, ``r (1 + N(0, s^2))``).  Missing kinds are noise-free.
+        ``angle`` (radians, Gaussian, clipped to [0, pi]), ``ratio``
+        (relative, ``r (1 + N(0, s^2))``), ``z_angle`` and
+        ``ray_plane_angle`` (radians, Gaussian, clipped to [0, pi]) and
+        ``gravity`` (radians, like ``bearing``).  Missing kinds are noise-free.
+
+    Notes
+    -----
+    Besides each node's sensor kind: a ``knows_z`` node measures the angle
+    between the global Z axis and every ray to a neighbour (``z_angle``); the
+    Z-aware vertex of each tetrahedron ``[z, a, b, c]`` measures the angle
+    between ray ``c`` and the plane of rays ``a, b`` (``ray_plane_angle``,
+    which fixes the orientation of the tetrahedron, chen2022 section II-B);
+    a ``knows_gravity`` node measures the gravity direction ``-Q_i^T e_z``
+    in its frame (unit length).
     seed : None, int or numpy.random.Generator
         Source of the noise.
 
@@ -292,9 +356,9 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed=No
     True
     """
     noise = dict(noise or {})
-    unknown = set(noise) - set(SENSOR_KINDS)
+    unknown = set(noise) - set(NOISE_KINDS)
     if unknown:
-        raise InputError(f"noise: unknown kind {sorted(unknown)[0]!r}; expected keys among {list(SENSOR_KINDS)}")
+        raise InputError(f"noise: unknown kind {sorted(unknown)[0]!r}; expected keys among {list(NOISE_KINDS)}")
     for k, s in noise.items():
         if not np.isfinite(s) or s < 0:
             raise InputError(f"noise[{k!r}]: expected a finite sigma >= 0, got {s!r}")
@@ -335,7 +399,39 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed=No
                 g = e_local / d[:, None]
                 value = _perturb_directions(g, sigma, rng)
         tables[kind] = MeasurementTable(kind, at, to, value, np.full(at.size, sigma))
+    for kind, (at, to, value) in _simulate_extra(network, noise, rng).items():
+        tables[kind] = MeasurementTable(kind, at, to, value, np.full(at.size, float(noise.get(kind, 0.0))))
     return Measurements(network, tables)
+
+
+def _simulate_extra(net: Network, noise: Mapping[str, float], rng: np.random.Generator) -> dict:
+    """``z_angle``, ``ray_plane_angle`` and ``gravity`` records (drawn after the sensor kinds)."""
+    p, adj, out = net.positions, net.adjacency, {}
+
+    def angles(cos: np.ndarray, kind: str) -> np.ndarray:
+        s = float(noise.get(kind, 0.0))
+        return np.clip(np.arccos(np.clip(cos, -1.0, 1.0)) + s * rng.standard_normal(cos.size), 0.0, np.pi)
+
+    zn = np.flatnonzero(net.knows_z)
+    deg = np.diff(adj.indptr)[zn]
+    if deg.sum():
+        at = np.repeat(zn, deg)
+        to = np.concatenate([adj.indices[adj.indptr[i] : adj.indptr[i + 1]] for i in zn])
+        e = p[to] - p[at]
+        out["z_angle"] = (at, to, angles(e[:, 2] / np.linalg.norm(e, axis=1), "z_angle"))
+    if len(net.tetrahedra):
+        tet = np.unique(net.tetrahedra, axis=0)
+        e = p[tet[:, 1:]] - p[tet[:, :1]]
+        b = e / np.linalg.norm(e, axis=2, keepdims=True)
+        nrm = np.cross(b[:, 0], b[:, 1])
+        cos = np.einsum("ij,ij->i", b[:, 2], nrm) / np.linalg.norm(nrm, axis=1)
+        out["ray_plane_angle"] = (tet[:, 0], tet[:, [3, 1, 2]], angles(cos, "ray_plane_angle"))
+    gn = np.flatnonzero(net.knows_gravity)
+    if gn.size:
+        down = -net.frames[gn][:, 2, :]  # Q_i^T (0, 0, -1): minus the third row of Q_i
+        out["gravity"] = (gn, np.empty((gn.size, 0), np.int64),
+                          _perturb_directions(down, float(noise.get("gravity", 0.0)), rng))
+    return out
 
 
 def _perturb_directions(g: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:

@@ -47,7 +47,15 @@ class Network:
         Local-to-global rotations ``Q_i`` (``e_ij = Q_i e_ij^i``); random
         (uniform on SO(3), from ``seed``) when omitted.
     knows_z : mapping or boolean sequence, optional
-        Nodes that know the direction of the global Z axis.
+        Nodes that know the direction of the global Z axis (they measure the
+        angle between Z and each ray, chen2022-angle-tetrahedra section II-B).
+    knows_gravity : mapping or boolean sequence, optional
+        Nodes that measure the gravity vector in their own frame
+        (wu-gravity-relative-position section 4.2).
+    tetrahedra : sequence of 4-tuples of labels, optional
+        Tetrahedral angle sets ``[z, a, b, c]`` (chen2022 section III-B), the
+        Z-aware node first.  Their six edges are added to the graph (both
+        directions when the graph is directed).
     labels : sequence of hashable, optional
         Node labels (default ``0..n-1``).
     directed : bool, optional
@@ -74,6 +82,8 @@ class Network:
         sensors=None,
         frames=None,
         knows_z=None,
+        knows_gravity=None,
+        tetrahedra=None,
         labels: Sequence[Hashable] | None = None,
         directed: bool | None = None,
         seed=None,
@@ -105,14 +115,16 @@ class Network:
         else:
             self.directed = bool(directed)
             pairs = list(graph)
-        self.edges = self._edge_array(pairs)
+        self.knows_z = np.array([bool(v) for v in self._per_node(knows_z, "knows_z", False)])
+        self.knows_gravity = np.array([bool(v) for v in self._per_node(knows_gravity, "knows_gravity", False)])
+        self.tetrahedra = self._tetrahedra(tetrahedra)
+        self.edges = self._edge_array(pairs + self._tetra_pairs())
         self.sensors = self._per_node(sensors, "sensors", None)
         for k, s in enumerate(self.sensors):
             if s is not None and s not in SENSOR_KINDS:
                 raise InputError(
                     f"sensor of node {self.labels[k]!r}: expected one of {list(SENSOR_KINDS)} or None, got {s!r}"
                 )
-        self.knows_z = np.array([bool(v) for v in self._per_node(knows_z, "knows_z", False)])
         if frames is None:
             self.frames = random_rotations(n, seed)
         else:
@@ -153,6 +165,39 @@ class Network:
         if not self.directed:
             out.sort(axis=1)
         return np.unique(out, axis=0) if len(out) else out
+
+    def _tetrahedra(self, tetrahedra) -> np.ndarray:
+        """Validate the tetrahedra: four distinct known nodes, the first Z-aware."""
+        items = [] if tetrahedra is None else list(tetrahedra)
+        out = np.empty((len(items), 4), dtype=np.int64)
+        for k, tet in enumerate(items):
+            where = f"tetrahedra[{k}]"
+            if isinstance(tet, (str, bytes)) or not hasattr(tet, "__len__") or len(tet) != 4:
+                raise InputError(f"{where}: expected four node ids [z, a, b, c], got {tet!r:.60}")
+            try:
+                out[k] = [self.index(v) for v in tet]
+            except InputError as exc:
+                raise InputError(f"{where}: {exc}") from None
+            if len(set(out[k].tolist())) != 4:
+                raise InputError(f"{where}: expected four distinct nodes, got {list(tet)!r}")
+            if not self.knows_z[out[k, 0]]:
+                aware = [self.labels[v] for v in out[k, 1:] if self.knows_z[v]]
+                hint = f"node {aware[0]!r} does: put it first" if aware else "no node of it does"
+                raise InputError(
+                    f"{where}: the first node {tet[0]!r} must be the Z-aware vertex, but it does not know "
+                    f"the global Z axis (knows_z); {hint}"
+                )
+        return out
+
+    def _tetra_pairs(self) -> list:
+        if not len(self.tetrahedra):
+            return []
+        a, b = np.triu_indices(4, 1)
+        pairs = np.stack([self.tetrahedra[:, a], self.tetrahedra[:, b]], -1).reshape(-1, 2)
+        if self.directed:
+            pairs = np.concatenate([pairs, pairs[:, ::-1]])
+        lab = self.labels
+        return [(lab[i], lab[j]) for i, j in pairs.tolist()]
 
     def _per_node(self, value, name: str, default) -> list:
         n = len(self.labels)
@@ -238,6 +283,7 @@ class Network:
                     anchor=bool(self.anchors[k]),
                     sensor=self.sensors[k],
                     knows_z=bool(self.knows_z[k]),
+                    knows_gravity=bool(self.knows_gravity[k]),
                 )
             g.add_edges_from(map(tuple, self.edges.tolist()))
             self._graph = g
@@ -265,6 +311,8 @@ class Network:
             sensors=self.sensors,
             frames=frames,
             knows_z=self.knows_z,
+            knows_gravity=self.knows_gravity,
+            tetrahedra=[[lab[v] for v in t] for t in self.tetrahedra.tolist()],
             labels=lab,
             directed=self.directed,
         )

@@ -13,6 +13,10 @@ fang2020_fig5.json  4 anchors, 23 free nodes, mixed kinds.  Nodes 1, 2, 3, 5, 6,
                     radius 210 (node 5 excepted).
 random_mixed_100.json  100 free + 8 anchors, random geometric, mean degree 16,
                     mixed kinds (random_network(100, n_anchors=8, degree=16, seed=5)).
+chen2022_fig2.json  Fig. 2 / section VI of chen2022-angle-tetrahedra: anchors 1, 2,
+                    free nodes 3-6 at the printed coordinates with the printed
+                    initial estimates, tetrahedra 6134, 6345, 6234 (node 6 knows Z);
+                    free nodes measure angles, the anchors nothing.
 """
 
 from __future__ import annotations
@@ -82,7 +86,29 @@ def random100() -> dict:
     return doc
 
 
+def chen2022_fig2() -> dict:
+    pos = {1: [0.1, 0.1, -0.1], 2: [0.2, 4.8, 0.6], 3: [-0.5, 1.0, -2.3], 4: [1.2, 3.0, -2.8],
+           5: [-2.2, 4.0, 1.0], 6: [-1.1, 2.4, 0.5]}
+    initial = {3: [3.2, 3.3, -4.5], 4: [1.4, -1.5, -2.1], 5: [-1.8, 0.3, 7.9], 6: [-1.1, -3.2, 3.9]}
+    frames = random_rotations(6, np.random.default_rng(2022))
+    nodes = []
+    for k in range(1, 7):
+        nd = {"id": k, "position": pos[k], "anchor": k <= 2, "sensor": None if k <= 2 else "angle"}
+        if k == 6:
+            nd["knows_z"] = True
+        nd["frame"] = frames[k - 1].tolist()
+        if k in initial:
+            nd["initial"] = initial[k]
+        nodes.append(nd)
+    return {"format": "optloc-problem", "version": 1, "name": "chen2022 Fig. 2",
+            "description": ("Section VI of chen2022-angle-tetrahedra: 2 anchors, 4 free nodes, tetrahedra "
+                            "6134, 6345, 6234, node 6 knows the global Z axis; angles simulated."),
+            "nodes": nodes, "edges": [], "tetrahedra": [[6, 1, 3, 4], [6, 3, 4, 5], [6, 2, 3, 4]],
+            "noise": {}, "seed": 6}
+
+
 if __name__ == "__main__":
-    for name, doc in [("fang2020_fig4", fig4()), ("fang2020_fig5", fig5()), ("random_mixed_100", random100())]:
+    for name, doc in [("fang2020_fig4", fig4()), ("fang2020_fig5", fig5()), ("random_mixed_100", random100()),
+                      ("chen2022_fig2", chen2022_fig2())]:
         (HERE / f"{name}.json").write_text(json.dumps(doc, indent=1) + "\n")
         print("wrote", name)

@@ -2,6 +2,7 @@
 
 from .base import ConstraintBatch, LinearConstraint, constraints_from_dicts
 from .displacement import DisplacementResult, displacement_constraints
+from .tetrahedral import similar_tetrahedra, tetrahedral_blocks, tetrahedral_constraints
 
 __all__ = [
     "ConstraintBatch",
@@ -9,4 +10,7 @@ __all__ = [
     "constraints_from_dicts",
     "displacement_constraints",
     "DisplacementResult",
+    "tetrahedral_constraints",
+    "similar_tetrahedra",
+    "tetrahedral_blocks",
 ]

@@ -1,0 +1,359 @@
+"""Angle-induced tetrahedral constraints, one vertex knowing the global Z axis.
+
+chen2022-angle-tetrahedra Algorithm 1.  For a tetrahedron ``1234`` whose
+vertex 1 knows the direction of the global Z axis, the similar tetrahedron
+``q1' .. q4'`` is built from angles only (eqs. (3)-(9)) in the frame
+``1'-X0Y0Z0`` (Z0 = global Z, vertex 2' in the half-plane Y0 > 0 of
+``P_{Y0 1' Z0}``, X0 by the right-hand rule).  The rows ``[b, c, d]`` of an
+orthonormal basis of the 6-dimensional null space of the ``3 x 9`` matrix
+``S`` (after (17)) give the ``6 x 3`` blocks of (19),
+``A p_1 + B p_2 + C p_3 + D p_4 = 0`` with ``A = -(B + C + D)``.
+
+The constraint is invariant under translations, rotations about Z and
+scalings (Lemma 2), and in fact under separate scalings of the horizontal
+and the vertical coordinates (columns 4 and 6 of ``K_A`` in (26)), which is
+why two anchors at the same height, or one above the other, do not
+localize any network although ``Rank(R_A) = 3n - 6`` can hold (the paper's
+Theorem 2 overlooks this; ``tests/test_tetrahedral.py`` shows it).
+
+Sign rules.  (5) and (8) need the sign of ``b_1j . (b_12 x Z)``; with only
+node-to-node angles it follows from the Gram matrix ``G`` of the unit rays
+``b_12, b_13, b_14`` and their Z angles ``c_z``: ``Z = [b_12 b_13 b_14] w``
+with ``w = G^{-1} c_z``, so ``b_13 . (b_12 x Z) = -w_3 V`` and
+``b_14 . (b_12 x Z) = w_2 V`` where ``V = det[b_12 b_13 b_14]``; ``|V| =
+sqrt(det G)`` and its sign is the orientation that the ray-plane angle at
+vertex 1 measures.  (6) and (9) use ``b_1j . Y0 = (cos a_2j - cos a_2Z cos
+a_jZ) / sin a_2Z``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..exceptions import DegenerateNeighbourhoodError, InputError, MeasurementError
+from ..geometry import DEGENERACY_TOL, null_space_batch
+from ..measurements import Measurements
+from .base import ConstraintBatch
+
+__all__ = ["tetrahedral_constraints", "similar_tetrahedra", "tetrahedral_blocks", "s_matrix", "ZLINE_TOL"]
+
+#: Vertex 2 counts as on the Z line through vertex 1 when the sine of its Z
+#: angle is below this; another vertex then takes its place (Step 1).
+ZLINE_TOL = 1e-3
+
+
+def similar_tetrahedra(z_angles, angles, scales, orientation) -> np.ndarray:
+    """Coordinates ``q1' .. q4'`` of the similar tetrahedra, eqs. (3)-(9).
+
+    Parameters
+    ----------
+    z_angles : array_like, shape (m, 3)
+        Angles between the global Z axis and the rays ``1->2, 1->3, 1->4``.
+    angles : array_like, shape (m, 3)
+        Interior angles at vertex 1: ``alpha_213, alpha_214, alpha_314``.
+    scales : array_like, shape (m, 2)
+        ``l_13 / l_12`` and ``l_14 / l_12`` (law of sines).
+    orientation : array_like, shape (m,)
+        Sign of ``det[b_12, b_13, b_14]`` (from a ray-plane angle at vertex 1).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(m, 4, 3)``; ``q1' = 0`` and ``||q2'|| = 1``.
+
+    References
+    ----------
+    chen2022-angle-tetrahedra eqs. (3)-(9), Fig. 1.
+
+    Examples
+    --------
+    >>> p = np.array([[0.0, 0, 0], [1, 0, 1], [0, 2, 0], [0, 0, 3]])
+    >>> e = p[1:] - p[0]; b = e / np.linalg.norm(e, axis=1)[:, None]
+    >>> za = np.arccos(b[:, 2]); ang = np.arccos([b[0] @ b[1], b[0] @ b[2], b[1] @ b[2]])
+    >>> l = np.linalg.norm(e, axis=1)
+    >>> q = similar_tetrahedra([za], [ang], [l[1:] / l[0]], [np.sign(np.linalg.det(b))])
+    >>> np.round(q[0, 1], 4).tolist()  # q2' = [0, sin a_2Z, cos a_2Z]
+    [0.0, 0.7071, 0.7071]
+    """
+    za = _angles(z_angles, "z_angles", 3)
+    ang = _angles(angles, "angles", 3)
+    sc = np.asarray(scales, dtype=float).reshape(-1, 2)
+    sgn = np.sign(np.asarray(orientation, dtype=float).reshape(-1))
+    if not (np.isfinite(sc).all() and (sc > 0).all()):
+        raise InputError("scales: expected positive finite length ratios")
+    cz, sz = np.cos(za), np.sin(za)
+    c23, c24, c34 = np.cos(ang).T
+    m = za.shape[0]
+    gram = np.empty((m, 3, 3))
+    gram[:, [0, 1, 2], [0, 1, 2]] = 1.0
+    gram[:, 0, 1] = gram[:, 1, 0] = c23
+    gram[:, 0, 2] = gram[:, 2, 0] = c24
+    gram[:, 1, 2] = gram[:, 2, 1] = c34
+    vol = sgn * np.sqrt(np.clip(np.linalg.det(gram), 0.0, None))
+    w = np.linalg.solve(gram, cz[:, :, None])[:, :, 0]
+    sin_plane = np.stack([-w[:, 2], w[:, 1]], axis=1) * (vol / sz[:, 0])[:, None]  # b_1j.(b_12 x Z)/sin a_2Z
+    y_dir = (np.stack([c23, c24], 1) - cz[:, :1] * cz[:, 1:]) / sz[:, :1]  # b_1j . Y0
+    q = np.zeros((m, 4, 3))
+    q[:, 1] = np.stack([np.zeros(m), sz[:, 0], cz[:, 0]], 1)  # (3)
+    z = sc * cz[:, 1:]  # (4), (7)
+    x = sc * np.abs(sin_plane) * np.where(sin_plane > 0, 1.0, -1.0)  # (5), (8)
+    y = np.where(y_dir > 0, 1.0, -1.0) * np.sqrt(np.clip(sc**2 - z**2 - x**2, 0.0, None))  # (6), (9)
+    q[:, 2:] = np.stack([x, y, z], axis=-1)
+    return q
+
+
+def s_matrix(q) -> np.ndarray:
+    """The ``3 x 9`` matrices ``S`` of (17) for ``q`` of shape ``(m, 4, 3)``.
+
+    Examples
+    --------
+    >>> s_matrix(np.arange(12.0).reshape(1, 4, 3)).shape
+    (1, 3, 9)
+    """
+    q = np.asarray(q, dtype=float)
+    x, y, z = q[:, 1:, 0], q[:, 1:, 1], q[:, 1:, 2]
+    s = np.zeros((q.shape[0], 3, 3, 3))
+    s[:, 0, :, 0], s[:, 0, :, 1] = x, y
+    s[:, 1, :, 0], s[:, 1, :, 1] = -y, x
+    s[:, 2, :, 2] = z
+    return s.reshape(-1, 3, 9)
+
+
+def tetrahedral_blocks(q, *, tol: float = DEGENERACY_TOL) -> np.ndarray:
+    """Blocks ``A, B, C, D`` of (19) from similar tetrahedra ``q`` (Algorithm 1, Step 3).
+
+    Parameters
+    ----------
+    q : array_like, shape (m, 4, 3)
+        Vertex coordinates in the frame ``1'-X0Y0Z0`` (any scale).
+    tol : float
+        Relative singular-value tolerance for ``Rank(S) = 3``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(m, 4, 6, 3)``; rows of ``[B, C, D]`` are an orthonormal basis of
+        ``Null(S)``, and ``A = -(B + C + D)``.
+
+    Raises
+    ------
+    DegenerateNeighbourhoodError
+        When ``Rank(S) < 3`` (all vertices on the Z line or in one horizontal plane).
+
+    References
+    ----------
+    chen2022-angle-tetrahedra eqs. (17)-(19), Lemma 1.
+
+    Examples
+    --------
+    >>> q = np.array([[[0.0, 0, 0], [0, 1, 0], [1, 0, 0], [0, 0, 1]]])
+    >>> blocks = tetrahedral_blocks(q)
+    >>> blocks.shape, bool(np.allclose(np.einsum("mkrc,mkc->mr", blocks, q + 5.0), 0))
+    ((1, 4, 6, 3), True)
+    """
+    s = s_matrix(q)
+    basis, mask = null_space_batch(s, tol)
+    bad = np.flatnonzero(mask.sum(axis=1) != 6)
+    if bad.size:
+        raise DegenerateNeighbourhoodError(
+            f"tetrahedron {int(bad[0])}: Rank(S) < 3 (the vertices are on the Z line or in one horizontal plane)")
+    null = np.transpose(basis[:, :, 3:], (0, 2, 1)).reshape(-1, 6, 3, 3)  # (m, 6 rows, vertex 2..4, 3)
+    bcd = np.transpose(null, (0, 2, 1, 3))
+    return np.concatenate([-bcd.sum(axis=1, keepdims=True), bcd], axis=1)
+
+
+def _angles(value, name: str, width: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float).reshape(-1, width)
+    if not np.isfinite(arr).all():
+        raise InputError(f"{name}: NaN or infinite angle")
+    if ((arr < 0) | (arr > np.pi)).any():
+        raise InputError(f"{name}: expected angles in [0, pi] radians")
+    return arr
+
+
+def tetrahedral_constraints(
+    measurements: Measurements, *, tol: float = DEGENERACY_TOL, zline_tol: float = ZLINE_TOL
+) -> ConstraintBatch:
+    """One angle-induced constraint per tetrahedron of the network (Algorithm 1).
+
+    Vertex 1 is the tetrahedron's first (Z-aware) node; vertex 2 its second
+    unless that one lies on the Z line through vertex 1 (``sin`` of its Z
+    angle below ``zline_tol``), when the remaining vertex farthest from the
+    line takes its place.  Per tetrahedron ``[z, a, b, c]`` the builder reads:
+    ``z_angle`` records at ``z`` to ``a, b, c``; the three interior ``angle``
+    records at ``z``; one ``ray_plane_angle`` at ``z`` over ``{a, b, c}``
+    (any ray and plane order); and, for the law of sines, in triangles
+    ``(z, 2, 3)`` and ``(z, 3, 4)`` (or ``(z, 2, 4)``) the angle at one more
+    vertex (the third follows from the angle sum).
+
+    Parameters
+    ----------
+    measurements : Measurements
+        Its network's ``tetrahedra`` are the tetrahedral angle sets.
+    tol : float
+        Relative thickness (``|det|`` of the unit rays from vertex 1, and the
+        rank tolerance of ``S``) below which a tetrahedron is coplanar.
+    zline_tol : float
+        See above.
+
+    Returns
+    -------
+    ConstraintBatch
+        ``source="tetrahedral"``, nodes ``(m, 4)`` in vertex order ``1..4``
+        (Z-aware node first), blocks ``(m, 4, 6, 3)`` = ``A, B, C, D``, owner
+        the Z-aware node (Algorithm 2, step 3).
+
+    Raises
+    ------
+    MeasurementError
+        A needed angle is missing (the message names the tetrahedron and the angle).
+    DegenerateNeighbourhoodError
+        A coplanar tetrahedron.
+
+    References
+    ----------
+    chen2022-angle-tetrahedra Algorithm 1, eqs. (3)-(19).
+
+    Examples
+    --------
+    >>> from optloc.network import Network
+    >>> from optloc.measurements import simulate
+    >>> p = [[0, 0, 0], [1, 0, 0.3], [0, 1, 0.6], [0.2, 0.3, 1]]
+    >>> net = Network(p, [], anchors=[0, 1], sensors="angle", knows_z=[True, False, False, False],
+    ...               tetrahedra=[[0, 1, 2, 3]], seed=0)
+    >>> batch = tetrahedral_constraints(simulate(net, seed=0))
+    >>> batch.blocks.shape, float(np.abs(batch.residuals(net.positions)).max()) < 1e-12
+    ((1, 4, 6, 3), True)
+    """
+    if not (0 < tol < 1) or not (0 < zline_tol < 1):
+        raise InputError(f"tol, zline_tol: expected values in (0, 1), got {tol!r}, {zline_tol!r}")
+    net = measurements.network
+    tet = net.tetrahedra
+    if not len(tet):
+        return ConstraintBatch(np.empty((0, 4), np.int64), blocks=np.empty((0, 4, 6, 3)), source="tetrahedral")
+    look = _Lookups(measurements)
+    rows = np.arange(len(tet))
+
+    def need(vals: np.ndarray, what) -> np.ndarray:
+        miss = np.argwhere(np.isnan(vals))
+        if miss.size:
+            t, c = (int(v) for v in miss[0])
+            raise MeasurementError(f"tetrahedra[{t}] (nodes {[net.labels[v] for v in tet[t]]}): missing {what(t, c)}")
+        return vals
+
+    v1, others = tet[:, 0], tet[:, 1:].copy()
+    za = need(look.z(v1[:, None], others), lambda t, c: f"z_angle at {net.labels[v1[t]]!r} to "
+                                                          f"{net.labels[others[t, c]]!r}")
+    sz = np.sin(za)
+    pick = np.where(sz[:, 0] >= zline_tol, 0, np.argmax(sz, axis=1))
+    flat = np.flatnonzero(sz[rows, pick] < zline_tol)
+    if flat.size:
+        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(flat[0])}]: all vertices lie on the Z line "
+                                           f"through the Z-aware node (coplanar tetrahedron)")
+    order = np.array([[0, 1, 2], [1, 0, 2], [2, 0, 1]])[pick]
+    others = np.take_along_axis(others, order, 1)
+    za = np.take_along_axis(za, order, 1)
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    at1 = need(np.stack([look.angle(v1, others[:, a], others[:, b]) for a, b in pairs], 1),
+               lambda t, c: f"angle at {net.labels[v1[t]]!r} between "
+                            f"{net.labels[others[t, pairs[c][0]]]!r} and {net.labels[others[t, pairs[c][1]]]!r}")
+    orient = need(look.orientation(v1, others)[:, None],
+                  lambda t, c: f"ray_plane_angle at {net.labels[v1[t]]!r} over {[net.labels[v] for v in others[t]]}")
+    ratio = {}
+    for (a, b), ang1 in zip(pairs, at1.T):
+        ratio[a, b] = _sine_rule(ang1, look.angle(others[:, a], v1, others[:, b]),
+                                 look.angle(others[:, b], v1, others[:, a]))
+    l3 = ratio[0, 1]
+    l4 = np.where(np.isnan(l3 * ratio[1, 2]), ratio[0, 2], l3 * ratio[1, 2])
+    l3 = np.where(np.isnan(l3), l4 / ratio[1, 2], l3)
+    need(np.stack([l3, l4], 1), lambda t, c: f"an angle at a second vertex of triangle "
+                                             f"({net.labels[v1[t]]!r}, {net.labels[others[t, 0]]!r}, "
+                                             f"{net.labels[others[t, c + 1]]!r}) (law of sines)")
+    gram_det = _gram_det(np.cos(at1))
+    flat = np.flatnonzero(np.sqrt(np.clip(gram_det, 0, None)) < tol)
+    if flat.size:
+        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(flat[0])}] (nodes "
+                                           f"{[net.labels[v] for v in tet[flat[0]]]}): the four nodes are coplanar")
+    q = similar_tetrahedra(za, at1, np.stack([l3, l4], 1), orient[:, 0])
+    try:
+        blocks = tetrahedral_blocks(q, tol=tol)
+    except DegenerateNeighbourhoodError as exc:
+        t = int(str(exc).split()[1].rstrip(":"))
+        raise DegenerateNeighbourhoodError(f"tetrahedra[{t}]: {str(exc).split(': ', 1)[1]}") from None
+    nodes = np.concatenate([v1[:, None], others], axis=1)
+    return ConstraintBatch(nodes, blocks=blocks, source="tetrahedral", owner=v1)
+
+
+def _sine_rule(ang1: np.ndarray, ang_a: np.ndarray, ang_b: np.ndarray) -> np.ndarray:
+    """``l_1b / l_1a = sin(angle at a) / sin(angle at b)``; a missing angle from the angle sum."""
+    ang_a = np.where(np.isnan(ang_a), np.pi - ang1 - ang_b, ang_a)
+    ang_b = np.where(np.isnan(ang_b), np.pi - ang1 - ang_a, ang_b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.sin(ang_a) / np.sin(ang_b)
+    return np.where(np.isfinite(out) & (out > 0), out, np.nan)
+
+
+def _gram_det(c: np.ndarray) -> np.ndarray:
+    c23, c24, c34 = c.T
+    return 1 + 2 * c23 * c24 * c34 - c23**2 - c24**2 - c34**2
+
+
+class _Lookups:
+    """Vectorized look-ups of angle records by node triple (NaN where absent)."""
+
+    def __init__(self, meas: Measurements) -> None:
+        self.n = n = meas.network.n
+        if n >= 2_000_000:  # keys are at * n^2 + j * n + k in int64
+            raise InputError(f"tetrahedral_constraints: at most 2,000,000 nodes, got {n}")
+        self._ang = self._table(meas, "angle")
+        self._z = self._table(meas, "z_angle")
+        self._rp: dict = {}
+        t = meas.tables.get("ray_plane_angle")
+        if t is not None:
+            cos = np.cos(t.value)
+            order = np.argsort(-np.abs(cos), kind="stable")  # the most decisive record of a set wins
+            for r in order.tolist():
+                ray, k, m = t.to[r].tolist()
+                trip = (k, m, ray)  # sign of cos = sign det[b_k, b_m, b_ray]
+                key = (int(t.at[r]), *sorted(trip))
+                self._rp.setdefault(key, np.sign(cos[r]) * _parity(trip))
+
+    def _table(self, meas, kind):
+        t = meas.tables.get(kind)
+        if t is None:
+            return np.empty(0, np.int64), np.empty(0)
+        to = t.to if t.to.ndim == 2 else np.stack([t.to, t.to], 1)
+        keys = (t.at * self.n + to.min(axis=1)) * self.n + to.max(axis=1)
+        order = np.argsort(keys)
+        return keys[order], t.value[order]
+
+    @staticmethod
+    def _get(table, keys) -> np.ndarray:
+        k, v = table
+        if not k.size:
+            return np.full(keys.shape, np.nan)
+        pos = np.clip(np.searchsorted(k, keys), 0, k.size - 1)
+        return np.where(k[pos] == keys, v[pos], np.nan)
+
+    def angle(self, at, a, b) -> np.ndarray:
+        """Interior angle at ``at`` between the rays to ``a`` and ``b``."""
+        return self._get(self._ang, (at * self.n + np.minimum(a, b)) * self.n + np.maximum(a, b))
+
+    def z(self, at, to) -> np.ndarray:
+        """Angle between the global Z axis and the ray ``at -> to``."""
+        return self._get(self._z, (at * self.n + to) * self.n + to)
+
+    def orientation(self, at, rays) -> np.ndarray:
+        """Sign of ``det[b_r1, b_r2, b_r3]`` at ``at`` (NaN when no record covers the three rays)."""
+        out = np.full(len(at), np.nan)
+        for t, (i, trip) in enumerate(zip(at.tolist(), rays.tolist())):
+            s = self._rp.get((i, *sorted(trip)))
+            if s is not None:
+                out[t] = s * _parity(trip)
+        return out
+
+
+def _parity(trip) -> int:
+    """Sign of the permutation sorting three distinct numbers."""
+    a, b, c = trip
+    return 1 if (a < b) + (b < c) + (a < c) in (3, 1) else -1
