@@ -1,0 +1,297 @@
+"""The verdict test: is ``R_f`` of full column rank (``M_ff`` nonsingular)?
+
+fang2020-mixed-measurements Theorem 1 and chen2022-angle-tetrahedra
+Theorem 1: the free nodes are localizable by the constraints iff ``M_ff =
+R_f^T R_f`` is nonsingular; chen2022 Lemma 4: a single free node is
+localizable iff ``Null(R_f)`` vanishes on its three coordinates.
+
+Tolerances (relative, documented once here and used everywhere):
+
+* ``M_ff`` has a null direction when an eigenvalue is ``<= rtol * ||M_ff||_1``
+  (default :data:`~optloc.solvers.closed_form.RANK_RTOL`, the closed form's,
+  so both give the same verdict).  Scalar systems test ``K_ff``
+  (``M_ff = K_ff (x) I_3``: three null directions of ``R_f`` per null vector).
+* A free node is unlocalizable when the orthonormal null basis has norm
+  ``> node_tol`` on its coordinates (default
+  :data:`~optloc.solvers.closed_form.NODE_TOL`); its freedom is the rank of
+  that ``3 x k`` block (singular values above ``node_tol``).
+
+Method.  Up to ``dense_limit`` unknowns: dense eigendecomposition
+(:func:`~optloc._utils.nullspace.psd_nullspace`).  Above, nothing dense of
+size n x n: unknowns no constraint ties to an anchor are set aside exactly
+(:func:`~optloc.solvers._singular.unanchored`, null spaces per component);
+the rest ``A`` is factored (SuperLU, no pivoting) and every unknown whose
+pivot is tiny relative to its diagonal is *pinned* (removed) and the rest
+refactored, until the factorization of ``A[S, S]`` passes both singularity
+indicators.  Then ``Null(A)`` is exactly ``{(-Y c, c) : Sc c = 0}`` with
+``Y = A_SS^{-1} A_SP`` and the small Schur complement ``Sc = A_PP - A_PS Y``
+(pinning too many unknowns only makes ``Sc`` larger).  The same
+factorization solves for the localizable nodes (partial localization).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+
+from .._utils.nullspace import DENSE_LIMIT, psd_nullspace
+from ..solvers._singular import Factorization, factor_spd, unanchored
+from ..solvers.closed_form import NODE_TOL, RANK_RTOL
+from ..system import ConstraintSystem
+
+__all__ = ["NullSpace", "rf_nullspace", "psd_null", "PIN_TOL"]
+
+#: Unknowns whose pivot is below this fraction of their diagonal entry are
+#: pinned before refactoring (generous: over-pinning is exact, only costlier).
+PIN_TOL = 1e-6
+#: Refactorizations before giving up (the null space is then flagged incomplete).
+MAX_ROUNDS = 8
+
+
+@dataclass
+class NullSpace:
+    """Null space of ``R_f``, in pieces of disjoint support, with the factorization behind it.
+
+    Attributes
+    ----------
+    free : numpy.ndarray
+        Free node indices.  Unknown ``u`` of the tested matrix belongs to free
+        node ``free[u]`` (``block == 1``) or ``free[u // 3]`` (``block == 3``).
+    block : int
+        1 when ``K_ff`` was tested (scalar system), 3 for ``M_ff``.
+    pieces : list of (numpy.ndarray, numpy.ndarray)
+        ``(unknowns, vectors)``: orthonormal null vectors supported on ``unknowns``.
+    complete : bool
+        False when the search gave up (the null space may be larger).
+    lambda_min : float or None
+        Smallest eigenvalue of ``A[S, S]`` (the matrix with its null
+        directions pinned), an estimate of the smallest non-null eigenvalue.
+    norm1 : float
+        ``||A||_1``.
+    rtol : float
+        The relative eigenvalue tolerance used.
+    method : str
+        ``"dense"`` or ``"pinned"``.
+    stats : dict
+        Sizes and timings.
+    schur : dict or None
+        ``alive, S, P, factorization, Y, Sc`` for the partial solve.
+    """
+
+    free: np.ndarray
+    block: int
+    pieces: list
+    complete: bool
+    lambda_min: float | None
+    norm1: float
+    rtol: float
+    method: str
+    stats: dict = field(default_factory=dict)
+    schur: dict | None = None
+
+    @property
+    def nullity(self) -> int:
+        """Dimension of ``Null(R_f)``."""
+        return sum(v.shape[1] for _, v in self.pieces) * (3 // self.block)
+
+    @property
+    def expected_rank(self) -> int:
+        """``3 n_f``: full column rank of ``R_f``."""
+        return 3 * self.free.size
+
+    @property
+    def rank(self) -> int:
+        """``rank R_f = 3 n_f - nullity``."""
+        return self.expected_rank - self.nullity
+
+    def freedom(self, node_tol: float = NODE_TOL) -> np.ndarray:
+        """Per free node, the dimension of the null space's projection on its coordinates."""
+        out = np.zeros(self.free.size, np.int64)
+        for idx, v in self.pieces:
+            if self.block == 1:
+                out[idx[np.linalg.norm(v, axis=1) > node_tol]] = 3
+                continue
+            moved = np.linalg.norm(v, axis=1) > node_tol
+            for nd in np.unique(idx[moved] // 3):
+                s = np.linalg.svd(v[idx // 3 == nd], compute_uv=False)
+                out[nd] = max(out[nd], int((s > node_tol).sum()))
+        return out
+
+
+def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
+                 dense_limit: int = DENSE_LIMIT, pin_tol: float = PIN_TOL) -> NullSpace:
+    """Null space of ``R_f`` (the localizability verdict of Theorem 1).
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+    anchors : array_like
+        Boolean mask or anchor indices.
+    rtol : float
+        Relative eigenvalue tolerance (see the module docstring).
+    dense_limit : int
+        Largest order of the tested matrix handled densely.
+    pin_tol : float
+        Relative pivot below which an unknown is pinned (sparse path).
+
+    Returns
+    -------
+    NullSpace
+
+    References
+    ----------
+    fang2020-mixed-measurements Theorem 1, eq. (42); chen2022-angle-tetrahedra
+    Theorem 1 and Lemma 4.
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+    >>> ns = rf_nullspace(ConstraintSystem([b], 4), [0, 2])
+    >>> ns.rank, ns.expected_rank, ns.freedom().tolist()
+    (3, 6, [0, 3])
+    """
+    t0 = time.perf_counter()
+    part = system.partition(anchors)
+    scalar = system.is_scalar
+    a = (part.K_ff if scalar else part.M_ff).tocsc()
+    fa = part.K_fa if scalar else part.M_fa
+    n_unk = a.shape[0]
+    norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    stats: dict = {"unknowns": n_unk}
+    if n_unk <= dense_limit:
+        _, v, complete = psd_nullspace(a, rtol)
+        pieces = [(np.arange(n_unk), v)] if v.shape[1] else []
+        alive = np.arange(n_unk)
+        p = _qr_pins(v)
+        schur, ok = _schur(a, alive, p, rtol, norm1)
+        method = "dense"
+    else:
+        dead = unanchored(a, fa)
+        pieces = _dead_pieces(a, np.flatnonzero(dead), rtol, norm1)
+        alive = np.flatnonzero(~dead)
+        schur, ok, rounds = _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+        stats.update(dead_unknowns=int(dead.sum()), rounds=rounds, pinned=int(schur["P"].size))
+        if schur["V"].shape[1]:
+            pieces.append((alive, schur["V"]))
+        complete = ok
+        method = "pinned"
+    f = schur["factorization"]
+    stats["time_s"] = time.perf_counter() - t0
+    return NullSpace(part.free, 1 if scalar else 3, pieces, bool(complete and ok),
+                     None if f is None else f.lambda_min, norm1, rtol, method, stats, schur)
+
+
+def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENSE_LIMIT,
+             pin_tol: float = PIN_TOL) -> tuple[np.ndarray, bool]:
+    """Orthonormal null basis of a PSD sparse matrix: ``(vectors, complete)``.
+
+    Dense up to ``dense_limit``, else by pinning and the Schur complement as
+    in :func:`rf_nullspace`; eigenvalues ``<= rtol * ||a||_1`` count as zero.
+
+    Examples
+    --------
+    >>> v, ok = psd_null(sp.csr_matrix(np.array([[1.0, -1], [-1, 1]])))
+    >>> v.shape, ok
+    ((2, 1), True)
+    """
+    a = a.tocsc()
+    n = a.shape[0]
+    norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    if n <= dense_limit or norm1 == 0:
+        _, v, ok = psd_nullspace(a, rtol)
+        return v, ok
+    empty = np.flatnonzero(a.diagonal() <= 0)  # untouched unknowns: exact null vectors
+    alive = np.setdiff1d(np.arange(n), empty)
+    schur, ok, _ = _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    v = np.zeros((n, empty.size + schur["V"].shape[1]))
+    v[empty, np.arange(empty.size)] = 1.0
+    v[alive, empty.size:] = schur["V"]
+    return v, ok
+
+
+def _qr_pins(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` (one per column) forming a well-conditioned square block."""
+    if not v.shape[1]:
+        return np.zeros(0, np.int64)
+    _, _, piv = la.qr(v.T, pivoting=True, mode="economic")
+    return np.sort(piv[: v.shape[1]])
+
+
+def _dead_pieces(a, dead: np.ndarray, rtol: float, norm1: float) -> list:
+    """Null spaces of the components no constraint ties to an anchor."""
+    if not dead.size:
+        return []
+    sub = a[dead][:, dead]
+    ncomp, comp = csgraph.connected_components(sub != 0, directed=False)
+    order = np.argsort(comp, kind="stable")
+    bounds = np.searchsorted(comp[order], np.arange(ncomp + 1))
+    pieces = []
+    for c in range(ncomp):
+        members = order[bounds[c]:bounds[c + 1]]
+        blk = sub[members][:, members]
+        scale = float(abs(blk).sum(axis=0).max()) if blk.nnz else 0.0
+        if scale == 0:  # unknowns no constraint touches
+            pieces.append((dead[members], np.eye(members.size)))
+            continue
+        _, v, _ = psd_nullspace(blk, rtol * norm1 / scale)  # threshold relative to the whole matrix
+        if v.shape[1]:
+            pieces.append((dead[members], v))
+    return pieces
+
+
+def _pin_until_regular(a, alive, rtol, norm1, pin_tol):
+    sub = a[alive][:, alive].tocsc()
+    p = np.zeros(0, np.int64)
+    for rounds in range(1, MAX_ROUNDS + 1):
+        keep = np.setdiff1d(np.arange(alive.size), p)
+        f = _factor(sub[keep][:, keep], rtol, norm1)
+        if f.lu is not None and not _suspect(f, rtol, norm1):
+            break
+        if f.lu is None:  # cannot happen after the shift in _factor; be safe
+            return _schur(sub, np.arange(alive.size), p, rtol, norm1, f, alive)[0], False, rounds
+        tiny = keep[np.argsort(f.lu.perm_c)[f.pivots <= pin_tol]]
+        if not tiny.size:  # lambda_min says singular, pivots do not: pin the smallest pivots
+            tiny = keep[np.argsort(f.lu.perm_c)[np.argsort(f.pivots)[:8]]]
+        p = np.union1d(p, tiny)
+    schur, ok = _schur(sub, np.arange(alive.size), p, rtol, norm1, f, alive)
+    return schur, ok and not _suspect(f, rtol, norm1), rounds
+
+
+def _factor(m, rtol, norm1) -> Factorization:
+    f = factor_spd(m)
+    if f.lu is None:  # an exactly zero pivot: a shift far below the tolerance keeps it visible
+        f = factor_spd(m + (1e-3 * rtol * norm1) * sp.identity(m.shape[0], format="csc"))
+    return f
+
+
+def _suspect(f: Factorization, rtol: float, norm1: float) -> bool:
+    return f.lu is None or f.min_pivot <= rtol or f.lambda_min <= rtol * norm1
+
+
+def _schur(a, alive, p, rtol, norm1, f=None, index=None):
+    """Null space of ``a[alive][:, alive]`` from pins ``p`` by the Schur complement."""
+    index = alive if index is None else index
+    sub = a[alive][:, alive].tocsc() if index is alive else a
+    s = np.setdiff1d(np.arange(alive.size), p)
+    if f is None:
+        f = factor_spd(sub[s][:, s]) if s.size else None
+    ok = True
+    if p.size:
+        a_sp = sub[s][:, p].toarray()  # |S| x |P|, |P| = a few per null direction
+        y = f.lu.solve(a_sp) if s.size else np.zeros((0, p.size))
+        sc = sub[p][:, p].toarray() - a_sp.T @ y
+        gram = np.eye(p.size) + y.T @ y
+        w, c = la.eigh((sc + sc.T) / 2, gram)  # Rayleigh quotients of (-Y c, c)
+        null = w <= rtol * norm1
+        c = c[:, null]
+        v = np.zeros((alive.size, c.shape[1]))
+        v[s], v[p] = -y @ c, c  # orthonormal: c^T (I + Y^T Y) c = I
+    else:
+        y, sc, v = None, None, np.zeros((alive.size, 0))
+    return {"alive": index, "S": s, "P": p, "factorization": f, "Y": y, "Sc": sc, "V": v}, ok

@@ -1,0 +1,132 @@
+"""Singularity tests of ``M_ff`` / ``K_ff`` shared by the closed form and the localizability check.
+
+Factored out of :mod:`optloc.solvers.closed_form` (same logic) so that the
+closed form and :mod:`optloc.localizability` give the same verdict with the
+same tolerances:
+
+* :func:`unanchored` -- unknowns that no constraint touches or whose
+  component of the matrix graph has no anchor coupling (exactly singular,
+  found structurally);
+* :func:`factor_spd` -- SuperLU in symmetric mode with the minimum-degree
+  ordering on ``A^T + A``, plus the two cheap singularity indicators (the
+  smallest pivot relative to its diagonal entry, and ``lambda_min`` by
+  Lanczos on the inverse).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+
+__all__ = ["unanchored", "factor_spd", "Factorization", "lambda_min"]
+
+#: Ordering of the sparse factorization (see benchmarks/RESULTS.md).
+ORDERING = "MMD_AT_PLUS_A"
+
+
+def unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
+    """Unknowns with no constraint, or in components of ``a`` with no anchor coupling.
+
+    ``a`` is block diagonal over the components of its graph, so these can be
+    set aside exactly and the rest treated alone.
+
+    Parameters
+    ----------
+    a : sparse matrix
+        ``K_ff`` or ``M_ff``.
+    fa : sparse matrix
+        ``K_fa`` or ``M_fa`` (same rows).
+
+    Returns
+    -------
+    numpy.ndarray
+        Boolean mask over the unknowns of ``a``.
+
+    Examples
+    --------
+    >>> a = sp.csr_matrix(np.array([[1.0, 0, 0], [0, 1, -1], [0, -1, 1]]))
+    >>> fa = sp.csr_matrix(np.array([[-1.0], [0], [0]]))
+    >>> unanchored(a, fa).tolist()
+    [False, True, True]
+    """
+    if a.shape[0] == 0:
+        return np.zeros(0, bool)
+    ncomp, comp = csgraph.connected_components(a != 0, directed=False)
+    coupled = np.diff(fa.tocsr().indptr) > 0
+    anchored = np.zeros(ncomp, bool)
+    anchored[np.unique(comp[coupled])] = True
+    return (a.diagonal() <= 0) | ~anchored[comp]
+
+
+@dataclass
+class Factorization:
+    """A sparse SPD factorization with its singularity indicators.
+
+    Attributes
+    ----------
+    lu : scipy.sparse.linalg.SuperLU or None
+        None when SuperLU failed (an exactly singular pivot).
+    min_pivot : float
+        Smallest ``|U_kk| / A_kk`` (Schur-complement diagonal over the
+        original diagonal); 0 when the factorization failed.
+    lambda_min : float
+        Smallest eigenvalue estimated by Lanczos on the inverse (0 on failure).
+    norm1 : float
+        ``||a||_1``, the scale the tolerances are relative to.
+    pivots : numpy.ndarray or None
+        ``|U_kk| / A_kk`` in elimination order (position ``k`` eliminates
+        unknown ``argsort(lu.perm_c)[k]``).
+    """
+
+    lu: object
+    min_pivot: float
+    lambda_min: float
+    norm1: float
+    pivots: np.ndarray | None = None
+
+    def suspect(self, rtol: float) -> bool:
+        """True when either indicator says ``a`` may be singular within ``rtol``."""
+        return self.lu is None or self.min_pivot <= rtol or self.lambda_min <= rtol * self.norm1
+
+
+def factor_spd(a: sp.spmatrix) -> Factorization:
+    """Factor a symmetric positive semidefinite matrix and test it for singularity.
+
+    Pivots of an unpivoted LDL^T are Schur-complement diagonals: a tiny one
+    relative to its diagonal entry flags a (near-)dependent unknown.  Lanczos
+    on the inverse catches near-singularity the pivots can hide.
+
+    Examples
+    --------
+    >>> f = factor_spd(sp.csc_matrix(np.array([[2.0, -1], [-1, 2]])))
+    >>> round(f.lambda_min, 12), f.suspect(1e-10)
+    (1.0, False)
+    """
+    a = a.tocsc()
+    diag = a.diagonal()
+    norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    try:
+        lu = spla.splu(a, permc_spec=ORDERING, diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError:
+        return Factorization(None, 0.0, 0.0, norm1)
+    pivots = np.abs(lu.U.diagonal()) / np.abs(diag[np.argsort(lu.perm_c)])  # perm_c: original -> position
+    return Factorization(lu, float(pivots.min()), lambda_min(a, lu), norm1, pivots)
+
+
+def lambda_min(a: sp.csc_matrix, lu) -> float:
+    """Smallest eigenvalue of an SPD matrix from its factorization (Lanczos on the inverse)."""
+    n = a.shape[0]
+    if n <= 2:
+        return float(np.linalg.eigvalsh(a.toarray())[0])  # at most 2 x 2
+    op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
+    v0 = np.random.default_rng(0).standard_normal(n)  # fixed seed: reproducible verdicts
+    try:
+        mu = spla.eigsh(op, k=1, which="LA", tol=1e-4, return_eigenvectors=False,
+                        v0=v0, maxiter=max(300, n))[0]
+    except spla.ArpackNoConvergence as exc:
+        mu = float(np.max(exc.eigenvalues)) if len(exc.eigenvalues) else np.inf
+    return float(1.0 / mu) if np.isfinite(mu) and mu > 0 else 0.0
