@@ -203,7 +203,7 @@ class Network:
         n = len(self.labels)
         if value is None:
             return [default] * n
-        if isinstance(value, str):
+        if isinstance(value, (str, bool, np.bool_)):
             return [value] * n
         if isinstance(value, Mapping):
             out = [default] * n

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 from ._utils.checks import choice
 from .constraints.displacement import DisplacementResult, displacement_constraints
+from .constraints.gravity import gravity_constraints
 from .constraints.tetrahedral import tetrahedral_constraints
 from .io import Problem
 from .measurements import Measurements, simulate
@@ -83,6 +84,8 @@ def build_system(problem: Problem, *, mode: str = "nullspace", kinds=None, gravi
     batches = list(problem.constraints) + (disp.batches if disp is not None else [])
     if have and "tetrahedral" in kinds and len(net.tetrahedra):
         batches.append(tetrahedral_constraints(meas))
+    if have and "gravity" in kinds and "gravity" in meas.tables:
+        batches += gravity_constraints(meas, **(gravity or {}))
     return meas, disp, ConstraintSystem(batches, net.n, labels=net.labels)
 
 

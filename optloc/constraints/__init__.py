@@ -2,6 +2,7 @@
 
 from .base import ConstraintBatch, LinearConstraint, constraints_from_dicts
 from .displacement import DisplacementResult, displacement_constraints
+from .gravity import gravity_alignment, gravity_constraints, xy_weights, z_weights
 from .tetrahedral import similar_tetrahedra, tetrahedral_blocks, tetrahedral_constraints
 
 __all__ = [
@@ -13,4 +14,8 @@ __all__ = [
     "tetrahedral_constraints",
     "similar_tetrahedra",
     "tetrahedral_blocks",
+    "gravity_constraints",
+    "gravity_alignment",
+    "xy_weights",
+    "z_weights",
 ]
