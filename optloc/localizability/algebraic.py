@@ -39,16 +39,21 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
-from .._utils.nullspace import DENSE_LIMIT, psd_nullspace
+from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
-__all__ = ["NullSpace", "rf_nullspace", "psd_null", "PIN_TOL"]
+__all__ = ["NullSpace", "rf_nullspace", "psd_null", "PIN_TOL", "DENSE_UNKNOWNS"]
 
 #: Unknowns whose pivot is below this fraction of their diagonal entry are
 #: pinned before refactoring (generous: over-pinning is exact, only costlier).
 PIN_TOL = 1e-6
+#: Up to this many unknowns the null space comes from a dense
+#: eigendecomposition (robust, and faster than pinning at this size).
+DENSE_UNKNOWNS = 500
+#: Eigenvalues within this factor of the threshold make the verdict borderline (a warning).
+BORDERLINE = 100.0
 #: Refactorizations before giving up (the null space is then flagged incomplete).
 MAX_ROUNDS = 8
 
@@ -95,6 +100,14 @@ class NullSpace:
     schur: dict | None = None
 
     @property
+    def borderline(self) -> bool:
+        """An eigenvalue within a factor :data:`BORDERLINE` of the threshold, on either side."""
+        thr = self.rtol * self.norm1
+        lo = self.stats.get("null_eigenvalue_max", 0.0) > thr / BORDERLINE
+        hi = self.lambda_min is not None and 0 < self.lambda_min <= BORDERLINE * thr
+        return bool(lo or hi)
+
+    @property
     def nullity(self) -> int:
         """Dimension of ``Null(R_f)``."""
         return sum(v.shape[1] for _, v in self.pieces) * (3 // self.block)
@@ -110,21 +123,32 @@ class NullSpace:
         return self.expected_rank - self.nullity
 
     def freedom(self, node_tol: float = NODE_TOL) -> np.ndarray:
-        """Per free node, the dimension of the null space's projection on its coordinates."""
-        out = np.zeros(self.free.size, np.int64)
+        """Per free node, the dimension of the null space's projection on its coordinates.
+
+        The rank of the node's ``3 x nullity`` block of the orthonormal basis,
+        counting singular values above ``node_tol`` (accumulated over pieces).
+        """
+        nf = self.free.size
+        if self.block == 1:  # M = K (x) I_3: a moved node moves in all three coordinates
+            w2 = np.zeros(nf)
+            for idx, v in self.pieces:
+                np.add.at(w2, idx, (v**2).sum(axis=1))
+            return np.where(w2 > node_tol**2, 3, 0).astype(np.int64)
+        gram = np.zeros((nf, 3, 3))
         for idx, v in self.pieces:
-            if self.block == 1:
-                out[idx[np.linalg.norm(v, axis=1) > node_tol]] = 3
-                continue
-            moved = np.linalg.norm(v, axis=1) > node_tol
-            for nd in np.unique(idx[moved] // 3):
-                s = np.linalg.svd(v[idx // 3 == nd], compute_uv=False)
-                out[nd] = max(out[nd], int((s > node_tol).sum()))
+            nodes, inv = np.unique(idx // 3, return_inverse=True)
+            w = np.zeros((nodes.size, 3, v.shape[1]))
+            w[inv, idx % 3] = v
+            gram[nodes] += w @ w.transpose(0, 2, 1)
+        out = np.zeros(nf, np.int64)
+        moved = np.flatnonzero(np.trace(gram, axis1=1, axis2=2) > node_tol**2)
+        if moved.size:
+            out[moved] = (np.linalg.eigvalsh(gram[moved]) > node_tol**2).sum(axis=1)
         return out
 
 
 def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
-                 dense_limit: int = DENSE_LIMIT, pin_tol: float = PIN_TOL) -> NullSpace:
+                 dense_limit: int = DENSE_UNKNOWNS, pin_tol: float = PIN_TOL) -> NullSpace:
     """Null space of ``R_f`` (the localizability verdict of Theorem 1).
 
     Parameters
@@ -165,11 +189,11 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
     norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
     stats: dict = {"unknowns": n_unk}
     if n_unk <= dense_limit:
-        _, v, complete = psd_nullspace(a, rtol)
+        w, v, complete = psd_nullspace(a, rtol)
+        stats["null_eigenvalue_max"] = float(w.max()) if w.size else 0.0
         pieces = [(np.arange(n_unk), v)] if v.shape[1] else []
         alive = np.arange(n_unk)
-        p = _qr_pins(v)
-        schur, ok = _schur(a, alive, p, rtol, norm1)
+        schur, ok = _schur(a, _qr_pins(v), rtol, norm1), True
         method = "dense"
     else:
         dead = unanchored(a, fa)
@@ -177,8 +201,8 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
         alive = np.flatnonzero(~dead)
         schur, ok, rounds = _pin_until_regular(a, alive, rtol, norm1, pin_tol)
         stats.update(dead_unknowns=int(dead.sum()), rounds=rounds, pinned=int(schur["P"].size))
-        if schur["V"].shape[1]:
-            pieces.append((alive, schur["V"]))
+        pieces += schur["pieces"]
+        stats["null_eigenvalue_max"] = schur["null_eigenvalue_max"]
         complete = ok
         method = "pinned"
     f = schur["factorization"]
@@ -187,7 +211,7 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
                      None if f is None else f.lambda_min, norm1, rtol, method, stats, schur)
 
 
-def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENSE_LIMIT,
+def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENSE_UNKNOWNS,
              pin_tol: float = PIN_TOL) -> tuple[np.ndarray, bool]:
     """Orthonormal null basis of a PSD sparse matrix: ``(vectors, complete)``.
 
@@ -209,9 +233,13 @@ def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENS
     empty = np.flatnonzero(a.diagonal() <= 0)  # untouched unknowns: exact null vectors
     alive = np.setdiff1d(np.arange(n), empty)
     schur, ok, _ = _pin_until_regular(a, alive, rtol, norm1, pin_tol)
-    v = np.zeros((n, empty.size + schur["V"].shape[1]))
+    k = sum(q.shape[1] for _, q in schur["pieces"])
+    v = np.zeros((n, empty.size + k))
     v[empty, np.arange(empty.size)] = 1.0
-    v[alive, empty.size:] = schur["V"]
+    col = empty.size
+    for idx, q in schur["pieces"]:
+        v[idx, col:col + q.shape[1]] = q
+        col += q.shape[1]
     return v, ok
 
 
@@ -248,19 +276,22 @@ def _dead_pieces(a, dead: np.ndarray, rtol: float, norm1: float) -> list:
 def _pin_until_regular(a, alive, rtol, norm1, pin_tol):
     sub = a[alive][:, alive].tocsc()
     p = np.zeros(0, np.int64)
+    ok = False
     for rounds in range(1, MAX_ROUNDS + 1):
         keep = np.setdiff1d(np.arange(alive.size), p)
-        f = _factor(sub[keep][:, keep], rtol, norm1)
-        if f.lu is not None and not _suspect(f, rtol, norm1):
+        f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
+        if f is None or not _suspect(f, rtol, norm1):
+            ok = True
             break
-        if f.lu is None:  # cannot happen after the shift in _factor; be safe
-            return _schur(sub, np.arange(alive.size), p, rtol, norm1, f, alive)[0], False, rounds
-        tiny = keep[np.argsort(f.lu.perm_c)[f.pivots <= pin_tol]]
-        if not tiny.size:  # lambda_min says singular, pivots do not: pin the smallest pivots
-            tiny = keep[np.argsort(f.lu.perm_c)[np.argsort(f.pivots)[:8]]]
+        if rounds == MAX_ROUNDS:
+            break
+        where = np.argsort(f.lu.perm_c)  # elimination position -> unknown
+        tiny = keep[where[f.pivots <= pin_tol]]
+        if not tiny.size:  # lambda_min says singular, the pivots do not: pin the smallest ones
+            tiny = keep[where[np.argsort(f.pivots)[:8]]]
         p = np.union1d(p, tiny)
-    schur, ok = _schur(sub, np.arange(alive.size), p, rtol, norm1, f, alive)
-    return schur, ok and not _suspect(f, rtol, norm1), rounds
+    schur = _schur(sub, p, rtol, norm1, f, alive)
+    return schur, ok, rounds
 
 
 def _factor(m, rtol, norm1) -> Factorization:
@@ -274,24 +305,53 @@ def _suspect(f: Factorization, rtol: float, norm1: float) -> bool:
     return f.lu is None or f.min_pivot <= rtol or f.lambda_min <= rtol * norm1
 
 
-def _schur(a, alive, p, rtol, norm1, f=None, index=None):
-    """Null space of ``a[alive][:, alive]`` from pins ``p`` by the Schur complement."""
-    index = alive if index is None else index
-    sub = a[alive][:, alive].tocsc() if index is alive else a
-    s = np.setdiff1d(np.arange(alive.size), p)
-    if f is None:
-        f = factor_spd(sub[s][:, s]) if s.size else None
-    ok = True
-    if p.size:
-        a_sp = sub[s][:, p].toarray()  # |S| x |P|, |P| = a few per null direction
-        y = f.lu.solve(a_sp) if s.size else np.zeros((0, p.size))
-        sc = sub[p][:, p].toarray() - a_sp.T @ y
-        gram = np.eye(p.size) + y.T @ y
-        w, c = la.eigh((sc + sc.T) / 2, gram)  # Rayleigh quotients of (-Y c, c)
-        null = w <= rtol * norm1
-        c = c[:, null]
-        v = np.zeros((alive.size, c.shape[1]))
-        v[s], v[p] = -y @ c, c  # orthonormal: c^T (I + Y^T Y) c = I
-    else:
-        y, sc, v = None, None, np.zeros((alive.size, 0))
-    return {"alive": index, "S": s, "P": p, "factorization": f, "Y": y, "Sc": sc, "V": v}, ok
+#: Entries of unit null vectors below this are dropped (exact null vectors of
+#: local defects are zero off their support up to rounding).
+SUPPORT_TOL = 1e-14
+#: Right-hand sides per block solve (bounds the dense work arrays to |S| x CHUNK).
+CHUNK = 128
+
+
+def _schur(sub, p, rtol, norm1, f=None, index=None):
+    """Null space of ``sub`` (PSD) from pins ``p``: ``{(-A_SS^{-1} A_SP c, c) : Sc c = 0}``.
+
+    ``Sc = A_PP - A_PS A_SS^{-1} A_SP`` and ``G = I + Y^T Y`` (``Y = A_SS^{-1}
+    A_SP``) are accumulated a block of columns at a time, so only
+    ``|S| x CHUNK`` dense arrays are ever formed; the generalized problem
+    ``Sc c = lambda G c`` gives the exact Rayleigh quotients of the candidate
+    null vectors, which are orthonormal (``c^T G c = 1``).
+    """
+    n = sub.shape[0]
+    index = np.arange(n) if index is None else index
+    s = np.setdiff1d(np.arange(n), p)
+    if f is None and s.size:
+        f = factor_spd(sub[s][:, s])
+    out = {"alive": index, "S": s, "P": p, "factorization": f, "Sc": None, "pieces": [],
+           "null_eigenvalue_max": 0.0}
+    if not p.size:
+        return out
+    a_sp = sub[s][:, p].tocsc()
+    sc = sub[p][:, p].toarray()
+    gram = np.eye(p.size)
+    for lo in range(0, p.size, CHUNK):
+        ch = slice(lo, min(lo + CHUNK, p.size))
+        if not s.size:
+            break
+        y = f.lu.solve(a_sp[:, ch].toarray())
+        sc[:, ch] -= (a_sp.T @ y)
+        gram[:, ch] += a_sp.T @ f.lu.solve(y)  # Y^T y = A_PS A_SS^{-1} y
+    sc, gram = (sc + sc.T) / 2, (gram + gram.T) / 2
+    w, c = la.eigh(sc, gram)
+    c = c[:, w <= rtol * norm1]
+    out["null_eigenvalue_max"] = float(w[w <= rtol * norm1].max()) if c.shape[1] else 0.0
+    pieces = []
+    for lo in range(0, c.shape[1], CHUNK):  # null vectors a block at a time, stored on their support
+        ch = slice(lo, min(lo + CHUNK, c.shape[1]))
+        v = np.zeros((n, ch.stop - lo))
+        v[p] = c[:, ch]
+        if s.size:
+            v[s] = -f.lu.solve(a_sp @ c[:, ch])
+        rows = np.flatnonzero(np.abs(v).max(axis=1) > SUPPORT_TOL)
+        pieces.append((index[rows], v[rows]))
+    out.update(Sc=sc, pieces=pieces)
+    return out

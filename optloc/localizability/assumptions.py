@@ -143,16 +143,30 @@ def chen2022_problem1(network, system) -> TestResult:
                       [network.labels[v] for v in bad])
 
 
-def degree_conditions(network) -> TestResult:
-    """Free nodes below each method's degree: fang2020 4 (3 coplanar), chen2022 3, wu 2 in-neighbours."""
+def degree_conditions(network, system=None) -> TestResult:
+    """Free nodes below the degree their constraint kinds need.
+
+    fang2020 displacement constraints need four neighbours (three with the
+    coplanar relaxation), chen2022 tetrahedra three, wu gravity constraints two
+    in-neighbours; a node is at fault below the smallest requirement among the
+    kinds present in ``system`` (all displacement when no system is given).
+    """
     deg = network.degree()[network.free]
-    figs = {"min_degree": int(deg.min()) if deg.size else 0,
+    need = []
+    if system is None or any(b.is_scalar for b in system.batches):
+        need.append(4)
+    if system is not None and any(b.source.startswith("tetrahedral") for b in system.batches):
+        need.append(3)
+    if system is not None and any(b.source.startswith("gravity") for b in system.batches):
+        need.append(2)
+    req = min(need) if need else 4
+    figs = {"min_degree": int(deg.min()) if deg.size else 0, "required": req,
             "below_4_fang2020": int((deg < 4).sum()), "below_3_chen2022": int((deg < 3).sum()),
             "below_2_wu": int((deg < 2).sum())}
-    bad = network.free[deg < 4]
+    bad = network.free[deg < req]
     return TestResult("degree_conditions", not bad.size, figs,
                       "fang2020 Assumption 1; chen2022 Remark 2; wu Theorem 1 (NS-2)",
-                      "" if not bad.size else "free nodes with fewer than four measured neighbours",
+                      "" if not bad.size else f"free nodes with fewer than {req} measured neighbours",
                       [network.labels[v] for v in bad.tolist()])
 
 
@@ -166,6 +180,6 @@ def all_assumptions(network, system) -> dict:
     r = chen2022_problem1(network, system)
     if r.passed is not None:
         out[r.name] = r
-    r = degree_conditions(network)
+    r = degree_conditions(network, system)
     out[r.name] = r
     return out

@@ -9,19 +9,19 @@ move are located exactly even when others cannot be.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
 import scipy.linalg as la
 
 from .._utils.checks import as_float_array, check_finite
-from .._utils.nullspace import DENSE_LIMIT
-from ..exceptions import InputError, SolverError
+from ..exceptions import IllConditionedWarning, InputError, SolverError
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..solvers.result import OPTIMAL, PARTIAL, Solution
 from ..system import ConstraintSystem
 from . import reachability, theorems
-from .algebraic import NullSpace, rf_nullspace
+from .algebraic import BORDERLINE, DENSE_UNKNOWNS, NullSpace, rf_nullspace
 from .report import VERDICT_NO, LocalizabilityReport, TestResult
 
 __all__ = ["check_localizability", "localize_partial", "TESTS", "DEFAULT_TESTS"]
@@ -42,7 +42,7 @@ def check_localizability(
     network=None,
     triangles=None,
     solve: bool = False,
-    dense_limit: int = DENSE_LIMIT,
+    dense_limit: int = DENSE_UNKNOWNS,
 ) -> LocalizabilityReport:
     """Can the free nodes be located by these constraints, and if not, which cannot?
 
@@ -116,6 +116,11 @@ def check_localizability(
     t0 = time.perf_counter()
     ns = rf_nullspace(system, mask, rtol=rtol, dense_limit=dense_limit)
     rank_time = time.perf_counter() - t0
+    if ns.borderline:
+        warnings.warn(f"rank decision of M_ff is borderline: an eigenvalue lies within a factor "
+                      f"{BORDERLINE:g} of the threshold {rtol:g} * ||M_ff||_1 (lambda_min/||M_ff||_1 = "
+                      f"{(ns.lambda_min or 0.0) / max(ns.norm1, 1e-300):.2e}); the verdict may change with "
+                      f"the tolerance", IllConditionedWarning, stacklevel=2)
     freedom = ns.freedom(ntol)
     bad = np.flatnonzero(freedom > 0)
     lab_bad = [labels[ns.free[b]] for b in bad]
@@ -213,7 +218,8 @@ def _solve(system, ns: NullSpace, pa: np.ndarray, freedom: np.ndarray) -> Soluti
         bl = b[alive]
         xa = np.zeros_like(bl)
         if p.size:  # Schur complement on the pins, minimum-norm along the null directions
-            rhs = bl[p] - sch["Y"].T @ bl[s]
+            a_sp = a[s][:, p]
+            rhs = bl[p] - a_sp.T @ f.lu.solve(bl[s]) if s.size else bl[p]
             xa[p] = la.pinvh((sch["Sc"] + sch["Sc"].T) / 2, atol=ns.rtol * max(ns.norm1, 1e-300)) @ rhs
         if s.size:
             r = bl[s] - a[s][:, p] @ xa[p]
