@@ -86,6 +86,7 @@ def build_system(problem: Problem, *, mode: str = "nullspace", kinds=None, gravi
         batches.append(tetrahedral_constraints(meas))
     if have and "gravity" in kinds and "gravity" in meas.tables:
         batches += gravity_constraints(meas, **(gravity or {}))
+    batches = [b for b in batches if b.m]  # an empty batch does not pass ConstraintSystem's validation
     return meas, disp, ConstraintSystem(batches, net.n, labels=net.labels)
 
 

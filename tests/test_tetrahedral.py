@@ -246,3 +246,9 @@ def test_coplanar_tetrahedron():
                   tetrahedra=[[0, 1, 2, 3]], seed=0)
     with pytest.raises(DegenerateNeighbourhoodError, match=r"tetrahedra\[0\].*coplanar"):
         tetrahedral_constraints(simulate(net, seed=0))
+    assert tetrahedral_constraints(simulate(net, seed=0), degenerate="skip").m == 0
+    flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]])  # one horizontal plane: Rank(S) < 3
+    net = Network(flat, [], anchors=[0, 1], sensors="angle", knows_z=[True, False, False, False],
+                  tetrahedra=[[0, 1, 2, 3]], seed=0)
+    with pytest.raises(DegenerateNeighbourhoodError, match=r"tetrahedra\[0\].*coplanar"):
+        tetrahedral_constraints(simulate(net, seed=0))

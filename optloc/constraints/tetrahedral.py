@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._utils.checks import choice
 from ..exceptions import DegenerateNeighbourhoodError, InputError, MeasurementError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
@@ -151,15 +152,20 @@ def tetrahedral_blocks(q, *, tol: float = DEGENERACY_TOL) -> np.ndarray:
     >>> blocks.shape, bool(np.allclose(np.einsum("mkrc,mkc->mr", blocks, q + 5.0), 0))
     ((1, 4, 6, 3), True)
     """
-    s = s_matrix(q)
-    basis, mask = null_space_batch(s, tol)
-    bad = np.flatnonzero(mask.sum(axis=1) != 6)
-    if bad.size:
-        raise DegenerateNeighbourhoodError(
-            f"tetrahedron {int(bad[0])}: Rank(S) < 3 (the vertices are on the Z line or in one horizontal plane)")
+    blocks, bad = _blocks(q, tol)
+    if bad.any():
+        raise DegenerateNeighbourhoodError(f"tetrahedron {int(np.argmax(bad))}: Rank(S) < 3 (the vertices are "
+                                           f"on the Z line or in one horizontal plane)")
+    return blocks
+
+
+def _blocks(q, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Blocks of (19) and the mask of tetrahedra with ``Rank(S) < 3`` (their blocks are meaningless)."""
+    basis, mask = null_space_batch(s_matrix(q), tol)
+    bad = mask.sum(axis=1) != 6
     null = np.transpose(basis[:, :, 3:], (0, 2, 1)).reshape(-1, 6, 3, 3)  # (m, 6 rows, vertex 2..4, 3)
     bcd = np.transpose(null, (0, 2, 1, 3))
-    return np.concatenate([-bcd.sum(axis=1, keepdims=True), bcd], axis=1)
+    return np.concatenate([-bcd.sum(axis=1, keepdims=True), bcd], axis=1), bad
 
 
 def _angles(value, name: str, width: int) -> np.ndarray:
@@ -172,7 +178,11 @@ def _angles(value, name: str, width: int) -> np.ndarray:
 
 
 def tetrahedral_constraints(
-    measurements: Measurements, *, tol: float = DEGENERACY_TOL, zline_tol: float = ZLINE_TOL
+    measurements: Measurements,
+    *,
+    tol: float = DEGENERACY_TOL,
+    zline_tol: float = ZLINE_TOL,
+    degenerate: str = "raise",
 ) -> ConstraintBatch:
     """One angle-induced constraint per tetrahedron of the network (Algorithm 1).
 
@@ -195,6 +205,9 @@ def tetrahedral_constraints(
         rank tolerance of ``S``) below which a tetrahedron is coplanar.
     zline_tol : float
         See above.
+    degenerate : {"raise", "skip"}
+        What to do with a coplanar tetrahedron: raise, or leave it out (its
+        index is then missing from the batch; compare ``owner`` and nodes).
 
     Returns
     -------
@@ -227,10 +240,11 @@ def tetrahedral_constraints(
     """
     if not (0 < tol < 1) or not (0 < zline_tol < 1):
         raise InputError(f"tol, zline_tol: expected values in (0, 1), got {tol!r}, {zline_tol!r}")
+    choice(degenerate, "degenerate", ("raise", "skip"))
     net = measurements.network
     tet = net.tetrahedra
     if not len(tet):
-        return ConstraintBatch(np.empty((0, 4), np.int64), blocks=np.empty((0, 4, 6, 3)), source="tetrahedral")
+        return _empty()
     look = _Lookups(measurements)
     rows = np.arange(len(tet))
 
@@ -246,9 +260,9 @@ def tetrahedral_constraints(
                                                           f"{net.labels[others[t, c]]!r}")
     sz = np.sin(za)
     pick = np.where(sz[:, 0] >= zline_tol, 0, np.argmax(sz, axis=1))
-    flat = np.flatnonzero(sz[rows, pick] < zline_tol)
-    if flat.size:
-        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(flat[0])}]: all vertices lie on the Z line "
+    flat = sz[rows, pick] < zline_tol
+    if flat.any() and degenerate == "raise":
+        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(np.argmax(flat))}]: all vertices lie on the Z line "
                                            f"through the Z-aware node (coplanar tetrahedron)")
     order = np.array([[0, 1, 2], [1, 0, 2], [2, 0, 1]])[pick]
     others = np.take_along_axis(others, order, 1)
@@ -269,19 +283,28 @@ def tetrahedral_constraints(
     need(np.stack([l3, l4], 1), lambda t, c: f"an angle at a second vertex of triangle "
                                              f"({net.labels[v1[t]]!r}, {net.labels[others[t, 0]]!r}, "
                                              f"{net.labels[others[t, c + 1]]!r}) (law of sines)")
-    gram_det = _gram_det(np.cos(at1))
-    flat = np.flatnonzero(np.sqrt(np.clip(gram_det, 0, None)) < tol)
-    if flat.size:
-        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(flat[0])}] (nodes "
-                                           f"{[net.labels[v] for v in tet[flat[0]]]}): the four nodes are coplanar")
+    flat |= np.sqrt(np.clip(_gram_det(np.cos(at1)), 0, None)) < tol
+    if flat.any() and degenerate == "raise":
+        t = int(np.argmax(flat))
+        raise DegenerateNeighbourhoodError(f"tetrahedra[{t}] (nodes {[net.labels[v] for v in tet[t]]}): "
+                                           f"the four nodes are coplanar")
+    keep = np.flatnonzero(~flat)
+    v1, others, za, at1, orient, l3, l4 = (x[keep] for x in (v1, others, za, at1, orient, l3, l4))
     q = similar_tetrahedra(za, at1, np.stack([l3, l4], 1), orient[:, 0])
-    try:
-        blocks = tetrahedral_blocks(q, tol=tol)
-    except DegenerateNeighbourhoodError as exc:
-        t = int(str(exc).split()[1].rstrip(":"))
-        raise DegenerateNeighbourhoodError(f"tetrahedra[{t}]: {str(exc).split(': ', 1)[1]}") from None
-    nodes = np.concatenate([v1[:, None], others], axis=1)
-    return ConstraintBatch(nodes, blocks=blocks, source="tetrahedral", owner=v1)
+    blocks, bad = _blocks(q, tol)
+    if bad.any() and degenerate == "raise":
+        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(keep[np.argmax(bad)])}]: Rank(S) < 3 (coplanar "
+                                           f"tetrahedron: the vertices are in one horizontal plane)")
+    nodes = np.concatenate([v1[:, None], others], axis=1)[~bad]
+    if not len(nodes):
+        return _empty()
+    return ConstraintBatch(nodes, blocks=blocks[~bad], source="tetrahedral", owner=v1[~bad])
+
+
+def _empty() -> ConstraintBatch:
+    # check=False: ConstraintBatch.validate cannot reshape an empty block array
+    return ConstraintBatch(np.empty((0, 4), np.int64), blocks=np.empty((0, 4, 6, 3)), source="tetrahedral",
+                           check=False)
 
 
 def _sine_rule(ang1: np.ndarray, ang_a: np.ndarray, ang_b: np.ndarray) -> np.ndarray:
