@@ -17,6 +17,9 @@ chen2022_fig2.json  Fig. 2 / section VI of chen2022-angle-tetrahedra: anchors 1,
                     free nodes 3-6 at the printed coordinates with the printed
                     initial estimates, tetrahedra 6134, 6345, 6234 (node 6 knows Z);
                     free nodes measure angles, the anchors nothing.
+wu_gravity_20.json  directed, 3 anchors + 20 free nodes in [0, 10]^3 (seed 20); each free
+                    node measures two earlier nodes (2-reachable from the anchors) and two
+                    random others by relative position, and the gravity direction.
 """
 
 from __future__ import annotations
@@ -107,8 +110,26 @@ def chen2022_fig2() -> dict:
             "noise": {}, "seed": 6}
 
 
+def wu_gravity_20() -> dict:
+    rng = np.random.default_rng(20)
+    n_anchors, n = 3, 23
+    p = rng.uniform(0, 10, (n, 3))
+    edges = []
+    for t in range(n_anchors, n):
+        edges += [(int(j), t) for j in rng.choice(t, 2, replace=False)]
+        edges += [(int(j), t) for j in rng.choice(n, 2, replace=False) if j != t]
+    net = Network(p, edges, anchors=np.arange(n) < n_anchors, directed=True,
+                  sensors=[None] * n_anchors + ["relative_position"] * (n - n_anchors),
+                  knows_gravity=np.arange(n) >= n_anchors, frames=random_rotations(n, rng))
+    doc = problem_to_dict(Problem(net, seed=21, name="wu gravity, directed, 20 free nodes"),
+                          include_measurements=False)
+    doc["description"] = ("Gravity-projected relative positions (wu-gravity-relative-position) on a random "
+                          "2-reachable directed network; see problems/make_problems.py.")
+    return doc
+
+
 if __name__ == "__main__":
     for name, doc in [("fang2020_fig4", fig4()), ("fang2020_fig5", fig5()), ("random_mixed_100", random100()),
-                      ("chen2022_fig2", chen2022_fig2())]:
+                      ("chen2022_fig2", chen2022_fig2()), ("wu_gravity_20", wu_gravity_20())]:
         (HERE / f"{name}.json").write_text(json.dumps(doc, indent=1) + "\n")
         print("wrote", name)

@@ -232,3 +232,18 @@ def test_bad_gravity_records_and_options():
         gravity_constraints(meas, variances=np.r_[np.ones(net.n - 1), -1.0])
     with pytest.raises(InputError, match="zero gravity vector"):
         gravity_alignment([[0.0, 0, 0]])
+
+
+def test_bundled_gravity_problem():
+    from pathlib import Path
+
+    from optloc import load_problem, localize
+
+    prob = load_problem(Path(__file__).resolve().parent.parent / "problems" / "wu_gravity_20.json")
+    assert prob.network.directed and prob.network.knows_gravity.sum() == 20
+    loc = localize(prob)
+    assert {b.source for b in loc.system.batches} >= {"gravity_xy", "gravity_z"}
+    np.testing.assert_allclose(loc.solution.positions, prob.network.positions, atol=1e-9)
+    only = localize(prob, kinds=["gravity"], gravity={"weights": "paper"})
+    assert {b.source for b in only.system.batches} == {"gravity_xy", "gravity_z"}
+    np.testing.assert_allclose(only.solution.positions, prob.network.positions, atol=1e-9)
