@@ -79,6 +79,10 @@ def test_example1_same_row_space_and_rank_f():
     q = similar_tetrahedra(*[[v] for v in angles_of(EX1_P)])
     ours = tetrahedral_blocks(q)[0]
     np.testing.assert_allclose(np.einsum("krc,kc->r", ours, EX1_P), 0, atol=1e-12)
+    # rows 1, 2, 4, 5 act on x, y only and rows 3, 6 on z only, like the printed blocks
+    assert not ours[:, [2, 5], :2].any() and not ours[:, [0, 1, 3, 4], 2].any()
+    for m in (EX1_A, EX1_B, EX1_C, EX1_D):
+        assert not m[[2, 5], :2].any() and not m[[0, 1, 3, 4], 2].any()
     n_ours = np.hstack(ours[1:])  # [B C D], orthonormal rows
     np.testing.assert_allclose(n_ours @ n_ours.T, np.eye(6), atol=1e-12)
     n_printed = np.hstack([EX1_B, EX1_C, EX1_D])

@@ -134,7 +134,8 @@ def tetrahedral_blocks(q, *, tol: float = DEGENERACY_TOL) -> np.ndarray:
     -------
     numpy.ndarray
         ``(m, 4, 6, 3)``; rows of ``[B, C, D]`` are an orthonormal basis of
-        ``Null(S)``, and ``A = -(B + C + D)``.
+        ``Null(S)`` (rows 1, 2, 4, 5 horizontal, rows 3, 6 vertical, as
+        printed in Example 1), and ``A = -(B + C + D)``.
 
     Raises
     ------
@@ -160,11 +161,23 @@ def tetrahedral_blocks(q, *, tol: float = DEGENERACY_TOL) -> np.ndarray:
 
 
 def _blocks(q, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Blocks of (19) and the mask of tetrahedra with ``Rank(S) < 3`` (their blocks are meaningless)."""
-    basis, mask = null_space_batch(s_matrix(q), tol)
-    bad = mask.sum(axis=1) != 6
-    null = np.transpose(basis[:, :, 3:], (0, 2, 1)).reshape(-1, 6, 3, 3)  # (m, 6 rows, vertex 2..4, 3)
-    bcd = np.transpose(null, (0, 2, 1, 3))
+    """Blocks of (19) and the mask of tetrahedra with ``Rank(S) < 3`` (their blocks are meaningless).
+
+    ``S`` splits into its x-y rows (on the x, y columns) and its z row (on the
+    z columns), so ``Null(S)`` is the direct sum of a 4-dimensional x-y part
+    and a 2-dimensional z part; taking their bases separately keeps every
+    row either horizontal or vertical, as in the printed Example 1, and lets
+    ``M`` decouple into x-y and z.
+    """
+    s = s_matrix(q)
+    xy, z = np.array([0, 1, 3, 4, 6, 7]), np.array([2, 5, 8])
+    b_xy, m_xy = null_space_batch(s[:, :2][:, :, xy], tol)
+    b_z, m_z = null_space_batch(s[:, 2:][:, :, z], tol)
+    bad = (m_xy.sum(axis=1) != 4) | (m_z.sum(axis=1) != 2)
+    null = np.zeros((len(s), 6, 9))
+    null[:, np.array([0, 1, 3, 4])[:, None], xy] = np.transpose(b_xy[:, :, 2:], (0, 2, 1))
+    null[:, np.array([2, 5])[:, None], z] = np.transpose(b_z[:, :, 1:], (0, 2, 1))
+    bcd = np.transpose(null.reshape(-1, 6, 3, 3), (0, 2, 1, 3))  # (m, vertex 2..4, 6 rows, 3)
     return np.concatenate([-bcd.sum(axis=1, keepdims=True), bcd], axis=1), bad
 
 
