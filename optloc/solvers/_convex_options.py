@@ -1,9 +1,11 @@
 """Input checks and vectorized cvxpy constraints for :func:`~optloc.solvers.convex.formulate`.
 
-Every user option becomes one sparse matrix acting on ``vec(X)``, the
-column-major (coordinate-major) vector of the ``(n, 3)`` position variable
-``X``: entry ``c * n + i`` is coordinate ``c`` of node ``i``.  No option adds a
-Python loop over nodes or constraints to the cvxpy expression tree.
+Every linear option becomes one sparse matrix ``L`` acting on ``vec(P)``, the
+column-major (coordinate-major) vector of the ``(n, 3)`` positions: entry
+``c * n + i`` is coordinate ``c`` of node ``i``.  ``lin(L)`` (given by the
+formulation) turns it into ``L vec(P)`` as an affine expression of the
+variable, so no option adds a Python loop over nodes or constraints to the
+cvxpy expression tree.
 """
 
 from __future__ import annotations
@@ -90,11 +92,11 @@ def _broadcast_nodes(value, name: str, n: int) -> np.ndarray:
         raise InputError(f"{name}: expected a scalar, shape (3,) or ({n}, 3), got {arr.shape}") from None
 
 
-def bounds_constraints(bounds, x: cp.Variable, movable: np.ndarray) -> list:
-    """``lower <= X[i] <= upper`` for the movable nodes; ``+-inf`` means no bound."""
+def bounds_constraints(bounds, lin, movable: np.ndarray) -> list:
+    """``lower <= P[i] <= upper`` for the movable nodes; ``+-inf`` means no bound."""
     if bounds is None:
         return []
-    n = x.shape[0]
+    n = movable.size
     if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
         raise InputError(f"bounds: expected a pair (lower, upper), got {bounds!r:.80}")
     lo = _broadcast_nodes(bounds[0], "bounds lower", n)
@@ -112,15 +114,15 @@ def bounds_constraints(bounds, x: cp.Variable, movable: np.ndarray) -> list:
         i, c = np.nonzero(mask)
         if i.size:
             s = _selector(i.size, c * n + i, 3 * n, np.full(i.size, sign))
-            out.append(s @ vec(x) >= sign * arr[i, c])
+            out.append(lin(s) >= sign * arr[i, c])
     return out
 
 
-def known_constraints(known, x: cp.Variable, movable: np.ndarray) -> list:
-    """``X[i, c] == value`` for every finite entry of ``known`` on a movable node."""
+def known_constraints(known, lin, movable: np.ndarray) -> list:
+    """``P[i, c] == value`` for every finite entry of ``known`` on a movable node."""
     if known is None:
         return []
-    n = x.shape[0]
+    n = movable.size
     if isinstance(known, Mapping):
         arr = np.full((n, 3), np.nan)
         for node, row in known.items():
@@ -134,14 +136,14 @@ def known_constraints(known, x: cp.Variable, movable: np.ndarray) -> list:
     i, c = np.nonzero(np.isfinite(arr) & movable[:, None])
     if not i.size:
         return []
-    return [_selector(i.size, c * n + i, 3 * n) @ vec(x) == arr[i, c]]
+    return [lin(_selector(i.size, c * n + i, 3 * n)) == arr[i, c]]
 
 
-def plane_constraints(planes, x: cp.Variable) -> list:
-    """``normal . X[i] == offset`` for every node of every ``(nodes, normal, offset)``."""
+def plane_constraints(planes, lin, movable: np.ndarray) -> list:
+    """``normal . P[i] == offset`` for every movable node of every ``(nodes, normal, offset)``."""
     if not planes:
         return []
-    n = x.shape[0]
+    n = movable.size
     rows, cols, vals, rhs = [], [], [], []
     for k, item in enumerate(planes):
         try:
@@ -154,21 +156,24 @@ def plane_constraints(planes, x: cp.Variable) -> list:
         normal = as_float_array(normal, f"planes[{k}] normal", (3,))
         if not np.isfinite(normal).all() or not np.any(normal) or not np.isfinite(offset):
             raise InputError(f"planes[{k}]: expected a finite non-zero normal and a finite offset")
+        nodes = nodes[movable[nodes]]
         r0 = sum(len(r) for r in rhs)
         rows.append(np.repeat(r0 + np.arange(nodes.size), 3))
         cols.append((np.arange(3)[None, :] * n + nodes[:, None]).ravel())
         vals.append(np.tile(normal, nodes.size))
         rhs.append(np.full(nodes.size, float(offset)))
     b = np.concatenate(rhs)
+    if not b.size:
+        return []
     a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(b.size, 3 * n))
-    return [a @ vec(x) == b]
+    return [lin(a) == b]
 
 
-def range_constraints(range_limits, x: cp.Variable) -> list:
-    """Second-order cones ``||X[i] - X[j]|| <= r`` for rows ``(i, j, r)``."""
+def range_constraints(range_limits, positions: cp.Expression) -> list:
+    """Second-order cones ``||P[i] - P[j]|| <= r`` for rows ``(i, j, r)``."""
     if range_limits is None or len(range_limits) == 0:
         return []
-    n = x.shape[0]
+    n = positions.shape[0]
     arr = as_float_array(range_limits, "range_limits", (-1, 3))
     ij = arr[:, :2]
     if not np.isfinite(arr).all() or (ij != np.round(ij)).any() or (ij < 0).any() or (ij >= n).any():
@@ -179,4 +184,4 @@ def range_constraints(range_limits, x: cp.Variable) -> list:
         raise InputError(f"range_limits[{int(bad[0])}]: expected two distinct nodes and r > 0, got {arr[bad[0]].tolist()}")
     k = i.size
     d = sp.csr_matrix((np.r_[np.ones(k), -np.ones(k)], (np.r_[np.arange(k), np.arange(k)], np.r_[i, j])), shape=(k, n))
-    return [cp.norm(d @ x, 2, axis=1) <= arr[:, 2]]
+    return [cp.norm(d @ positions, 2, axis=1) <= arr[:, 2]]

@@ -2,27 +2,34 @@
 
 :func:`formulate` turns a :class:`~optloc.system.ConstraintSystem` into
 
-    minimize    loss(W^(1/2) R vec(X)) + sum_s ||X_s - a_s||^2 / sigma_s^2 + user penalties
-    subject to  X_a = a (hard anchors), bounds, known coordinates, planes,
+    minimize    loss(W^(1/2) R vec(P)) + sum_s ||P_s - a_s||^2 / sigma_s^2 + user penalties
+    subject to  P_a = a (hard anchors), bounds, known coordinates, planes,
                 range limits (second-order cones), user constraints
 
-over one cvxpy ``Variable`` ``X`` of shape ``(n, 3)`` holding every node
-(anchors too, fixed by equalities as in (35)), so a user constraint on
-``formulation.positions`` reads like the mathematics.
+The hard-anchor equalities of (35) are substituted, not posed: the cvxpy
+``Variable`` :attr:`Formulation.variable` holds the free nodes and soft
+anchors only, and :attr:`Formulation.positions` is the affine ``(n, 3)``
+expression of every node (anchor rows constant), on which user constraints
+read like the mathematics (``f.positions[4, 2] <= 10``).  Posing the
+equalities instead was measured 15x (OSQP) to 100x (SCS) slower at 10^3
+free nodes, and SCS did not reach its tolerance at all.
 
 Two equivalent objectives are built from the sparse ``R`` with one sparse
 matrix-vector product each, never a loop over constraints:
 
-* ``"quad"``: ``vec(X)^T M_w vec(X)`` with ``M_w = R^T W R`` (assembled once by
-  SciPy).  Small (``3 n`` unknowns), the fastest by far for Clarabel
-  (0.05 s against 0.4 s at 10^3 free nodes, see ``benchmarks/RESULTS.md``).
-* ``"residual"``: ``sum_squares(W^(1/2) R vec(X))`` (cvxpy introduces the
+* ``"quad"``: ``y^T M_w y + 2 q^T y + c`` with ``M_w`` the movable block of
+  ``R^T W R`` (assembled once by SciPy).  Small (``3 n_f`` unknowns), the
+  fastest by far for Clarabel (0.5 s against 13-19 s for the residual form at
+  10^4 free nodes, see ``benchmarks/RESULTS.md``).
+* ``"residual"``: ``sum_squares(W^(1/2) R vec(P))`` (cvxpy introduces the
   residual vector).  Conditioned like ``R`` rather than ``R^T R``, which the
-  first-order solvers OSQP and SCS need to reach 1e-6 agreement; the Huber
-  and L1 losses exist only in this form.
+  first-order solvers OSQP and SCS need to reach 1e-6 agreement (OSQP on the
+  quad form stopped at 1e-4 at 10^4); the Huber and L1 losses exist only in
+  this form.
 
 :meth:`Formulation.solve` picks the form that suits the solver (see
 :data:`SOLVER_FORMS`); :attr:`Formulation.problem` is the one for Clarabel.
+Both have the same objective value, ``||W^(1/2) R p||^2`` plus penalties.
 """
 
 from __future__ import annotations
@@ -57,17 +64,19 @@ class Formulation:
 
     Attributes
     ----------
-    positions : cvxpy.Variable
-        ``(n, 3)`` positions of every node (row ``i`` is node ``i``).
-    anchor_constraints : list of cvxpy.Constraint
-        ``X_a == a`` for the hard anchors (their duals are the anchor forces).
+    positions : cvxpy.Expression
+        ``(n, 3)`` positions of every node (row ``i`` is node ``i``; hard
+        anchor rows are constants).
+    variable : cvxpy.Variable
+        ``(n_m, 3)`` positions of the movable nodes :attr:`movable` (free
+        nodes and soft anchors, increasing).
     constraints : list of cvxpy.Constraint
-        Every constraint of the problem (anchors, options, user additions).
+        Every constraint of the problem (options, user additions).
     penalties : list of cvxpy.Expression
         Terms added to the loss (soft anchors, user additions).
     loss, huber_threshold : str, float or None
         The loss on the whitened constraint residuals.
-    free, hard_anchors, soft_anchors : numpy.ndarray
+    free, hard_anchors, soft_anchors, movable : numpy.ndarray
         Node indices.
     reference : Solution or None
         The closed-form least-squares solution computed by the localizability check.
@@ -75,21 +84,40 @@ class Formulation:
         Seconds spent in :func:`formulate`.
     """
 
-    def __init__(self, system, x, rw_cm, loss, huber_threshold, free, hard, soft, anchor_positions):
+    def __init__(self, system, rw_cm, loss, free, hard, soft, anchor_positions):
+        n = system.n
         self.system = system
-        self.positions = x
         self.loss = loss
-        self.huber_threshold = huber_threshold
+        self.huber_threshold: float | None = None
         self.free, self.hard_anchors, self.soft_anchors = free, hard, soft
         self.anchor_positions = anchor_positions  # (n, 3), NaN off the anchors
-        self.anchor_constraints: list = []
+        movable = np.ones(n, bool)
+        movable[hard] = False
+        self.movable = np.flatnonzero(movable)
+        if not self.movable.size:
+            raise InputError("anchors: every node is a hard anchor; there is nothing to locate")
+        self.variable = cp.Variable((self.movable.size, 3), name="positions")
+        fixed = np.zeros((n, 3))
+        fixed[hard] = anchor_positions[hard]
+        embed = sp.csr_matrix((np.ones(self.movable.size), (self.movable, np.arange(self.movable.size))),
+                              shape=(n, self.movable.size))
+        self.positions = embed @ self.variable + fixed
+        self._mov_cols = (np.arange(3)[:, None] * n + self.movable[None, :]).ravel()
+        self._fix_cols = (np.arange(3)[:, None] * n + hard[None, :]).ravel()
+        self._fix_vals = fixed[hard].T.ravel()
         self.constraints: list = []
         self.penalties: list = []
         self.reference: Solution | None = None
         self.formulation_time = 0.0
-        self._rw_cm = rw_cm  # whitened R, coordinate-major columns
-        self._mw_cm = None
+        self._rw_cm = rw_cm.tocsc()  # whitened R, coordinate-major columns
+        self._quad = None
         self._problems: dict = {}
+
+    def lin(self, a: sp.spmatrix) -> cp.Expression:
+        """``a @ vec(P)`` (``vec`` column-major, ``3 n`` columns) as an affine expression of the variable."""
+        a = sp.csc_matrix(a)
+        out = a[:, self._mov_cols] @ opt.vec(self.variable)
+        return out + a[:, self._fix_cols] @ self._fix_vals if self._fix_cols.size else out
 
     def __repr__(self) -> str:
         return (f"Formulation(n={self.system.n}, free={self.free.size}, loss={self.loss!r}, "
@@ -126,14 +154,17 @@ class Formulation:
     def fit(self, form: str = "residual") -> cp.Expression:
         """The loss on the constraint residuals in ``form`` ("quad" or "residual")."""
         choice(form, "form", ("quad", "residual"))
-        v = opt.vec(self.positions)
         if form == "quad":
             if self.loss != "squares":
                 raise InputError(f"form: 'quad' exists for the squares loss only, got loss {self.loss!r}")
-            if self._mw_cm is None:
-                self._mw_cm = (self._rw_cm.T @ self._rw_cm).tocsc()
-            return cp.quad_form(v, cp.psd_wrap(self._mw_cm))
-        r = self._rw_cm @ v
+            if self._quad is None:
+                rm = self._rw_cm[:, self._mov_cols]
+                b = self._rw_cm[:, self._fix_cols] @ self._fix_vals if self._fix_cols.size else np.zeros(rm.shape[0])
+                self._quad = ((rm.T @ rm).tocsc(), rm.T @ b, float(b @ b))
+            m, q, c = self._quad
+            v = opt.vec(self.variable)
+            return cp.quad_form(v, cp.psd_wrap(m)) + 2.0 * (q @ v) + c
+        r = self.lin(self._rw_cm)
         if self.loss == "squares":
             return cp.sum_squares(r)
         if self.loss == "huber":
@@ -194,8 +225,7 @@ class Formulation:
         status, stats = run_solver(prob, solver, warm_start=warm_start, accept_inaccurate=accept_inaccurate,
                                    verbose=verbose, options=solver_options)
         elapsed = time.perf_counter() - t0
-        p = np.asarray(self.positions.value, float).copy()
-        p[self.hard_anchors] = self.anchor_positions[self.hard_anchors]  # met to solver tolerance; exact here
+        p = np.asarray(self.positions.value, float)
         res = float(np.linalg.norm(self.system.residuals(p))) if self.system.n_rows else 0.0
         info = dict(stats, formulation_time=self.formulation_time, loss=self.loss,
                     huber_threshold=self.huber_threshold,
@@ -315,20 +345,21 @@ def formulate(
     reference = None
     if check_localizable or (loss == "huber" and huber_threshold == "auto"):
         reference = _reference(system, anc, pa, strict=check_localizable)
-    x = cp.Variable((n, 3), name="positions")
     rw = system.R if w is None else sp.diags(np.sqrt(w[opt.row_constraint_index(system)])) @ system.R
     perm = (3 * np.arange(n)[None, :] + np.arange(3)[:, None]).ravel()  # coordinate-major -> node-major
-    f = Formulation(system, x, rw.tocsc()[:, perm], loss, None, free, anc[sigma == 0], anc[sigma > 0], pa)
+    f = Formulation(system, rw.tocsc()[:, perm], loss, free, anc[sigma == 0], anc[sigma > 0], pa)
     f.reference = reference
     if loss == "huber":
         f.huber_threshold = float(huber_threshold) if huber_threshold != "auto" else _auto_threshold(rw, reference)
-    _add_anchor_terms(f, sigma, anc)
-    movable = np.ones(n, bool)
-    movable[f.hard_anchors] = False
-    f.constraints += (opt.bounds_constraints(bounds, x, movable) + opt.known_constraints(known, x, movable)
-                      + opt.plane_constraints(planes, x) + opt.range_constraints(range_limits, x))
+    if f.soft_anchors.size:
+        f.penalties.append(_soft_penalty(f, sigma[sigma > 0]))
+    movable = np.zeros(n, bool)
+    movable[f.movable] = True
+    f.constraints += (opt.bounds_constraints(bounds, f.lin, movable) + opt.known_constraints(known, f.lin, movable)
+                      + opt.plane_constraints(planes, f.lin, movable)
+                      + opt.range_constraints(range_limits, f.positions))
     if constraints is not None:
-        f.add_constraints(*(constraints(x) if callable(constraints) else constraints))
+        f.add_constraints(*(constraints(f.positions) if callable(constraints) else constraints))
     f.formulation_time = time.perf_counter() - t0
     return f
 
@@ -390,18 +421,11 @@ def _auto_threshold(rw: sp.spmatrix, reference: Solution) -> float:
     return HUBER_EFFICIENCY * mad if mad > 0 else 1.0
 
 
-def _add_anchor_terms(f: Formulation, sigma: np.ndarray, anc: np.ndarray) -> None:
+def _soft_penalty(f: Formulation, sigma: np.ndarray) -> cp.Expression:
+    """``sum_s ||P_s - a_s||^2 / sigma_s^2`` over the soft anchors, one sparse product."""
     n = f.system.n
-    v = opt.vec(f.positions)
-    for nodes, scale, hard in ((anc[sigma == 0], None, True), (anc[sigma > 0], 1.0 / sigma[sigma > 0], False)):
-        if not nodes.size:
-            continue
-        cols = (np.arange(3)[:, None] * n + nodes[None, :]).ravel()  # coordinate-major order
-        target = f.anchor_positions[nodes].T.ravel()
-        sel = sp.csr_matrix((np.ones(cols.size), (np.arange(cols.size), cols)), shape=(cols.size, 3 * n))
-        if hard:
-            f.anchor_constraints = [sel @ v == target]
-            f.constraints += f.anchor_constraints
-        else:
-            s = np.tile(scale, 3)
-            f.penalties.append(cp.sum_squares(sp.diags(s) @ sel @ v - s * target))
+    nodes = f.soft_anchors
+    cols = (np.arange(3)[:, None] * n + nodes[None, :]).ravel()  # coordinate-major order
+    s = np.tile(1.0 / sigma, 3)
+    sel = sp.csr_matrix((s, (np.arange(cols.size), cols)), shape=(cols.size, 3 * n))
+    return cp.sum_squares(f.lin(sel) - s * f.anchor_positions[nodes].T.ravel())
