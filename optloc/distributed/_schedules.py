@@ -1,0 +1,297 @@
+"""Spectral bounds, the node-by-node gradient, and convergence checks of sampling schedules.
+
+The gradient laws of fang2020-mixed-measurements (46)-(49) and
+chen2022-angle-tetrahedra (32)-(44) all move the free estimates along
+``-(M_ff p_f + M_fa p_a)``.  Their error dynamics are products of factors
+``I - k h_i M_ff`` (sampled and aperiodic laws) or of ``2 x 2`` block
+companion matrices (partial communication), so convergence is decided by a
+spectral radius over one period of the schedule.  This module computes those
+radii exactly, independently of the papers' sufficient conditions (Lemma 5,
+Theorem 5, Theorem 6 of chen2022), which are checked separately and are not
+sufficient (see ``tests/test_laws.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import warnings
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .._utils.checks import as_float_array, check_finite
+from ..exceptions import IllConditionedWarning, InputError, NotLocalizableError, OptlocWarning
+
+__all__ = ["SpectralBounds", "spectral_bounds", "checked_bounds", "LocalGradient", "cycle_contraction",
+           "pattern_from_instants", "lemma5_conditions", "check_step", "check_schedule", "positive",
+           "intervals_array", "initial_free", "full_positions", "DENSE_EIG_LIMIT", "STEP_WARN_FRACTION"]
+
+#: Up to this order every eigenvalue of ``M_ff`` is computed (dense); above it
+#: only the extreme ones (Lanczos), and schedule checks bound the whole interval.
+DENSE_EIG_LIMIT = 1500
+#: Relative widening of Lanczos estimates so that the interval contains the spectrum.
+LANCZOS_MARGIN = 1e-6
+#: A step ``h`` with ``h * lambda_max > 2 * STEP_WARN_FRACTION`` is legal but
+#: converges slowly (the top mode contracts by less than 2 %): warn.
+STEP_WARN_FRACTION = 0.99
+
+
+@dataclass(frozen=True)
+class SpectralBounds:
+    """Extreme eigenvalues of a symmetric positive definite matrix.
+
+    Attributes
+    ----------
+    lam_min, lam_max : float
+        Smallest and largest eigenvalue (widened by :data:`LANCZOS_MARGIN`
+        when they come from Lanczos).
+    norm_inf : float
+        ``||A||_inf`` (largest absolute row sum).
+    eigenvalues : numpy.ndarray or None
+        All eigenvalues when the matrix is small enough to afford them.
+    """
+
+    lam_min: float
+    lam_max: float
+    norm_inf: float
+    eigenvalues: np.ndarray | None = None
+
+    @property
+    def condition(self) -> float:
+        """``lam_max / lam_min``."""
+        return self.lam_max / self.lam_min if self.lam_min > 0 else np.inf
+
+    def spectrum_points(self) -> np.ndarray:
+        """The eigenvalues, or the interval end points when they are unknown."""
+        if self.eigenvalues is not None:
+            return self.eigenvalues
+        return np.array([self.lam_min, self.lam_max])
+
+
+def spectral_bounds(a: sp.spmatrix, *, dense_limit: int = DENSE_EIG_LIMIT) -> SpectralBounds:
+    """Extreme eigenvalues of the SPD matrix ``a`` (all of them when small).
+
+    Examples
+    --------
+    >>> b = spectral_bounds(sp.diags([1.0, 2.0, 4.0]))
+    >>> float(b.lam_min), float(b.lam_max), b.condition
+    (1.0, 4.0, 4.0)
+    """
+    a = sp.csc_matrix(a)
+    n = a.shape[0]
+    norm_inf = float(abs(a).sum(axis=1).max()) if a.nnz else 0.0
+    if n <= dense_limit:
+        w = la.eigvalsh(a.toarray())  # small by the branch condition
+        return SpectralBounds(float(w[0]), float(w[-1]), norm_inf, w)
+    v0 = np.random.default_rng(0).standard_normal(n)  # fixed: reproducible checks
+    lam_max = float(spla.eigsh(a, k=1, which="LA", tol=1e-8, v0=v0, return_eigenvectors=False)[0])
+    lu = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    inv = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
+    mu = float(spla.eigsh(inv, k=1, which="LA", tol=1e-8, v0=v0, return_eigenvectors=False)[0])
+    return SpectralBounds((1.0 - LANCZOS_MARGIN) / mu, (1.0 + LANCZOS_MARGIN) * lam_max, norm_inf)
+
+
+class LocalGradient:
+    """``M_ff p_f + M_fa p_a`` evaluated constraint by constraint.
+
+    Each constraint ``c`` forms its residual ``r_c = sum_j W_cj p_j`` from the
+    estimates of its members and each free member ``i`` adds ``W_ci^T r_c``
+    (fang2020 (46)-(48), chen2022 (33)); stacked, that is
+    ``R_f^T (R_f p_f + R_a p_a)``.  Scalar constraints use the ``m x n``
+    weight matrix (three right-hand sides), block constraints the rows of
+    ``G``.  Nothing ``n x n`` is formed.
+    """
+
+    def __init__(self, system, free: np.ndarray, anchors: np.ndarray, anchor_positions: np.ndarray) -> None:
+        c = system.C.tocsc()
+        self.cf = c[:, free].tocsr()
+        self.cf_t = self.cf.T.tocsr()
+        self.c_anchor = c[:, anchors] @ anchor_positions  # constant part of the residuals
+        g = system.G.tocsc()
+        self.has_blocks = g.shape[0] > 0
+        if self.has_blocks:
+            fc = (3 * free[:, None] + np.arange(3)).ravel()
+            ac = (3 * anchors[:, None] + np.arange(3)).ravel()
+            self.gf = g[:, fc].tocsr()
+            self.gf_t = self.gf.T.tocsr()
+            self.g_anchor = g[:, ac] @ anchor_positions.reshape(-1)
+        self.n_free = free.size
+
+    def residuals(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals ``R p`` of the scalar ``(m_s, 3)`` and block ``(m_b,)`` rows at ``x``."""
+        rs = self.cf @ x + self.c_anchor
+        rb = self.gf @ x.reshape(-1) + self.g_anchor if self.has_blocks else np.zeros(0)
+        return rs, rb
+
+    def adjoint(self, rs: np.ndarray, rb: np.ndarray) -> np.ndarray:
+        """``R_f^T r``: each free node sums ``W_ci^T r_c`` over its constraints."""
+        out = self.cf_t @ rs
+        if self.has_blocks:
+            out = out + (self.gf_t @ rb).reshape(-1, 3)
+        return out
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Gradient ``M_ff x + M_fa p_a`` at free estimates ``x`` of shape ``(n_f, 3)``."""
+        return self.adjoint(*self.residuals(x))
+
+
+def cycle_contraction(steps: np.ndarray, bounds: SpectralBounds) -> float:
+    """Spectral radius of ``prod_i (I - steps[i] M)`` for the SPD ``M`` of ``bounds``.
+
+    The factors share eigenvectors, so the radius is the largest
+    ``g(lam) = prod_i |1 - steps[i] lam|`` over the spectrum.  When only the
+    extreme eigenvalues are known the maximum is taken over the whole
+    interval, which bounds the radius from above: ``log g`` is concave between
+    consecutive roots ``1 / steps[i]`` (each term is), so its maximum on each
+    root-free piece is at an end or at the single zero of its derivative,
+    found by bisection.
+
+    Examples
+    --------
+    >>> b = SpectralBounds(1.0, 4.0, 4.0)
+    >>> round(cycle_contraction(np.array([0.4]), b), 6)   # max(|1-0.4|, |1-1.6|)
+    0.6
+    """
+    steps = np.asarray(steps, float)
+    if bounds.eigenvalues is not None:
+        lam = bounds.eigenvalues
+        return float(np.exp(np.max(np.sum(np.log(np.abs(1.0 - np.outer(lam, steps)) + 1e-300), axis=1))))
+    lo, hi = bounds.lam_min, bounds.lam_max
+    roots = np.sort(1.0 / steps[steps > 0])
+    cuts = np.concatenate([[lo], roots[(roots > lo) & (roots < hi)], [hi]])
+    cand = [lo, hi]
+
+    def slope(x):
+        return float(np.sum(-steps / (1.0 - steps * x)))
+
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        eps = 1e-12 * max(b - a, 1e-300)
+        x0, x1 = a + eps, b - eps
+        if x1 <= x0 or slope(x0) <= 0 or slope(x1) >= 0:
+            continue  # monotone piece: its maximum is at an end, already a candidate
+        for _ in range(200):
+            mid = 0.5 * (x0 + x1)
+            if slope(mid) > 0:
+                x0 = mid
+            else:
+                x1 = mid
+        cand.append(0.5 * (x0 + x1))
+    cand = np.array(cand)
+    return float(np.max(np.prod(np.abs(1.0 - np.outer(cand, steps)), axis=1)))
+
+
+def pattern_from_instants(offsets, period: float) -> np.ndarray:
+    """Intervals of the instants ``{i * period + o : o in offsets}``, one period long.
+
+    chen2022 section VI samples at ``3 i T`` and ``(3 i + 2) T``: offsets
+    ``(0, 2T)`` and period ``3T`` give the intervals ``(2T, T)``.
+
+    Examples
+    --------
+    >>> pattern_from_instants([0.0, 0.2], 0.3).round(12).tolist()
+    [0.2, 0.1]
+    """
+    off = np.sort(np.asarray(offsets, float))
+    if off.size == 0 or period <= 0 or off[-1] - off[0] >= period:
+        raise InputError(f"offsets must lie within one period of length {period}, got {off.tolist()}")
+    return np.diff(np.concatenate([off, [off[0] + period]]))
+
+
+def checked_bounds(system, part, anchor_positions, bounds: SpectralBounds | None = None,
+                   rtol: float = 1e-10) -> SpectralBounds:
+    """Spectral bounds of ``M_ff``; a singular ``M_ff`` raises ``NotLocalizableError``.
+
+    The error comes from the closed form's singularity test, which names the
+    free nodes the null space moves; ``bounds`` (from an earlier call) skips
+    the computation.
+    """
+    if bounds is not None:
+        if not isinstance(bounds, SpectralBounds):
+            raise TypeError(f"bounds: expected SpectralBounds, got {type(bounds).__name__}")
+        return bounds
+    from ..solvers.closed_form import solve_closed_form  # the reference singularity test
+
+    a = part.M_ff
+    scale = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    try:
+        out = spectral_bounds(a)
+    except RuntimeError:  # a singular factorization on the Lanczos path
+        out = None
+    if out is None or out.lam_min <= rtol * scale:
+        solve_closed_form(system, part.anchors, anchor_positions)  # raises, naming the nodes
+        raise NotLocalizableError(f"M_ff is numerically singular (lambda_min <= {rtol:g} * ||M_ff||_1)")
+    return out
+
+
+def lemma5_conditions(bounds: SpectralBounds, intervals: np.ndarray, gain: float,
+                      delta0: float | None) -> dict:
+    """chen2022 Lemma 5 / Theorem 5: ``rho(I - k Delta_0 L) < 1`` and ``||k Delta~_k L||_inf <= 1``."""
+    d0 = float(np.min(intervals)) if delta0 is None else positive(delta0, "delta0")
+    rho0 = float(np.max(np.abs(1.0 - gain * d0 * bounds.spectrum_points())))
+    ninf = float(gain * np.max(np.abs(intervals - d0)) * bounds.norm_inf)
+    return {"delta0": d0, "rho_delta0": rho0, "norm_inf": ninf, "holds": bool(rho0 < 1 and ninf <= 1)}
+
+
+def positive(value, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a positive number, got {value!r}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise InputError(f"{name}: expected a positive number, got {value!r}")
+    return v
+
+
+def intervals_array(intervals) -> np.ndarray:
+    d = as_float_array(intervals, "intervals").ravel()
+    if d.size == 0 or not np.isfinite(d).all() or (d <= 0).any():
+        raise InputError(f"intervals: expected positive sampling intervals, got {d.tolist()[:8]}")
+    return d
+
+
+def initial_free(initial, n: int, free: np.ndarray) -> np.ndarray:
+    nf = free.size
+    x0 = np.zeros((nf, 3)) if initial is None else as_float_array(initial, "initial", (-1, 3))
+    if x0.shape[0] == n and nf != n:
+        x0 = x0[free]
+    if x0.shape != (nf, 3):
+        raise InputError(f"initial: expected shape ({n}, 3) or ({nf}, 3), got {x0.shape}")
+    check_finite(x0, "initial")
+    return np.array(x0, float)
+
+
+def full_positions(n, part, pa, x) -> np.ndarray:
+    p = np.empty((n, 3))
+    p[part.anchors] = pa
+    p[part.free] = x
+    return p
+
+
+def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:
+    bound = 2.0 / b.lam_max
+    if a >= bound:
+        msg = (f"{what}: k h = {a:.6g} is at or above the stability bound 2 / lambda_max = {bound:.6g} "
+               f"(lambda_max(M_ff) = {b.lam_max:.6g}); the iteration diverges")
+        if not force:
+            raise InputError(msg + "; pass force=True to run it anyway")
+        warnings.warn(msg, OptlocWarning, stacklevel=3)
+    elif a > STEP_WARN_FRACTION * bound and abs(1 - a * b.lam_max) > abs(1 - a * b.lam_min):
+        # past the optimal step the top mode sets the rate; near the bound it barely contracts
+        warnings.warn(f"{what}: k h = {a:.6g} is within {100 * (1 - STEP_WARN_FRACTION):g} % of the bound "
+                      f"2 / lambda_max = {bound:.6g}; the top mode barely contracts", IllConditionedWarning,
+                      stacklevel=3)
+
+
+def check_schedule(rho: float, paper_holds: bool, paper: str, force: bool) -> None:
+    if rho < 1:
+        return
+    verdict = (f"although {paper}'s conditions hold (they are not sufficient)" if paper_holds
+               else f"({paper}'s conditions do not hold either)")
+    msg = (f"the sampling schedule diverges: the spectral radius of the error map over one period is "
+           f"{rho:.6g} >= 1 {verdict}")
+    if not force:
+        raise InputError(msg + "; pass force=True to run it anyway")
+    warnings.warn(msg, OptlocWarning, stacklevel=3)

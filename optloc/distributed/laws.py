@@ -1,0 +1,322 @@
+"""Gradient localization laws: continuous, sampled, aperiodic, partial communication.
+
+Every law moves the free estimates along ``-k (M_ff p_f + M_fa p_a)``
+(fang2020-mixed-measurements (46)-(49), chen2022-angle-tetrahedra (32)-(34)),
+the right-hand side evaluated constraint by constraint
+(:class:`~optloc.distributed._schedules.LocalGradient`): each constraint's
+residual is formed from its members' estimates and each free member adds
+``W_ci^T r_c``, so a node uses only its constraints and its neighbours'
+values.  Messages and rounds are counted by
+:class:`~optloc.distributed.base.NeighbourStructure` (relays through
+constraint owners included).
+
+Before a sampled law runs, the actual error dynamics are checked: the
+spectral radius of the product of ``I - k h_i M_ff`` over one period of the
+schedule (aperiodic laws), or of the block companion matrices of (45)
+(partial communication).  A schedule that diverges is refused
+(``InputError``) unless ``force=True``, whatever chen2022's Lemma 5, Theorem 5
+or Theorem 6 say; their conditions are reported in ``Solution.info`` and are
+not sufficient (``tests/test_laws.py`` has the counterexamples).
+
+Scale.  ``M_ff`` depends on how each constraint is normalized (tetrahedral
+blocks: the rows of ``[B C D]`` are an orthonormal basis of ``Null(S)``;
+displacement constraints: unit-norm weight vectors), so gains and step
+sizes are not comparable with the papers' figures in seconds; compare step
+counts and rates ``lambda_min / lambda_max``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.integrate import solve_ivp
+
+from .._utils.checks import as_float_array, choice
+from ..exceptions import InputError, SolverError
+from ..solvers.result import OPTIMAL, Solution
+from ._partial import partial_communication
+from ._schedules import (LocalGradient, SpectralBounds, check_schedule, check_step, checked_bounds,
+                         cycle_contraction, full_positions, initial_free, intervals_array, lemma5_conditions,
+                         positive)
+from .base import IterativeMethod, NeighbourStructure, prepare
+
+__all__ = ["gradient_flow", "gradient_descent", "aperiodic_sampling", "partial_communication",
+           "lemma5_conditions", "SampledLaw"]
+
+IVP_METHODS = ("RK45", "RK23", "DOP853", "BDF", "Radau")
+
+
+class SampledLaw(IterativeMethod):
+    """``x <- x - h_t (M_ff x + M_fa p_a)`` with the steps ``h_t`` repeated cyclically."""
+
+    method = "gradient"
+
+    def __init__(self, system, anchors, anchor_positions, *, steps, **options) -> None:
+        super().__init__(system, anchors, anchor_positions, **options)
+        self.steps = np.asarray(steps, float).ravel()
+        self.grad = LocalGradient(system, self.part.free, self.part.anchors, self.pa)
+
+    def start(self, x0: np.ndarray) -> None:
+        self.x, self.t = x0, 0
+        self.g = self.grad(x0)
+        self.g0 = max(float(np.linalg.norm(self.g)), np.finfo(float).tiny)
+        self.info["stop_test"] = f"||M_ff p_f + M_fa p_a|| <= {self.tolerance:g} times its initial value"
+
+    def step(self) -> float:
+        self.x = self.x - self.steps[self.t % self.steps.size] * self.g
+        self.t += 1
+        self.g = self.grad(self.x)
+        return float(np.linalg.norm(self.g)) / self.g0
+
+    def estimate(self) -> np.ndarray:
+        return self.x
+
+
+def gradient_descent(system, anchors, anchor_positions, *, step="optimal", gain: float = 1.0,
+                     force: bool = False, bounds: SpectralBounds | None = None, initial=None,
+                     **options) -> Solution:
+    """Sampled gradient law ``p_f <- p_f - k h (M_ff p_f + M_fa p_a)``.
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+    anchors : array_like
+        Boolean mask or anchor indices.
+    anchor_positions : array_like
+        ``(n_a, 3)`` or ``(n, 3)``.
+    step : float or "optimal"
+        Sampling period ``h``.  ``"optimal"`` takes ``2 / (k (lambda_min +
+        lambda_max))``, the constant step with the best rate
+        ``(kappa - 1) / (kappa + 1)``.  Convergence needs
+        ``k h < 2 / lambda_max``.
+    gain : float
+        ``k``.
+    force : bool
+        Run a step above the bound anyway (with a warning); the base loop
+        then stops with ``ConvergenceError`` (or status ``"diverged"``).
+    bounds : SpectralBounds, optional
+        Spectral bounds of ``M_ff`` from an earlier call (skips their computation).
+    initial : array_like, optional
+        ``(n, 3)`` or ``(n_f, 3)`` initial estimates (default zeros).
+    **options
+        Passed to :class:`~optloc.distributed.base.IterativeMethod`:
+        ``max_iterations``, ``tolerance``, ``truth``, ``history_every``,
+        ``edges``, ``on_divergence``, ``callback``.
+
+    Returns
+    -------
+    Solution
+        ``info`` adds ``step``, ``lambda_min``, ``lambda_max``, ``rate``
+        (contraction per step) besides the base's counts and errors.
+
+    Raises
+    ------
+    InputError
+        Step at or above ``2 / (k lambda_max)`` without ``force``.
+    NotLocalizableError
+        ``M_ff`` singular.
+
+    References
+    ----------
+    fang2020-mixed-measurements (49); chen2022-angle-tetrahedra (38)-(39)
+    (periodic case: ``Delta_0 < 2 / lambda_max``).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
+    >>> s = ConstraintSystem([b], 4)
+    >>> sol = gradient_descent(s, [0, 3], [[0, 0, 0], [3, 3, 3]], tolerance=1e-12)
+    >>> sol.positions[1].round(8).tolist(), sol.status
+    ([1.0, 1.0, 1.0], 'optimal')
+    """
+    part, pa = prepare(system, anchors, anchor_positions)
+    gain = positive(gain, "gain")
+    b = checked_bounds(system, part, pa, bounds)
+    h = 2.0 / (gain * (b.lam_min + b.lam_max)) if isinstance(step, str) and choice(step, "step", ("optimal",)) \
+        else positive(step, "step")
+    check_step(gain * h, b, force, what=f"step {h:.6g} (gain {gain:g})")
+    method = SampledLaw(system, part.anchors, pa, steps=[gain * h], **options)
+    method.info.update(step=h, gain=gain, lambda_min=b.lam_min, lambda_max=b.lam_max,
+                       rate=cycle_contraction(np.array([gain * h]), b))
+    return method.solve(initial)
+
+
+def aperiodic_sampling(system, anchors, anchor_positions, *, intervals, gain: float = 1.0,
+                       delta0: float | None = None, force: bool = False,
+                       bounds: SpectralBounds | None = None, initial=None, **options) -> Solution:
+    """Aperiodically sampled law (37) / (43): ``x <- x - k Delta_k (M_ff x + M_fa p_a)``.
+
+    Parameters
+    ----------
+    system, anchors, anchor_positions
+        As in :func:`gradient_descent`.
+    intervals : array_like
+        Sampling intervals ``Delta_k = t_{k+1} - t_k`` of one period of the
+        schedule, repeated cyclically (chen2022 Fig. 2: instants ``3iT`` and
+        ``(3i+2)T`` give ``(2T, T)``; see
+        :func:`~optloc.distributed._schedules.pattern_from_instants`).
+    gain : float
+        ``k_c`` of (43) (1 gives (37)).
+    delta0 : float, optional
+        ``Delta_0`` of Assumption 1 / (40) for the Lemma 5 check (default
+        ``min Delta_k``, so that ``Delta~_k = Delta_k - Delta_0 >= 0``).
+    force : bool
+        Run a schedule that the spectral check finds divergent (with a warning).
+    bounds, initial, **options
+        As in :func:`gradient_descent`.
+
+    Returns
+    -------
+    Solution
+        ``info["lemma5"]`` holds ``rho_delta0`` (``rho(I - k Delta_0 M_ff)``),
+        ``norm_inf`` (``max_k ||k Delta~_k M_ff||_inf``) and ``holds``;
+        ``info["rho_cycle"]`` the spectral radius of the error map over one
+        period and ``info["rate"]`` its per-step root.
+
+    Raises
+    ------
+    InputError
+        The schedule diverges (``rho_cycle >= 1``) and ``force`` is False;
+        non-positive intervals.
+
+    References
+    ----------
+    chen2022-angle-tetrahedra (36)-(43), Lemma 5, Theorem 5.
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
+    >>> s = ConstraintSystem([b], 4)
+    >>> sol = aperiodic_sampling(s, [0, 3], [[0, 0, 0], [3, 3, 3]], intervals=[0.2, 0.1], tolerance=1e-12)
+    >>> sol.positions[2].round(8).tolist(), sol.info["lemma5"]["holds"]
+    ([2.0, 2.0, 2.0], True)
+    """
+    part, pa = prepare(system, anchors, anchor_positions)
+    gain = positive(gain, "gain")
+    d = intervals_array(intervals)
+    b = checked_bounds(system, part, pa, bounds)
+    lemma = lemma5_conditions(b, d, gain, delta0)
+    rho = cycle_contraction(gain * d, b)
+    check_schedule(rho, lemma["holds"], "Lemma 5", force)
+    method = SampledLaw(system, part.anchors, pa, steps=gain * d, **options)
+    method.method = "aperiodic"
+    method.info.update(intervals=d.tolist(), gain=gain, lemma5=lemma, rho_cycle=rho,
+                       rate=rho ** (1.0 / d.size), lambda_min=b.lam_min, lambda_max=b.lam_max)
+    return method.solve(initial)
+
+
+def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = None, tau: float | None = None,
+                  t_final: float | None = None, n_samples: int = 200, tolerance: float = 1e-8,
+                  method: str = "RK45", rtol: float = 1e-10, atol: float = 1e-12, truth=None, edges=None,
+                  bounds: SpectralBounds | None = None, initial=None) -> Solution:
+    """Continuous law ``dp_f/dt = -k (M_ff p_f + M_fa p_a)`` integrated by ``solve_ivp``.
+
+    Parameters
+    ----------
+    system, anchors, anchor_positions
+        As in :func:`gradient_descent`.
+    gain : float, optional
+        ``k`` (default 1, or the ``k_c`` that ``tau`` sets).
+    tau : float, optional
+        Seconds after which the error bound is 10 % of the initial error:
+        ``k_c = ln 10 / (tau lambda_min)`` (chen2022 (34)).  Exclusive with ``gain``.
+    t_final : float, optional
+        End time (default ``ln(kappa / tolerance) / (k lambda_min)``, enough
+        for the relative gradient to fall below ``tolerance``).
+    n_samples : int
+        Samples of the trajectory, evenly spaced on ``[0, t_final]``.
+    tolerance : float
+        Stop (a terminal event) when ``||M_ff p_f + M_fa p_a||`` falls below
+        ``tolerance`` times its initial value.
+    method : {"RK45", "RK23", "DOP853", "BDF", "Radau"}
+        Integrator; the implicit ones get the sparse Jacobian ``-k M_ff``.
+    rtol, atol : float
+        Integrator tolerances.
+    truth : array_like, optional
+        ``(n, 3)`` true positions: ``info["errors"]`` (RMS over free nodes) per sample.
+    edges : array_like, optional
+        Extra neighbour pairs for the message counts.
+    bounds, initial
+        As in :func:`gradient_descent`.
+
+    Returns
+    -------
+    Solution
+        ``history`` holds the ``(n, 3)`` estimates at ``info["times"]``.
+        Continuous communication sends infinitely many messages:
+        ``info["messages"]`` and ``info["rounds"]`` are ``inf``;
+        ``info["nfev"]`` right-hand-side evaluations of
+        ``info["messages_per_evaluation"]`` messages each were simulated.
+
+    References
+    ----------
+    fang2020-mixed-measurements (46)-(50); chen2022-angle-tetrahedra (32)-(34), Theorem 4.
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
+    >>> sol = gradient_flow(ConstraintSystem([b], 4), [0, 3], [[0, 0, 0], [3, 3, 3]], tau=1.0)
+    >>> sol.positions[1].round(6).tolist(), sol.status
+    ([1.0, 1.0, 1.0], 'optimal')
+    """
+    t0 = time.perf_counter()
+    part, pa = prepare(system, anchors, anchor_positions)
+    choice(method, "method", IVP_METHODS)
+    b = checked_bounds(system, part, pa, bounds)
+    if gain is not None and tau is not None:
+        raise InputError("gain and tau: give at most one (tau sets k_c = ln 10 / (tau lambda_min))")
+    k = np.log(10.0) / (positive(tau, "tau") * b.lam_min) if tau is not None else \
+        positive(1.0 if gain is None else gain, "gain")
+    tol = positive(tolerance, "tolerance")
+    tf = np.log(b.condition / tol) / (k * b.lam_min) if t_final is None else positive(t_final, "t_final")
+    nf = part.free.size
+    x0 = initial_free(initial, system.n, part.free)
+    grad = LocalGradient(system, part.free, part.anchors, pa)
+    g0 = max(float(np.linalg.norm(grad(x0))), np.finfo(float).tiny)
+
+    def rhs(_t, y):
+        return -k * grad(y.reshape(nf, 3)).ravel()
+
+    def small(_t, y):
+        return float(np.linalg.norm(grad(y.reshape(nf, 3)))) - tol * g0
+
+    small.terminal, small.direction = True, -1
+    extra = {"jac": -k * part.M_ff} if method in ("BDF", "Radau") else {}
+    t_eval = np.linspace(0.0, tf, max(int(n_samples), 2))
+    out = solve_ivp(rhs, (0.0, tf), x0.ravel(), method=method, t_eval=t_eval, events=small,
+                    rtol=rtol, atol=atol, **extra)
+    times, ys = list(out.t), [y for y in out.y.T]
+    hit = out.t_events[0].size > 0
+    if hit:
+        times.append(float(out.t_events[0][0]))
+        ys.append(out.y_events[0][0])
+    if not out.success and not hit:
+        raise SolverError(f"gradient_flow: solve_ivp failed: {out.message}")
+    hist = [full_positions(system.n, part, pa, y.reshape(nf, 3)) for y in ys]
+    structure = NeighbourStructure(system, part.anchors, edges=edges)
+    info = {"gain": k, "tau": tau, "t_final": tf, "times": times, "nfev": int(out.nfev),
+            "messages": float("inf"), "rounds": float("inf"),
+            "messages_per_evaluation": structure.product_cost().messages,
+            "lambda_min": b.lam_min, "lambda_max": b.lam_max, "integrator": method}
+    if truth is not None:
+        tr = as_float_array(truth, "truth", (system.n, 3))[part.free]
+        info["errors"] = [float(np.sqrt(np.mean(np.sum((y.reshape(nf, 3) - tr) ** 2, axis=1)))) for y in ys]
+    pos = hist[-1]
+    final = float(np.linalg.norm(grad(ys[-1].reshape(nf, 3)))) / g0
+    hit = hit or final <= tol
+    return Solution(positions=pos, free=part.free, labels=system.labels, method="gradient_flow",
+                    status=OPTIMAL if hit else "max_iterations",
+                    residual_norm=float(np.linalg.norm(system.residuals(pos))),
+                    solve_time=time.perf_counter() - t0, iterations=len(times) - 1,
+                    stop_reason=(f"||M_ff p_f + M_fa p_a|| <= {tol:g} times its initial value at t = {times[-1]:.6g}"
+                                 if hit else f"reached t_final = {tf:.6g} with relative gradient {final:.3g}"),
+                    info=info, history=hist)
