@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from optloc.constraints.gravity import gravity_constraints
+from optloc.exceptions import NotLocalizableError
 from optloc.constraints.tetrahedral import tetrahedral_constraints
 from optloc.measurements import Measurements, MeasurementTable, simulate
 from optloc.network import Network
@@ -127,19 +128,26 @@ def run(kind: str, n_free: int, solve: bool = True) -> dict:
             "solve": t4 - t3, "rows": system.n_rows, "err": err, "fill": sol.info.get("fill_nnz")}
 
 
-def noise_compare(n_free: int = 2000, seeds: int = 5) -> None:
-    """RMSE of the gravity weights 'nullspace' vs 'paper' under noise."""
-    print("| weights | RMSE / extent (mean of seeds) |\n| --- | --- |")
-    for mode in ("nullspace", "paper"):
-        errs = []
-        for seed in range(seeds):
-            net = gravity_problem(n_free, seed=seed)
-            meas = simulate(net, {"relative_position": 0.01, "gravity": 1e-3}, seed=seed)
-            sol = solve_closed_form(ConstraintSystem(gravity_constraints(meas, weights=mode), net.n),
-                                    net.anchors, net.positions)
-            d = (sol.positions - net.positions)[net.free]
-            errs.append(np.sqrt(np.mean(d**2)) / np.ptp(net.positions))
-        print(f"| {mode} | {np.mean(errs):.2e} |")
+def noise_compare(sizes=(200, 2000), seeds: int = 5) -> None:
+    """RMSE of the gravity weights 'nullspace' vs 'paper' under noise (0.01 per component, 1e-3 rad)."""
+    print("\n| free nodes | weights | RMSE / extent, median of seeds | seeds refused as singular |")
+    print("| --- | --- | --- | --- |")
+    for n_free in sizes:
+        for mode in ("nullspace", "paper"):
+            errs, refused = [], 0
+            for seed in range(seeds):
+                net = gravity_problem(n_free, seed=seed)
+                meas = simulate(net, {"relative_position": 0.01, "gravity": 1e-3}, seed=seed)
+                try:
+                    sol = solve_closed_form(ConstraintSystem(gravity_constraints(meas, weights=mode), net.n),
+                                            net.anchors, net.positions)
+                except NotLocalizableError:  # lambda_min(M_ff) below 1e-10 ||M_ff||: numerically singular
+                    refused += 1
+                    continue
+                d = (sol.positions - net.positions)[net.free]
+                errs.append(np.sqrt(np.mean(d**2)) / np.ptp(net.positions))
+            med = f"{np.median(errs):.2e}" if errs else "-"
+            print(f"| {n_free} | {mode} | {med} | {refused} of {seeds} |", flush=True)
 
 
 def main() -> None:

@@ -205,7 +205,8 @@ def small_net(**kw):
 
 def test_fewer_than_two_in_neighbours():
     net = small_net()
-    with pytest.raises(DegenerateNeighbourhoodError, match="node 3 knows gravity but measures 1 in-neighbour.*at least 2"):
+    with pytest.raises(DegenerateNeighbourhoodError,
+                       match="node 3 knows gravity but measures 1 in-neighbour.*at least 2"):
         gravity_constraints(simulate(net, seed=0))
 
 
