@@ -38,6 +38,7 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
 
 from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
@@ -287,11 +288,31 @@ def _pin_until_regular(a, alive, rtol, norm1, pin_tol):
             break
         where = np.argsort(f.lu.perm_c)  # elimination position -> unknown
         tiny = keep[where[f.pivots <= pin_tol]]
-        if not tiny.size:  # lambda_min says singular, the pivots do not: pin the smallest ones
+        if not tiny.size and f.lambda_min <= rtol * norm1:
+            # near-null directions the pivots do not show (spread-out soft modes): find them by
+            # Lanczos on the inverse with this factorization and pin where they are largest
+            v = _small_eigvecs(f, keep.size, rtol * norm1)
+            tiny = np.union1d(tiny, keep[_qr_pins(v)])
+        if not tiny.size:
             tiny = keep[where[np.argsort(f.pivots)[:8]]]
         p = np.union1d(p, tiny)
     schur = _schur(sub, p, rtol, norm1, f, alive)
     return schur, ok, rounds
+
+
+def _small_eigvecs(f: Factorization, n: int, thr: float, max_k: int = 256) -> np.ndarray:
+    """Eigenvectors with eigenvalue ``<= thr`` of the factored matrix (shift-invert Lanczos, k doubling)."""
+    if n <= 8:
+        return np.zeros((n, 0))
+    op = spla.LinearOperator((n, n), matvec=f.lu.solve, dtype=float)
+    k = 8
+    while True:
+        k = min(k, n - 2)
+        mu, v = spla.eigsh(op, k=k, which="LA", tol=1e-4, v0=np.random.default_rng(0).standard_normal(n))
+        small = 1.0 / np.maximum(mu, 1e-300) <= thr
+        if small.sum() < k or k >= min(max_k, n - 2):
+            return v[:, small]
+        k *= 2
 
 
 def _factor(m, rtol, norm1) -> Factorization:
