@@ -278,7 +278,7 @@ def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:
         if not force:
             raise InputError(msg + "; pass force=True to run it anyway")
         warnings.warn(msg, OptlocWarning, stacklevel=3)
-    elif a > STEP_WARN_FRACTION * bound and abs(1 - a * b.lam_max) > abs(1 - a * b.lam_min):
+    elif a > STEP_WARN_FRACTION * bound and abs(1 - a * b.lam_max) > abs(1 - a * b.lam_min) * (1 + 1e-9):
         # past the optimal step the top mode sets the rate; near the bound it barely contracts
         warnings.warn(f"{what}: k h = {a:.6g} is within {100 * (1 - STEP_WARN_FRACTION):g} % of the bound "
                       f"2 / lambda_max = {bound:.6g}; the top mode barely contracts", IllConditionedWarning,
