@@ -58,7 +58,7 @@ def check_weights(weights, system: ConstraintSystem) -> np.ndarray | None:
         raise InputError(f"weights: expected one weight per constraint ({system.n_constraints}), got shape {w.shape}")
     bad = np.flatnonzero(~np.isfinite(w) | (w <= 0))
     if bad.size:
-        raise InputError(f"weights: expected finite positive values, got {w[bad[0]]!r} for constraint {int(bad[0])} "
+        raise InputError(f"weights: expected finite positive values, got {float(w[bad[0]])!r} for constraint {int(bad[0])} "
                          "(drop a constraint instead of giving it weight 0)")
     return w
 
@@ -79,7 +79,7 @@ def check_soft_anchors(soft, anchors: np.ndarray, labels) -> np.ndarray:
             if np.ndim(soft) == 0 else as_float_array(soft, "soft_anchors", (anchors.size,))
     bad = np.flatnonzero(~np.isfinite(sig) | (sig < 0))
     if bad.size:
-        raise InputError(f"soft_anchors: expected finite standard deviations >= 0, got {sig[bad[0]]!r} "
+        raise InputError(f"soft_anchors: expected finite standard deviations >= 0, got {float(sig[bad[0]])!r} "
                          f"for anchor {labels[anchors[bad[0]]]!r}")
     return sig
 

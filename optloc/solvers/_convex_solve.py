@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numbers
+import warnings
 
 import cvxpy as cp
 import numpy as np
@@ -58,7 +59,9 @@ def run_solver(prob: cp.Problem, solver: str, *, warm_start: bool, accept_inaccu
         raise InputError(f"solver {solver!r} accepts only quadratic programs; this problem has cones "
                          f"(range limits or user constraints): use one of {list(CONE_SOLVERS)}")
     try:
-        prob.solve(solver=_CVXPY_NAME[solver], warm_start=warm_start, verbose=verbose, **opts)
+        with warnings.catch_warnings():  # an inaccurate status becomes our own error or status below
+            warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+            prob.solve(solver=_CVXPY_NAME[solver], warm_start=warm_start, verbose=verbose, **opts)
     except cp.error.SolverError as exc:
         raise SolverError(f"{solver} failed: {exc}") from exc
     except (TypeError, AttributeError) as exc:  # unknown option names end here

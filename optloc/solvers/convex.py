@@ -50,13 +50,15 @@ from .closed_form import solve_closed_form
 from .result import Solution
 
 __all__ = ["formulate", "solve_cvxpy", "Formulation", "SOLVERS", "LOSSES", "SOLVER_FORMS",
-           "DEFAULT_SOLVER_OPTIONS", "HUBER_EFFICIENCY"]
+           "DEFAULT_SOLVER_OPTIONS", "HUBER_EFFICIENCY", "EXACT_RTOL"]
 
 LOSSES = ("squares", "huber", "l1")
 #: Objective form each solver gets for the squares loss (robust losses: always "residual").
 SOLVER_FORMS = {"clarabel": "quad", "osqp": "residual", "scs": "residual"}
 #: ``huber_threshold="auto"`` is this many robust standard deviations (Huber's 95 % efficiency).
 HUBER_EFFICIENCY = 1.345
+#: Residuals below this times the size of their cancelling terms count as exact (no noise scale).
+EXACT_RTOL = 1e-8
 
 
 class Formulation:
@@ -273,7 +275,12 @@ def formulate(
         inside ``|r| <= M``, ``2 M |r| - M^2`` outside) or ``|r|``.
     huber_threshold : float or "auto"
         ``M``.  "auto": ``1.345 * 1.4826 * median |r|`` of the least-squares
-        residuals (a robust standard deviation; 1.0 when they all vanish).
+        residuals (a robust standard deviation; 1.0 when they vanish to
+        rounding, :data:`EXACT_RTOL`).  The least-squares fit spreads gross
+        errors over many residuals, so under heavy contamination this
+        overestimates the noise scale: give the threshold from the noise
+        level when it is known (``tests/test_convex.py`` and
+        ``benchmarks/RESULTS.md`` compare both).
     soft_anchors : float, array_like or dict, optional
         Standard deviation per anchor (scalar, ``(n_a,)`` or ``{anchor: sigma}``);
         ``sigma > 0`` replaces the equality by the penalty
@@ -416,9 +423,14 @@ def _reference(system, anc, pa, strict: bool) -> Solution | None:
 
 
 def _auto_threshold(rw: sp.spmatrix, reference: Solution) -> float:
-    r = np.abs(rw @ reference.positions.reshape(-1))
-    mad = 1.4826 * float(np.median(r)) if r.size else 0.0
-    return HUBER_EFFICIENCY * mad if mad > 0 else 1.0
+    p = reference.positions.reshape(-1)
+    r = np.abs(rw @ p)
+    if not r.size:
+        return 1.0
+    mad = 1.4826 * float(np.median(r))
+    # exact data leaves rounding only: compare with the size of the terms that cancel
+    terms = float(np.median(abs(rw) @ np.abs(p)))
+    return HUBER_EFFICIENCY * mad if mad > EXACT_RTOL * terms else 1.0
 
 
 def _soft_penalty(f: Formulation, sigma: np.ndarray) -> cp.Expression:
