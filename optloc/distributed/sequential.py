@@ -189,7 +189,7 @@ class _Incidence:
         for bt in system.batches if self.scalar else _scalar_first(system.batches):
             rr = 1 if self.scalar else bt.r
             cid.append(np.repeat(np.arange(base, base + bt.m), rr))
-            owner.append(bt.owner)
+            owner.append(np.where(bt.owner >= 0, bt.owner, bt.nodes[:, 0]))  # as NeighbourStructure
             size.append(np.full(bt.m, bt.k))
             base += bt.m
         self.row_cid = np.concatenate(cid) if cid else np.zeros(0, np.int64)
