@@ -48,7 +48,19 @@ def check_options(solver: str, options: dict) -> dict:
     for key, value in options.items():
         if isinstance(value, numbers.Number) and not isinstance(value, bool) and not np.isfinite(value):
             raise InputError(f"solver option {key!r}: expected a finite number, got {value!r}")
-    return {**DEFAULT_SOLVER_OPTIONS[solver], **options}
+    opts = {**DEFAULT_SOLVER_OPTIONS[solver], **options}
+    if solver == "osqp" and _osqp_major() < 1:  # OSQP 0.6 spells the polishing options differently
+        opts = {_OSQP_06_NAMES.get(k, k): v for k, v in opts.items()}
+    return opts
+
+
+_OSQP_06_NAMES = {"polishing": "polish", "polish_refine_iter": "polish_refine_iter"}
+
+
+def _osqp_major() -> int:
+    import osqp
+
+    return int(osqp.__version__.split(".")[0])
 
 
 def run_solver(prob: cp.Problem, solver: str, *, warm_start: bool, accept_inaccurate: bool, verbose: bool,
