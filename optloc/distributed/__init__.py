@@ -4,6 +4,7 @@ The shared base (:mod:`optloc.distributed.base`) counts messages and rounds
 and owns the stopping rules; see its docstring for the interface.
 """
 
+from .admm import ADMM, solve_admm
 from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable, prepare
 
-__all__ = ["Cost", "IterativeMethod", "NeighbourStructure", "check_localizable", "prepare"]
+__all__ = ["ADMM", "solve_admm", "Cost", "IterativeMethod", "NeighbourStructure", "check_localizable", "prepare"]

@@ -1,0 +1,254 @@
+"""Neighbour-only consensus ADMM on the constraints ``sum_j W_j p_j = 0``.
+
+The cost ``J(p) = sum_c ||sum_j W_cj p_j||^2`` splits over constraints.  The
+owner of constraint ``c`` keeps a local copy ``z_cj`` of every free position
+the constraint touches (anchors are fixed data ``b_c = sum_{j anchor} W_cj p_j``)
+and a scaled dual ``u_cj``; node ``j`` keeps its estimate ``x_j``
+(Boyd et al. 2011, section 7.1, global consensus with local variables):
+
+* owner:  ``z_c = argmin ||A_c z + b_c||^2 + rho/2 ||z - (x_c - u_c)||^2``,
+  a small dense solve factored once per constraint by the Woodbury identity,
+  ``z = (q - A^T S^{-1} A q) / rho`` with ``q = rho (x_c - u_c) - 2 A^T b_c``
+  and the ``r x r`` matrix ``S = rho/2 I + A A^T`` (for scalar weights ``S``
+  is ``(rho/2 + |w|^2) I``); vectorized over all constraints of equal
+  ``(k, r)``;
+* node:   ``x_j = mean over its constraints of (z_cj + u_cj)`` (what owners send);
+* owner:  ``u_c += z_c - x_c``.
+
+Stops on the primal residual ``||z - x||`` and dual residual
+``rho ||x^{k+1} - x^k||`` (weighted by copies) against
+``eps = sqrt(#copies) atol + tolerance * scale`` (Boyd section 3.3; the dual
+scale is ``rho max(||u||, ||x||)`` instead of Boyd's ``rho ||u||``, which
+vanishes on noise-free systems).  The
+fixed point is the minimizer of ``J``, the closed form.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..exceptions import InputError
+from ..system import ConstraintSystem
+from .base import Cost, IterativeMethod, check_localizable
+
+__all__ = ["ADMM", "solve_admm", "RHO_SCALE"]
+
+#: Default penalty: ``rho = RHO_SCALE * median_c ||A_c||_F^2 / k_c``, the mean
+#: squared block norm of a constraint, which makes ADMM invariant to scaling
+#: the weights; the factor 0.3 was best or near best on the bundled problems
+#: (iterations to tolerance 1e-9 at 0.1, 0.3, 1, 3, 10 times the scale).
+RHO_SCALE = 0.3
+
+
+class _Batch:
+    """Per-batch constants: free slots, anchor data, blocks with anchor columns zeroed."""
+
+    def __init__(self, batch, free_index: np.ndarray, pa_full: np.ndarray) -> None:
+        self.nodes = batch.nodes
+        self.fi = free_index[batch.nodes]  # (m, k), -1 for anchors
+        self.free = self.fi >= 0
+        self.scalar = batch.is_scalar
+        if self.scalar:
+            w = batch.weights
+            self.b = np.einsum("mk,mkc->mc", np.where(self.free, 0.0, w), pa_full[batch.nodes])
+            self.w = np.where(self.free, w, 0.0)
+            self.ww = np.sum(self.w**2, axis=1)
+        else:
+            blk = batch.blocks
+            anc = np.where(self.free[:, :, None, None], 0.0, blk)
+            self.b = np.einsum("mkrc,mkc->mr", anc, pa_full[batch.nodes])
+            self.a = np.where(self.free[:, :, None, None], blk, 0.0)
+            self.aat = np.einsum("mkrc,mksc->mrs", self.a, self.a)
+        self.atb = self._at(self.b)  # (m, k, 3)
+
+    def _at(self, y: np.ndarray) -> np.ndarray:
+        if self.scalar:
+            return self.w[:, :, None] * y[:, None, :]
+        return np.einsum("mkrc,mr->mkc", self.a, y)
+
+    def _apply(self, z: np.ndarray) -> np.ndarray:
+        if self.scalar:
+            return np.einsum("mk,mkc->mc", self.w, z)
+        return np.einsum("mkrc,mkc->mr", self.a, z)
+
+    def factor(self, rho: float) -> None:
+        if self.scalar:
+            self.sinv = 1.0 / (0.5 * rho + self.ww)
+        else:
+            r = self.aat.shape[1]
+            self.sinv = np.linalg.inv(self.aat + 0.5 * rho * np.eye(r))
+
+    def prox(self, v: np.ndarray, rho: float) -> np.ndarray:
+        q = rho * v - 2.0 * self.atb
+        aq = self._apply(q)
+        y = aq * self.sinv[:, None] if self.scalar else np.einsum("mrs,ms->mr", self.sinv, aq)
+        return (q - self._at(y)) / rho
+
+    def scale(self) -> float:
+        sq = self.ww if self.scalar else np.einsum("mrs->m", self.aat) / 3.0
+        return sq / np.maximum(self.free.sum(axis=1), 1)
+
+
+class ADMM(IterativeMethod):
+    """Consensus ADMM (see module docstring); use :func:`solve_admm`.
+
+    Extra parameters: ``rho`` (None: the default above), ``adaptive``
+    (residual balancing, Boyd (3.13): multiply ``rho`` by ``tau`` when the
+    primal residual exceeds ``mu`` times the dual one, divide in the opposite
+    case, during the first ``adapt_iterations`` iterations), ``atol``.
+    """
+
+    method = "admm"
+
+    def __init__(self, system: ConstraintSystem, anchors, anchor_positions, *, rho: float | None = None,
+                 adaptive: bool = False, mu: float = 10.0, tau: float = 2.0, adapt_iterations: int = 1000,
+                 atol: float = 0.0, **options) -> None:
+        super().__init__(system, anchors, anchor_positions, **options)
+        if rho is not None and not rho > 0:
+            raise InputError(f"rho: expected a positive penalty, got {rho}")
+        if not (mu > 1 and tau > 1):
+            raise InputError(f"mu, tau: expected numbers above 1, got mu={mu}, tau={tau}")
+        self.adaptive, self.mu, self.tau, self.adapt_iterations = bool(adaptive), mu, tau, int(adapt_iterations)
+        self.atol = float(atol)
+        fidx = np.full(system.n, -1)
+        fidx[self.part.free] = np.arange(self.part.free.size)
+        pa_full = np.zeros((system.n, 3))
+        pa_full[self.part.anchors] = self.pa
+        self.batches = [_Batch(b, fidx, pa_full) for b in system.batches]
+        # one flat array of (constraint, member) slots; anchor slots point at a zero row
+        nf = self.part.free.size
+        fi = np.concatenate([bt.fi.ravel() for bt in self.batches]) if self.batches else np.zeros(0, int)
+        self.slot_free = fi >= 0
+        self.slots = np.where(self.slot_free, fi, nf)
+        self.bounds = np.cumsum([0] + [bt.fi.size for bt in self.batches])
+        cols = np.flatnonzero(self.slot_free)
+        self.gather = sp.csr_matrix((np.ones(cols.size), (fi[cols], cols)), shape=(nf, fi.size))
+        self.copies = np.asarray(self.gather.sum(axis=1)).ravel()
+        if rho is None:
+            scales = np.concatenate([bt.scale() for bt in self.batches]) if self.batches else np.ones(1)
+            rho = RHO_SCALE * float(np.median(scales))
+        self.rho = float(rho)
+
+    def step_cost(self) -> Cost:
+        return self.structure.owner_exchange_cost()
+
+    def start(self, x0: np.ndarray) -> None:
+        self.x = x0
+        for bt in self.batches:
+            bt.factor(self.rho)
+        self.u = np.zeros((self.slots.size, 3))
+        self.z = np.zeros_like(self.u)
+        self.info.update(rho_initial=self.rho, rho_changes=0)
+
+    def _at_slots(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, np.zeros((1, 3))])[self.slots]
+
+    def step(self) -> float:
+        v = self._at_slots(self.x) - self.u
+        for bt, lo, hi in zip(self.batches, self.bounds[:-1], self.bounds[1:]):
+            self.z[lo:hi] = bt.prox(v[lo:hi].reshape(bt.fi.shape + (3,)), self.rho).reshape(-1, 3)
+        z = self.z
+        x_new = (self.gather @ (z + self.u)) / self.copies[:, None]
+        xs_new = self._at_slots(x_new)  # anchor slots stay 0 in z, u and xs
+        self.u += z - xs_new
+        primal = _norm(z - xs_new)
+        dual = self.rho * np.sqrt(np.einsum("i,ij,ij->", self.copies, x_new - self.x, x_new - self.x))
+        self.x = x_new
+        root = np.sqrt(3 * self.copies.sum()) * self.atol
+        scale_pri = max(_norm(z), _norm(xs_new))
+        # Boyd's dual scale rho ||u|| vanishes on consistent (noise-free) systems, where
+        # every constraint holds at the solution; the position scale keeps the test relative.
+        scale_dual = self.rho * max(_norm(self.u), _norm(xs_new))
+        eps_pri, eps_dual = root + self.tolerance * scale_pri, root + self.tolerance * scale_dual
+        self._balance(primal, dual)
+        self._done = primal <= eps_pri and dual <= eps_dual
+        self.info["stop_test"] = f"primal {primal:.3g} <= {eps_pri:.3g} and dual {dual:.3g} <= {eps_dual:.3g}"
+        tiny = np.finfo(float).tiny
+        return max(primal / max(scale_pri, tiny), dual / max(scale_dual, tiny))
+
+    def _balance(self, primal: float, dual: float) -> None:
+        if not self.adaptive or self.info["rho_changes"] >= self.adapt_iterations:
+            return
+        if primal > self.mu * dual:
+            factor = self.tau
+        elif dual > self.mu * primal:
+            factor = 1.0 / self.tau
+        else:
+            return
+        self.rho *= factor
+        self.u /= factor  # scaled dual u = y / rho
+        for bt in self.batches:
+            bt.factor(self.rho)
+        self.info["rho_changes"] += 1
+
+    def converged(self, measure: float) -> bool:
+        return self._done
+
+    def estimate(self) -> np.ndarray:
+        return self.x
+
+
+def _norm(a: np.ndarray) -> float:
+    return float(np.sqrt(np.einsum("ij,ij->", a, a)))
+
+
+def solve_admm(system: ConstraintSystem, anchors, anchor_positions, *, rho: float | None = None,
+               adaptive: bool = False, tolerance: float = 1e-10, max_iterations: int = 100_000,
+               check: bool = True, initial=None, **options):
+    """Locate the free nodes by neighbour-only consensus ADMM.
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+        Any constraints (scalar or block, mixed).
+    anchors, anchor_positions
+        As in :func:`~optloc.solvers.solve_closed_form`.
+    rho : float, optional
+        Penalty; default ``RHO_SCALE`` times the median mean squared block
+        norm of the constraints.
+    adaptive : bool
+        Residual balancing (Boyd et al. 2011, (3.13)), ``mu=10, tau=2``.
+    tolerance : float
+        Relative primal/dual tolerance.
+    max_iterations : int
+    check : bool
+        Refuse a non-localizable system first (the closed form's verdict).
+    initial : array_like, optional
+        ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
+    **options
+        ``mu, tau, adapt_iterations, atol`` and the
+        :class:`~optloc.distributed.base.IterativeMethod` options
+        (``truth, history_every, edges, on_divergence, callback``...).
+
+    Returns
+    -------
+    Solution
+        ``info`` holds messages, rounds (two per iteration), errors, ``rho``.
+
+    Raises
+    ------
+    NotLocalizableError
+        When ``check`` and ``M_ff`` is singular.
+
+    References
+    ----------
+    Boyd, Parikh, Chu, Peleato, Eckstein (2011), Distributed optimization and
+    statistical learning via ADMM, (3.12)-(3.13), (7.6).  The cost is
+    fang2020-mixed-measurements (39).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+    >>> sol = solve_admm(ConstraintSystem([b], 3), [0, 2], [[0, 0, 0], [2, 4, 6]])
+    >>> sol.status, np.round(sol.positions[1], 6).tolist(), sol.info["rounds_per_step"]
+    ('optimal', [1.0, 2.0, 3.0], 2)
+    """
+    if check:
+        check_localizable(system, anchors, anchor_positions)
+    method = ADMM(system, anchors, anchor_positions, rho=rho, adaptive=adaptive, tolerance=tolerance,
+                  max_iterations=max_iterations, **options)
+    sol = method.solve(initial)
+    sol.info["rho"] = method.rho
+    return sol
