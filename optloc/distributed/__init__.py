@@ -4,7 +4,8 @@ The shared base (:mod:`optloc.distributed.base`) counts messages and rounds
 and owns the stopping rules; see its docstring for the interface.
 """
 
+from .accelerated import Chebyshev, SpectralEstimate, solve_chebyshev, spectral_bounds
 from .admm import ADMM, solve_admm
 from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable, prepare
 
-__all__ = ["ADMM", "solve_admm", "Cost", "IterativeMethod", "NeighbourStructure", "check_localizable", "prepare"]
+__all__ = ["ADMM", "solve_admm", "Chebyshev", "solve_chebyshev", "SpectralEstimate", "spectral_bounds", "Cost", "IterativeMethod", "NeighbourStructure", "check_localizable", "prepare"]

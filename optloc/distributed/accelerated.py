@@ -1,0 +1,320 @@
+"""Accelerated neighbour-only iterations: Chebyshev semi-iteration and heavy ball.
+
+The gradient law ``x <- x - alpha (M_ff x + M_fa p_a)`` with the best step
+``alpha = 2 / (lambda_min + lambda_max)`` contracts by ``(kappa - 1) / (kappa + 1)``
+per step, ``kappa = lambda_max / lambda_min`` of ``M_ff``; localization systems
+have ``kappa`` of 1e5-1e7 (benchmarks/RESULTS.md).  Chebyshev semi-iteration
+(Golub & Varga 1961; Saad 2003, Algorithm 12.1) uses the same one product
+``M_ff d`` per step, node by node, and contracts by
+``(sqrt(kappa) - 1) / (sqrt(kappa) + 1)``; heavy ball (Polyak 1964) has the
+same asymptotic rate.  Both need an interval ``[a, b]`` containing the
+spectrum, found neighbour-only by :func:`spectral_bounds`:
+
+* ``b_G``: the Gershgorin bound ``max_i sum_j |M_ff[i, j]|`` (each node its
+  rows, then one max-reduction); a guaranteed upper bound.
+* Chebyshev moments ``mu_l = v^T T_l(B) v`` of ``B = 2 M_ff / b_G - I`` for a
+  random ``v`` (``seed``): the three-term recurrence ``y_{l+1} = 2 B y_l - y_{l-1}``
+  is one neighbour-only product per step and no reduction; each node sums
+  its share of ``v^T y_l``, ``y_l^T y_l`` and ``y_{l+1}^T y_l``
+  (``mu_{2l} = 2 y_l^T y_l - mu_0``, ``mu_{2l+1} = 2 y_{l+1}^T y_l - mu_1``),
+  and one sum-reduction gives all moments.
+* The modified Chebyshev algorithm (Gautschi 2004, section 2.1.7, here in a
+  scaled form that avoids the ``2^-l`` underflow of monic Chebyshev
+  moments) turns ``2 s`` moments into the ``s x s`` Jacobi (Lanczos)
+  matrix of ``v``; its extreme eigenvalues are the Ritz values
+  ``theta_min >= lambda_min`` and ``theta_max <= lambda_max`` of ``s``
+  Lanczos steps, without Lanczos's two reductions per step.  ``s`` doubles
+  from ``min_steps`` until ``theta_min`` changes by less than ``stable``.
+
+Used interval: ``a = (1 - margin_low) theta_min``,
+``b = min(b_G, (1 + margin_high) theta_max)``.  Above ``b`` the Chebyshev
+polynomial grows: an eigenvalue beyond ``b + a`` diverges, which the base
+class detects and reports (``ConvergenceError``); below ``a`` it only slows.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg as la
+
+from .._utils.checks import as_seed_rng
+from ..exceptions import InputError
+from ..system import ConstraintSystem
+from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable
+
+__all__ = ["SpectralEstimate", "spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev"]
+
+
+class SpectralEstimate(NamedTuple):
+    """Spectral interval of ``M_ff`` from :func:`spectral_bounds`."""
+
+    lower: float        #: ``a`` used by the iterations
+    upper: float        #: ``b`` used by the iterations
+    theta_min: float    #: smallest Ritz value (>= lambda_min)
+    theta_max: float    #: largest Ritz value (<= lambda_max)
+    gershgorin: float   #: guaranteed upper bound
+    steps: int          #: products spent
+    cost: Cost          #: messages and rounds spent
+
+
+def _operator(system: ConstraintSystem, part):
+    """``x -> M_ff x`` on ``(n_f, 3)`` arrays and ``c = M_fa p_a``, plus the Gershgorin bound."""
+    if system.is_scalar:
+        k = part.K_ff.tocsr()
+        gersh = float(abs(k).sum(axis=1).max()) if k.shape[0] else 0.0
+        return (lambda x: k @ x), gersh
+    m = part.M_ff.tocsr()
+    gersh = float(abs(m).sum(axis=1).max()) if m.shape[0] else 0.0
+    return (lambda x: (m @ x.reshape(-1)).reshape(-1, 3)), gersh
+
+
+def modified_chebyshev(mu: np.ndarray, *, rtol: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobi matrix ``(alpha, beta)`` of a measure on ``[-1, 1]`` from Chebyshev moments.
+
+    ``mu[l] = int T_l dlambda`` for ``l < 2 N``; returns ``alpha`` (N) and
+    ``beta`` (N, ``beta[0] = mu[0]``), stopping early when the measure is
+    exhausted (``sigma_kk <= rtol sigma_00``).
+
+    References
+    ----------
+    Gautschi (2004), Orthogonal Polynomials: Computation and Approximation,
+    Algorithm 2.1 (modified Chebyshev algorithm), with ``sigma`` scaled by
+    ``2^(k+l)`` so monic Chebyshev moments do not underflow.
+
+    Examples
+    --------
+    >>> t = np.array([-0.5, 0.25, 0.75])               # three-point measure
+    >>> mu = np.array([np.cos(l * np.arccos(t)).sum() for l in range(6)])
+    >>> a, b = modified_chebyshev(mu)
+    >>> np.round(np.sort(la.eigvalsh_tridiagonal(a, np.sqrt(b[1:]))), 12).tolist()
+    [-0.5, 0.25, 0.75]
+    """
+    mu = np.asarray(mu, float)
+    n = mu.size // 2
+    four_b = np.full(2 * n, 1.0)  # 4 b_l: b_1 = 1/2, b_l = 1/4 (monic Chebyshev)
+    four_b[1] = 2.0
+    prev2 = np.zeros(2 * n)
+    prev = np.concatenate([[mu[0]], 2.0 * mu[1:2 * n]])
+    alpha, beta = [mu[1] / mu[0]], [mu[0]]
+    for k in range(1, n):
+        cur = np.zeros(2 * n)
+        l = np.arange(k, 2 * n - k)
+        cur[l] = prev[l + 1] - 2 * alpha[-1] * prev[l] - 4 * beta[-1] * prev2[l] + four_b[l] * prev[l - 1]
+        if not (np.isfinite(cur[k]) and cur[k] > rtol * abs(mu[0])):
+            break
+        alpha.append(0.5 * (cur[k + 1] / cur[k] - prev[k] / prev[k - 1]))
+        beta.append(cur[k] / (4.0 * prev[k - 1]))
+        prev2, prev = prev, cur
+    return np.array(alpha), np.array(beta)
+
+
+def spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: int = 8, max_steps: int = 8,
+                    stable: float = 0.05, margin_low: float = 0.0, margin_high: float = 0.0,
+                    seed=0, edges=None) -> SpectralEstimate:
+    """Neighbour-only spectral interval of ``M_ff`` (see module docstring).
+
+    Parameters
+    ----------
+    system, anchors
+        The system and its anchor set.
+    min_steps, max_steps : int
+        First and largest number of moment steps (doubling in between).
+    stable : float
+        Stop doubling when ``theta_min`` changed by less than this fraction.
+    margin_low, margin_high : float
+        Safety margins of the returned interval.
+    seed : None, int or Generator
+        Start vector.
+    edges : array_like, optional
+        Extra neighbour pairs (message counting).
+
+    Returns
+    -------
+    SpectralEstimate
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
+    >>> est = spectral_bounds(ConstraintSystem([b], 4), [0, 3], min_steps=4)
+    >>> round(est.theta_min, 6), round(est.theta_max, 6)   # K_ff = [[5, -4], [-4, 5]]
+    (1.0, 9.0)
+    """
+    part = system.partition(anchors)
+    structure = NeighbourStructure(system, part.anchors, edges=edges)
+    op, gersh = _operator(system, part)
+    if not part.free.size or gersh <= 0:
+        raise InputError("spectral_bounds: M_ff is empty or zero; nothing to estimate")
+    per, red = structure.product_cost(), structure.reduction_cost()
+    v = as_seed_rng(seed).standard_normal((part.free.size, 3))
+    v /= np.linalg.norm(v)
+
+    def b_op(x):
+        return 2.0 / gersh * op(x) - x
+
+    # y_0 = v, y_1 = B v, y_{l+1} = 2 B y_l - y_{l-1}; running sums y_l.y_l and y_{l+1}.y_l
+    y_prev, y = v, b_op(v)
+    sq, cross = [1.0, float(np.vdot(y, y))], [float(np.vdot(y, v))]
+    steps, target, theta_old, reductions = 1, max(int(min_steps), 2), None, 1  # 1: max-reduction for b_G
+    while True:
+        while steps < target:
+            y_prev, y = y, 2.0 * b_op(y) - y_prev
+            cross.append(float(np.vdot(y, y_prev)))
+            sq.append(float(np.vdot(y, y)))
+            steps += 1
+        reductions += 1
+        mu = np.empty(2 * steps)
+        mu[0::2] = 2.0 * np.array(sq[:steps]) - 1.0
+        mu[1::2] = 2.0 * np.array(cross[:steps]) - cross[0]
+        alpha, beta = modified_chebyshev(mu)
+        ritz = la.eigvalsh_tridiagonal(alpha, np.sqrt(np.maximum(beta[1:], 0.0)))
+        theta_min, theta_max = [float((t + 1.0) * gersh / 2.0) for t in (ritz[0], ritz[-1])]
+        done = theta_old is not None and abs(theta_min - theta_old) <= stable * theta_min
+        if done or 2 * target > max_steps or alpha.size < steps:
+            break
+        theta_old, target = theta_min, 2 * target
+    cost = Cost(steps * per.messages + reductions * red.messages, steps * per.rounds + reductions * red.rounds)
+    lower = (1.0 - margin_low) * max(theta_min, 0.0)
+    upper = min(gersh, (1.0 + margin_high) * theta_max)
+    return SpectralEstimate(lower, upper, theta_min, theta_max, gersh, steps, cost)
+
+
+class Chebyshev(IterativeMethod):
+    """Chebyshev semi-iteration on ``M_ff x = -M_fa p_a``; use :func:`solve_chebyshev`."""
+
+    method = "chebyshev"
+
+    def __init__(self, system: ConstraintSystem, anchors, anchor_positions, *, bounds=None, adaptive: bool = True,
+                 seed=0, cycle_min: int = 50, **options) -> None:
+        super().__init__(system, anchors, anchor_positions, **options)
+        self.op, gersh = _operator(system, self.part)
+        self.c = -(self.part.K_fa @ self.pa if system.is_scalar else (self.part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
+        if bounds is None:
+            est = spectral_bounds(system, self.part.anchors, seed=seed)
+            self.estimate_cost = est.cost
+            # a Ritz value outside (0, b_G) means the moments lost accuracy: take the
+            # resolution of an s-step polynomial instead; adaptation corrects either
+            ok = np.isfinite(est.theta_min) and 0 < est.theta_min < gersh
+            self.a, self.b = (est.theta_min if ok else gersh / (4.0 * est.steps**2)), gersh
+        else:
+            self.a, self.b = (float(v) for v in bounds)
+            self.estimate_cost = Cost(0, 0)
+            if not 0 < self.a < self.b:
+                raise InputError(f"bounds: expected 0 < a < b, got {bounds}")
+        self.adaptive, self.cycle_min = bool(adaptive), int(cycle_min)
+        self.reduction = self.structure.reduction_cost()
+
+    def start(self, x0: np.ndarray) -> None:
+        self.count(self.estimate_cost)
+        self.x = x0
+        self.norm0 = max(float(np.linalg.norm(self.c)), np.finfo(float).tiny)
+        self.info.update(bounds_initial=(self.a, self.b), bound_updates=0, cycles=0)
+        self._restart()
+
+    def _restart(self) -> None:
+        """New cycle from the current estimate (one product for the true residual)."""
+        self.r = self.c - self.op(self.x)
+        theta, delta = (self.b + self.a) / 2, (self.b - self.a) / 2
+        self.sigma, self.delta = theta / delta, delta
+        self.rho = 1.0 / self.sigma
+        self.d = self.r / theta
+        self.k, self.r0 = 0, float(np.linalg.norm(self.r))
+        self.cycle = max(self.cycle_min, int(np.ceil(np.sqrt(self.b / self.a))))
+
+    def step(self) -> float:
+        self.x = self.x + self.d
+        self.r = self.r - self.op(self.d)
+        rho = 1.0 / (2.0 * self.sigma - self.rho)
+        self.d = rho * self.rho * self.d + (2.0 * rho / self.delta) * self.r
+        self.rho, self.k = rho, self.k + 1
+        rel = float(np.linalg.norm(self.r)) / self.norm0
+        if self.adaptive and self.k == self.cycle:
+            self._adapt()
+        return rel
+
+    def _adapt(self) -> None:
+        """End of a cycle: one reduction of ``||r||``; lower ``a`` if the decay shows modes below it."""
+        self.count(self.reduction)
+        self.info["cycles"] += 1
+        q = float(np.linalg.norm(self.r)) / max(self.r0, np.finfo(float).tiny)
+        x0 = (self.b + self.a) / (self.b - self.a)
+        t0 = np.cosh(self.k * np.arccosh(x0))  # 1 / T_k(x0): bound for modes in [a, b]
+        if 0 < q and q * t0 > 2.0:
+            # the slowest mode obeys T_k(x(lam)) / T_k(x0) = q: solve for lam below a
+            xs = np.cosh(np.arccosh(min(q * t0, t0)) / self.k)
+            lam = ((self.b + self.a) - xs * (self.b - self.a)) / 2
+            self.a = max(0.8 * lam, self.a * 1e-3, np.finfo(float).eps * self.b)
+            self.info["bound_updates"] += 1
+        self.count(self.structure.product_cost())  # the restart's true residual
+        self._restart()
+
+    def estimate(self) -> np.ndarray:
+        return self.x
+
+
+def solve_chebyshev(system: ConstraintSystem, anchors, anchor_positions, *, bounds=None, adaptive: bool = True,
+                    tolerance: float = 1e-10, max_iterations: int = 1_000_000, check: bool = True,
+                    initial=None, seed=0, **options):
+    """Locate the free nodes by neighbour-only Chebyshev semi-iteration.
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+    anchors, anchor_positions
+        As in :func:`~optloc.solvers.solve_closed_form`.
+    bounds : (float, float), optional
+        Spectral interval ``(a, b)`` of ``M_ff``.  Default: ``b`` the
+        Gershgorin bound, ``a`` the smallest Ritz value of 8 neighbour-only
+        moment steps (:func:`spectral_bounds`), then lowered adaptively.
+    adaptive : bool
+        Restart in cycles of ``max(cycle_min, sqrt(b / a))`` steps; at the end
+        of each, one reduction of ``||r||`` compares the decay with the bound
+        ``1 / T_k`` of the interval and, when slower, moves ``a`` to the
+        eigenvalue that explains the observed decay (times 0.8).
+    tolerance : float
+        On the relative residual ``||M_ff x + M_fa p_a|| / ||M_fa p_a||``.
+    max_iterations : int
+    check : bool
+        Refuse a non-localizable system first (the closed form's verdict).
+    initial : array_like, optional
+    seed : None, int or Generator
+        Start vector of the spectral estimate.
+    **options
+        :class:`~optloc.distributed.base.IterativeMethod` options.
+
+    Returns
+    -------
+    Solution
+        ``info``: messages, rounds (estimate, restarts and reductions
+        included), ``bounds`` used last, ``cycles``, ``bound_updates``.
+
+    Raises
+    ------
+    NotLocalizableError
+        When ``check`` and ``M_ff`` is singular.
+    ConvergenceError
+        When the iteration diverges (an upper bound below ``lambda_max``).
+
+    References
+    ----------
+    Golub & Varga (1961), Chebyshev semi-iterative methods; Saad (2003),
+    Iterative Methods for Sparse Linear Systems, Algorithm 12.1.  The system
+    is fang2020-mixed-measurements (42).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
+    >>> sol = solve_chebyshev(ConstraintSystem([b], 4), [0, 3], [[0, 0, 0], [3, 6, 9]])
+    >>> sol.status, np.round(sol.positions[1:3], 8).tolist()
+    ('optimal', [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
+    """
+    if check:
+        check_localizable(system, anchors, anchor_positions)
+    method = Chebyshev(system, anchors, anchor_positions, bounds=bounds, adaptive=adaptive, seed=seed,
+                       tolerance=tolerance, max_iterations=max_iterations, **options)
+    sol = method.solve(initial)
+    sol.info["bounds"] = (method.a, method.b)
+    return sol
