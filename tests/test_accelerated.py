@@ -135,6 +135,6 @@ def test_relay_through_owner_costs_a_round_unless_members_are_neighbours():
     assert direct.local.tolist() == [True]
     assert direct.product_cost() == (2, 1)          # 1 <-> 2
     assert direct.setup_cost() == (3, 1)            # anchor 3 -> members 1, 2 and owner 0
-    assert direct.reduction_cost().rounds == 2 * 2  # BFS depth 2 from node 0
+    assert direct.reduction_cost() == (2 * 3, 2)    # star at 0: depth 1, up and down
     with pytest.raises(InputError, match="edges: node index out of range"):
         NeighbourStructure(system, [0, 3], edges=[[1, 9]])
