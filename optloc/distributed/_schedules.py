@@ -214,7 +214,7 @@ def checked_bounds(system, part, anchor_positions, bounds: SpectralBounds | None
         return bounds
     from ..solvers.closed_form import solve_closed_form  # the reference singularity test
 
-    a = part.M_ff
+    a = part.K_ff if part.K_ff is not None else part.M_ff  # M_ff = K_ff (x) I_3: same spectrum, 1/3 the order
     scale = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
     try:
         out = spectral_bounds(a)
@@ -236,6 +236,7 @@ def lemma5_conditions(bounds: SpectralBounds, intervals: np.ndarray, gain: float
 
 
 def positive(value, name: str) -> float:
+    """``float(value)``, which must be finite and positive (else ``InputError`` naming ``name``)."""
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -246,6 +247,7 @@ def positive(value, name: str) -> float:
 
 
 def intervals_array(intervals) -> np.ndarray:
+    """Sampling intervals as a positive float vector."""
     d = as_float_array(intervals, "intervals").ravel()
     if d.size == 0 or not np.isfinite(d).all() or (d <= 0).any():
         raise InputError(f"intervals: expected positive sampling intervals, got {d.tolist()[:8]}")
@@ -253,6 +255,7 @@ def intervals_array(intervals) -> np.ndarray:
 
 
 def initial_free(initial, n: int, free: np.ndarray) -> np.ndarray:
+    """``(n_f, 3)`` initial free estimates from ``(n, 3)``, ``(n_f, 3)`` or None (zeros)."""
     nf = free.size
     x0 = np.zeros((nf, 3)) if initial is None else as_float_array(initial, "initial", (-1, 3))
     if x0.shape[0] == n and nf != n:
@@ -264,6 +267,7 @@ def initial_free(initial, n: int, free: np.ndarray) -> np.ndarray:
 
 
 def full_positions(n, part, pa, x) -> np.ndarray:
+    """``(n, 3)`` positions from anchor positions and a free estimate."""
     p = np.empty((n, 3))
     p[part.anchors] = pa
     p[part.free] = x
@@ -271,6 +275,7 @@ def full_positions(n, part, pa, x) -> np.ndarray:
 
 
 def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:
+    """Refuse (or, forced, warn about) ``k h >= 2 / lambda_max``; warn just below it."""
     bound = 2.0 / b.lam_max
     if a >= bound:
         msg = (f"{what}: k h = {a:.6g} is at or above the stability bound 2 / lambda_max = {bound:.6g} "
@@ -286,6 +291,7 @@ def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:
 
 
 def check_schedule(rho: float, paper_holds: bool, paper: str, force: bool) -> None:
+    """Refuse (or, forced, warn about) a schedule whose period map has spectral radius ``>= 1``."""
     if rho < 1:
         return
     verdict = (f"although {paper}'s conditions hold (they are not sufficient)" if paper_holds
