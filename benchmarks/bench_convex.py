@@ -4,7 +4,8 @@
     python benchmarks/bench_convex.py --robust
 
 Per size: one random geometric mixed network (8 anchors, every node joined to
-its 12 nearest; the first seed whose network is localizable), noise-free.
+its 12 nearest), noise-free; free nodes the constraints cannot locate (a few
+in 10^4) are made anchors first, so both methods solve one localizable problem.
 "formulate" is :func:`optloc.solvers.convex.formulate` including its
 localizability check (one closed-form solve); "compile" is cvxpy's
 canonicalization, "solver" the back-end's own time, "err" the largest
@@ -31,27 +32,35 @@ from optloc.solvers.convex import SOLVERS, formulate
 NOISE = {"relative_position": 0.01, "distance": 0.01, "bearing": 1e-4, "angle": 1e-4, "ratio": 1e-4}
 
 
-def localizable_network(n_free: int, min_degree: int, seed: int, tries: int = 6):
-    for s in range(seed, seed + tries):
-        net = random_network(n_free, n_anchors=8, min_degree=min_degree, seed=s)
-        system = ConstraintSystem(displacement_constraints(simulate(net, seed=s)).batches, net.n)
+def localizable_network(n_free: int, min_degree: int, seed: int, tries: int = 4):
+    """Network, system, closed-form reference, its time, and the number of promoted nodes.
+
+    At 10^4 free nodes a few (3 in 10^4) are never localizable by these
+    constraints; they are made anchors (at their true positions) so that the
+    problem is localizable and both methods solve the same problem.
+    """
+    net = random_network(n_free, n_anchors=8, min_degree=min_degree, seed=seed)
+    system = ConstraintSystem(displacement_constraints(simulate(net, seed=seed)).batches, net.n)
+    anchors = net.anchors.copy()
+    for _ in range(tries):
         try:
             t0 = time.perf_counter()
-            ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-            return net, system, ref, time.perf_counter() - t0, s
-        except NotLocalizableError:
-            continue
-    raise RuntimeError(f"no localizable network in seeds {seed}..{seed + tries - 1}")
+            ref = solve_closed_form(system, anchors, net.positions[anchors])
+            return net, system, anchors, ref, time.perf_counter() - t0, int(anchors.sum() - net.anchors.sum())
+        except NotLocalizableError as exc:
+            anchors[np.asarray(exc.nodes, dtype=int)] = True
+    raise RuntimeError(f"still not localizable after promoting {int(anchors.sum() - net.anchors.sum())} nodes")
 
 
 def run_size(n_free: int, solvers, min_degree: int, seed: int) -> None:
-    net, system, ref, t_cf, s = localizable_network(n_free, min_degree, seed)
+    net, system, anchors, ref, t_cf, promoted = localizable_network(n_free, min_degree, seed)
     scale = np.abs(ref.positions).max()
-    print(f"| {n_free} | {system.n_constraints} | {system.n_rows} | closed form | - | - | - | {t_cf:.2f} | - | - | 1.0 |",
-          flush=True)
+    note = f" ({promoted} unlocalizable nodes made anchors)" if promoted else ""
+    print(f"| {n_free} | {system.n_constraints} | {system.n_rows} | closed form{note} | - | - | - | {t_cf:.2f} | - | - "
+          "| 1.0 |", flush=True)
     for solver in solvers:
         t0 = time.perf_counter()
-        f = formulate(system, net.anchors, net.positions[net.anchors])
+        f = formulate(system, anchors, net.positions[anchors])
         t_form = time.perf_counter() - t0
         try:
             sol = f.solve(solver)

@@ -11,7 +11,7 @@ import numpy as np
 from ..exceptions import ConvergenceError, InputError, SolverError
 from .result import OPTIMAL
 
-__all__ = ["SOLVERS", "DEFAULT_SOLVER_OPTIONS", "CONE_SOLVERS", "run_solver"]
+__all__ = ["SOLVERS", "DEFAULT_SOLVER_OPTIONS", "QUAD_FORM_OPTIONS", "CONE_SOLVERS", "run_solver"]
 
 #: Back-ends in order of preference (the first is the default).
 SOLVERS = ("clarabel", "osqp", "scs")
@@ -32,6 +32,13 @@ DEFAULT_SOLVER_OPTIONS: dict[str, dict] = {
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 100_000},
 }
 
+#: Extra defaults for the "quad" objective form.  Clarabel adds
+#: ``static_regularization_constant`` to the diagonal of its KKT matrix, i.e.
+#: to ``M_ff``; at its default 1e-8 the 10^4-node benchmark (cond(M_ff) 2e7)
+#: was off by 3.7e-6 relative, at 1e-12 by 4.6e-10 (and 2x faster).  The
+#: residual form keeps the default: there 1e-12 broke the Huber/L1 solves.
+QUAD_FORM_OPTIONS: dict[str, dict] = {"clarabel": {"static_regularization_constant": 1e-12}}
+
 _FAILED = {
     cp.INFEASIBLE: "infeasible: the constraints (anchors, bounds, known coordinates, planes, range limits, "
                    "user constraints) cannot all hold",
@@ -43,12 +50,13 @@ _FAILED = {
 }
 
 
-def check_options(solver: str, options: dict) -> dict:
-    """Defaults overlaid by ``options``; numeric values must be finite."""
+def check_options(solver: str, options: dict, form: str = "residual") -> dict:
+    """Defaults (for ``form``) overlaid by ``options``; numeric values must be finite."""
     for key, value in options.items():
         if isinstance(value, numbers.Number) and not isinstance(value, bool) and not np.isfinite(value):
             raise InputError(f"solver option {key!r}: expected a finite number, got {value!r}")
-    opts = {**DEFAULT_SOLVER_OPTIONS[solver], **options}
+    extra = QUAD_FORM_OPTIONS.get(solver, {}) if form == "quad" else {}
+    opts = {**DEFAULT_SOLVER_OPTIONS[solver], **extra, **options}
     if solver == "osqp" and _osqp_major() < 1:  # OSQP 0.6 spells the polishing options differently
         opts = {_OSQP_06_NAMES.get(k, k): v for k, v in opts.items()}
     return opts
@@ -63,10 +71,10 @@ def _osqp_major() -> int:
     return int(osqp.__version__.split(".")[0])
 
 
-def run_solver(prob: cp.Problem, solver: str, *, warm_start: bool, accept_inaccurate: bool, verbose: bool,
-               options: dict) -> tuple[str, dict]:
-    """Solve ``prob``; returns the optloc status and solver statistics."""
-    opts = check_options(solver, options)
+def run_solver(prob: cp.Problem, solver: str, *, form: str, warm_start: bool, accept_inaccurate: bool,
+               verbose: bool, options: dict) -> tuple[str, dict]:
+    """Solve ``prob`` (objective in ``form``); returns the optloc status and solver statistics."""
+    opts = check_options(solver, options, form)
     if solver not in CONE_SOLVERS and not prob.is_qp():
         raise InputError(f"solver {solver!r} accepts only quadratic programs; this problem has cones "
                          f"(range limits or user constraints): use one of {list(CONE_SOLVERS)}")

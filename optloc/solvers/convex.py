@@ -205,7 +205,8 @@ class Formulation:
         verbose : bool
             Solver output.
         **solver_options
-            Passed to the solver, over :data:`DEFAULT_SOLVER_OPTIONS`.
+            Passed to the solver, over :data:`DEFAULT_SOLVER_OPTIONS` (and, for
+            the quad form, ``QUAD_FORM_OPTIONS`` of ``_convex_solve``).
 
         Returns
         -------
@@ -223,15 +224,15 @@ class Formulation:
         """
         choice(solver, "solver", SOLVERS)
         prob = self.problem_for(solver)
+        form = SOLVER_FORMS[solver] if self.loss == "squares" else "residual"
         t0 = time.perf_counter()
-        status, stats = run_solver(prob, solver, warm_start=warm_start, accept_inaccurate=accept_inaccurate,
-                                   verbose=verbose, options=solver_options)
+        status, stats = run_solver(prob, solver, form=form, warm_start=warm_start,
+                                   accept_inaccurate=accept_inaccurate, verbose=verbose, options=solver_options)
         elapsed = time.perf_counter() - t0
         p = np.asarray(self.positions.value, float)
         res = float(np.linalg.norm(self.system.residuals(p))) if self.system.n_rows else 0.0
         info = dict(stats, formulation_time=self.formulation_time, loss=self.loss,
-                    huber_threshold=self.huber_threshold,
-                    form=SOLVER_FORMS[solver] if self.loss == "squares" else "residual")
+                    huber_threshold=self.huber_threshold, form=form)
         return Solution(positions=p, free=self.free, labels=self.system.labels, method=f"cvxpy:{solver}",
                         status=status, residual_norm=res, solve_time=elapsed,
                         iterations=int(stats.get("iterations") or 0), stop_reason=stats["cvxpy_status"], info=info)
