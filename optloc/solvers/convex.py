@@ -11,8 +11,9 @@ The hard-anchor equalities of (35) are substituted, not posed: the cvxpy
 anchors only, and :attr:`Formulation.positions` is the affine ``(n, 3)``
 expression of every node (anchor rows constant), on which user constraints
 read like the mathematics (``f.positions[4, 2] <= 10``).  Posing the
-equalities instead was measured 15x (OSQP) to 100x (SCS) slower at 10^3
-free nodes, and SCS did not reach its tolerance at all.
+equalities instead, at 10^3 free nodes: SCS had not finished after 25 min on
+the residual form (6.6 s substituted) and needed 75 000 iterations on the
+quad form; OSQP hit its iteration limit on the quad form.
 
 Two equivalent objectives are built from the sparse ``R`` with one sparse
 matrix-vector product each, never a loop over constraints:
