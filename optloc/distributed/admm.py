@@ -125,10 +125,7 @@ class ADMM(IterativeMethod):
         cols = np.flatnonzero(self.slot_free)
         self.gather = sp.csr_matrix((np.ones(cols.size), (fi[cols], cols)), shape=(nf, fi.size))
         self.copies = np.asarray(self.gather.sum(axis=1)).ravel()
-        if rho is None:
-            scales = np.concatenate([bt.scale() for bt in self.batches]) if self.batches else np.ones(1)
-            rho = RHO_SCALE * float(np.median(scales))
-        self.rho = float(rho)
+        self.rho = default_rho(self.batches) if rho is None else float(rho)
 
     def step_cost(self) -> Cost:
         return self.structure.owner_exchange_cost()
@@ -187,6 +184,12 @@ class ADMM(IterativeMethod):
 
     def estimate(self) -> np.ndarray:
         return self.x
+
+
+def default_rho(batches) -> float:
+    """``RHO_SCALE`` times the median over constraints of the mean squared free block norm."""
+    scales = np.concatenate([bt.scale() for bt in batches]) if batches else np.ones(1)
+    return RHO_SCALE * float(np.median(scales))
 
 
 def _norm(a: np.ndarray) -> float:

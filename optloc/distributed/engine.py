@@ -1,0 +1,481 @@
+"""Partitioned execution of ADMM and the gradient law: in-process or on MPI.
+
+The free nodes are split into ``P`` partitions (:func:`partition_nodes`).
+Partition ``p`` owns its nodes and holds every constraint touching one of
+them (constraints across a cut are held by both sides and computed
+redundantly, so one exchange per round suffices); the other free members of
+those constraints are its **halo**.  :class:`Part` exposes one round::
+
+    round(halo values) -> (local residual partials, outgoing values per partition)
+
+with explicit index lists: ``recv[q]`` (positions in the halo of the nodes
+``q`` owns) and ``send[q]`` (positions among the owned nodes of those
+``q``'s halo holds), both in increasing global node order.  Under it, the
+in-process transport routes the values in memory and sums the partials in
+partition order; the MPI transport (:mod:`._transport_mpi`) does
+``Isend``/``Irecv`` of the halo buffers and one ``Allreduce``.  Both run the
+same kernels, so the iterates agree up to summation order.
+
+ADMM rounds are the iterations of :func:`~optloc.distributed.admm.solve_admm`
+(fixed ``rho``); its residuals are reported one round late, because the
+multiplier update needs the neighbours' new values, so the run stops one
+round after the convergence it reports and returns that converged
+iterate.  Each rank checkpoints its state every ``checkpoint_every`` rounds
+(two alternating files per rank, written atomically); ``resume=True``
+restarts all partitions from the latest round every rank has saved.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+import scipy.sparse as sp
+
+from .._utils.checks import choice
+from ..exceptions import InputError, SolverError
+from ..solvers.result import OPTIMAL, Solution
+from ..system import ConstraintSystem
+from .admm import _Batch, default_rho
+from .base import prepare
+
+__all__ = ["partition_nodes", "Part", "solve_partitioned", "RankFailure"]
+
+
+class RankFailure(SolverError):
+    """A (simulated) partition failure during an in-process run."""
+
+
+def _coupling(system: ConstraintSystem, free_mask: np.ndarray) -> sp.csr_matrix:
+    """Free-node graph: two free nodes are joined when a constraint touches both."""
+    rows, cols, off = [], [], 0
+    for b in system.batches:
+        rows.append(np.repeat(np.arange(off, off + b.m), b.k))
+        cols.append(b.nodes.ravel())
+        off += b.m
+    inc = sp.csr_matrix((np.ones(sum(r.size for r in rows)), (np.concatenate(rows), np.concatenate(cols))),
+                        shape=(off, system.n))
+    inc = inc[:, np.flatnonzero(free_mask)]
+    g = (inc.T @ inc).tocsr()
+    g.setdiag(0)
+    g.eliminate_zeros()
+    return g
+
+
+def partition_nodes(system: ConstraintSystem, anchors, n_parts: int, *, seed=0) -> np.ndarray:
+    """Partition label per node (anchors get -1): balanced, few cut constraint couplings.
+
+    METIS (``pymetis``, multilevel k-way) when installed; otherwise recursive
+    Kernighan-Lin bisection of networkx (balanced halves, slower above ~1e4
+    nodes).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]], weights=[[1., -2, 1]] * 4)
+    >>> labels = partition_nodes(ConstraintSystem([b], 6), [0, 5], 2)
+    >>> labels[[0, 5]].tolist(), sorted(np.bincount(labels[1:5]).tolist())
+    ([-1, -1], [2, 2])
+    """
+    part = system.partition(anchors)
+    free_mask = np.zeros(system.n, bool)
+    free_mask[part.free] = True
+    n_parts = int(n_parts)
+    if not 1 <= n_parts <= max(part.free.size, 1):
+        raise InputError(f"n_parts: expected 1..{part.free.size} (the free nodes), got {n_parts}")
+    g = _coupling(system, free_mask)
+    labels = np.zeros(part.free.size, np.int64)
+    if n_parts > 1:
+        try:
+            import pymetis
+        except ImportError:
+            pymetis = None
+        if pymetis is not None:
+            adj = pymetis.CSRAdjacency(g.indptr, g.indices) if hasattr(pymetis, "CSRAdjacency") else None
+            res = pymetis.part_graph(n_parts, adjacency=adj) if adj is not None else \
+                pymetis.part_graph(n_parts, xadj=g.indptr, adjncy=g.indices)
+            labels = np.asarray(res[1], np.int64)
+        else:
+            labels = _kl_recursive(nx.from_scipy_sparse_array(g), n_parts, seed)
+    out = np.full(system.n, -1, np.int64)
+    out[part.free] = labels
+    return out
+
+
+def _kl_recursive(graph: nx.Graph, n_parts: int, seed) -> np.ndarray:
+    labels = np.zeros(graph.number_of_nodes(), np.int64)
+
+    def split(nodes, first, count):
+        if count == 1:
+            labels[list(nodes)] = first
+            return
+        left, right = nx.algorithms.community.kernighan_lin_bisection(graph.subgraph(nodes), seed=seed)
+        left, right = sorted(left), sorted(right)
+        cut = len(nodes) * (count // 2) // count  # sizes proportional to the partitions below
+        both = left + right
+        split(both[:cut], first, count // 2)
+        split(both[cut:], first + count // 2, count - count // 2)
+
+    split(list(graph.nodes), 0, n_parts)
+    return labels
+
+
+class Part:
+    """One partition's state and kernels (see module docstring)."""
+
+    def __init__(self, system: ConstraintSystem, part, pa: np.ndarray, labels: np.ndarray, rank: int,
+                 method: str, rho: float, step: float) -> None:
+        self.rank, self.method, self.rho, self.step = rank, method, rho, step
+        self.own = np.flatnonzero(labels == rank)
+        own_mask = labels == rank
+        held = [np.flatnonzero(own_mask[b.nodes].any(axis=1)) for b in system.batches]
+        members = np.unique(np.concatenate([system.batches[i].nodes[r].ravel() for i, r in enumerate(held)]
+                                           + [np.zeros(0, np.int64)]))
+        self.halo = members[(labels[members] >= 0) & ~own_mask[members]]
+        self.n_own, self.n_halo = self.own.size, self.halo.size
+        lidx = np.full(system.n, -1)
+        lidx[np.concatenate([self.own, self.halo])] = np.arange(self.n_own + self.n_halo)
+        pa_full = np.zeros((system.n, 3))
+        pa_full[part.anchors] = pa
+        self.batches = [_Batch(system.batches[i].select(r), lidx, pa_full) for i, r in enumerate(held) if r.size]
+        fi = np.concatenate([bt.fi.ravel() for bt in self.batches]) if self.batches else np.zeros(0, int)
+        nloc = self.n_own + self.n_halo
+        self.slots = np.where(fi >= 0, fi, nloc)
+        self.bounds = np.cumsum([0] + [bt.fi.size for bt in self.batches])
+        cols = np.flatnonzero((fi >= 0) & (fi < self.n_own))
+        self.own_slots = cols
+        self.gather = sp.csr_matrix((np.ones(cols.size), (fi[cols], cols)), shape=(self.n_own, fi.size))
+        self.copies = np.asarray(self.gather.sum(axis=1)).ravel()
+        hl = labels[self.halo]
+        self.recv = {int(q): np.flatnonzero(hl == q) for q in np.unique(hl)}
+        self.send = {}
+        for q in self.recv:  # own nodes in constraints that also touch a node of q
+            rows = [np.flatnonzero((labels[bt_nodes] == q).any(axis=1)) for bt_nodes in
+                    (system.batches[i].nodes[r] for i, r in enumerate(held))]
+            touched = np.concatenate([system.batches[i].nodes[r][rr].ravel()
+                                      for (i, r), rr in zip(enumerate(held), rows)])
+            self.send[q] = np.flatnonzero(np.isin(self.own, touched))
+        for bt in self.batches:
+            bt.factor(rho)
+
+    # ------------------------------------------------------------ state
+    def init_state(self, x0_own: np.ndarray) -> None:
+        self.x = np.concatenate([x0_own, np.zeros((self.n_halo, 3))])
+        self.x_prev = x0_own.copy()
+        self.z = np.zeros((self.slots.size, 3))
+        self.u = np.zeros_like(self.z)
+        self.round_index = 0
+
+    def outgoing(self) -> dict:
+        """Values for each neighbour partition from the current owned estimates."""
+        return {q: self.x[idx] for q, idx in self.send.items()}
+
+    def state(self) -> dict:
+        return {"x": self.x[:self.n_own], "x_prev": self.x_prev, "z": self.z, "u": self.u,
+                "round": np.array(self.round_index)}
+
+    def load(self, st) -> None:
+        self.x = np.concatenate([st["x"], np.zeros((self.n_halo, 3))])
+        self.x_prev, self.z, self.u = st["x_prev"], st["z"], st["u"]
+        self.round_index = int(st["round"])
+
+    # ------------------------------------------------------------ round
+    def round(self, halo: np.ndarray) -> tuple[np.ndarray, dict]:
+        """One round: halo values in, residual partials and outgoing values out."""
+        self.x[self.n_own:] = halo
+        xs = np.concatenate([self.x, np.zeros((1, 3))])[self.slots]
+        if self.method == "admm":
+            partials = self._admm(xs)
+        else:
+            partials = self._gradient(xs)
+        self.round_index += 1
+        return partials, self.outgoing()
+
+    def _admm(self, xs: np.ndarray) -> np.ndarray:
+        own = self.own_slots
+        if self.round_index:  # finish iteration k: multiplier and residuals of z^k, x^k
+            self.u += self.z - xs
+        d = self.x[:self.n_own] - self.x_prev
+        partials = np.array([_sq(self.z[own] - xs[own]), self.rho**2 * np.einsum("i,ij,ij->", self.copies, d, d),
+                             _sq(self.z[own]), _sq(xs[own]), _sq(self.u[own])])
+        v = xs - self.u
+        for bt, lo, hi in zip(self.batches, self.bounds[:-1], self.bounds[1:]):
+            self.z[lo:hi] = bt.prox(v[lo:hi].reshape(bt.fi.shape + (3,)), self.rho).reshape(-1, 3)
+        self.x_prev = self.x[:self.n_own].copy()
+        self.x[:self.n_own] = (self.gather @ (self.z + self.u)) / self.copies[:, None]
+        return partials
+
+    def _gradient(self, xs: np.ndarray) -> np.ndarray:
+        g_slots = np.empty_like(xs)
+        for bt, lo, hi in zip(self.batches, self.bounds[:-1], self.bounds[1:]):
+            zb = xs[lo:hi].reshape(bt.fi.shape + (3,))
+            g_slots[lo:hi] = bt._at(bt._apply(zb) + bt.b).reshape(-1, 3)
+        g = self.gather @ g_slots
+        self.x_prev = self.x[:self.n_own].copy()
+        self.x[:self.n_own] -= self.step * g
+        return np.array([_sq(g)])
+
+
+def _sq(a: np.ndarray) -> float:
+    return float(np.einsum("ij,ij->", a, a))
+
+
+# ---------------------------------------------------------------- checkpoints
+def _save(directory: Path, rank: int, every: int, st: dict) -> None:
+    gen = (int(st["round"]) // every) % 2
+    path = directory / f"rank{rank}_gen{gen}.npz"
+    tmp = directory / f".rank{rank}_gen{gen}.tmp.npz"
+    np.savez(tmp, **st)
+    os.replace(tmp, path)  # atomic: a failure mid-write leaves the previous file intact
+
+
+def _saved_rounds(directory: Path, rank: int) -> dict:
+    out = {}
+    for gen in (0, 1):
+        path = directory / f"rank{rank}_gen{gen}.npz"
+        if path.exists():
+            with np.load(path) as f:
+                out[int(f["round"])] = path
+    return out
+
+
+def _common_round(per_rank: list) -> int | None:
+    common = set.intersection(*[set(d) for d in per_rank]) if per_rank else set()
+    return max(common) if common else None
+
+
+# ---------------------------------------------------------------- driver
+class _InProcess:
+    """All partitions in this process; partials summed in partition order."""
+
+    def __init__(self, parts: list) -> None:
+        self.parts = parts
+
+    def run_round(self, outgoing: list) -> tuple[np.ndarray, list]:
+        partials, new_out = [], []
+        for p in self.parts:
+            halo = np.empty((p.n_halo, 3))
+            for q, idx in p.recv.items():
+                halo[idx] = outgoing[q][p.rank]
+            loc, out = p.round(halo)
+            partials.append(loc)
+            new_out.append(out)
+        return np.sum(partials, axis=0), new_out
+
+
+def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, method: str = "admm",
+                      engine: str = "inprocess", n_parts: int | None = None, rho: float | None = None,
+                      step: float | None = None, tolerance: float = 1e-10, max_rounds: int = 100_000,
+                      labels=None, checkpoint_dir=None, checkpoint_every: int = 0, resume: bool = False,
+                      fail_at: tuple | None = None, initial=None, comm=None, seed=0) -> Solution:
+    """Run ADMM or the gradient law partitioned, in-process or on MPI (one partition per rank).
+
+    Parameters
+    ----------
+    system, anchors, anchor_positions
+        As in :func:`~optloc.solvers.solve_closed_form`; under MPI every rank
+        passes the same (SPMD).
+    method : {"admm", "gradient"}
+        ADMM as :func:`~optloc.distributed.admm.solve_admm` (fixed ``rho``),
+        or the sampled gradient law ``x <- x - step (M_ff x + M_fa p_a)``.
+    engine : {"inprocess", "mpi"}
+    n_parts : int, optional
+        Partitions (in-process; default 2).  Under MPI, the number of ranks.
+    rho : float, optional
+        ADMM penalty (default as ``solve_admm``).
+    step : float, optional
+        Gradient step; default ``1 / b_G`` (Gershgorin bound of ``M_ff``).
+    tolerance : float
+        ADMM: relative primal/dual tolerance; gradient: on
+        ``||M_ff x + M_fa p_a|| / ||M_fa p_a||``.
+    max_rounds : int
+    labels : array_like, optional
+        Partition label per node (default :func:`partition_nodes`).
+    checkpoint_dir : path, optional
+        Where each rank writes its state every ``checkpoint_every`` rounds.
+    resume : bool
+        Start from the latest round all ranks have checkpointed.
+    fail_at : (rank, round), optional
+        Test hook: that rank fails at the start of that round
+        (:class:`RankFailure` in-process; the MPI process exits).
+    initial : array_like, optional
+        ``(n, 3)`` start (default zeros).
+    comm : mpi4py communicator, optional
+    seed : None, int or Generator
+        Partitioner seed (networkx fallback).
+
+    Returns
+    -------
+    Solution
+        ``info``: rounds, ``n_parts``, ``cut_halo`` (halo sizes), ``resumed_from``,
+        ``round_time`` and ``exchange_time`` (seconds, this rank).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3], [2, 3, 4]], weights=[[1., -2, 1]] * 3)
+    >>> sol = solve_partitioned(ConstraintSystem([b], 5), [0, 4], [[0, 0, 0], [4, 8, 12]], n_parts=2)
+    >>> sol.status, np.round(sol.positions[2], 6).tolist()
+    ('optimal', [2.0, 4.0, 6.0])
+    """
+    t0 = time.perf_counter()
+    method = choice(method, "method", ("admm", "gradient"))
+    engine = choice(engine, "engine", ("inprocess", "mpi"))
+    part, pa = prepare(system, anchors, anchor_positions)
+    transport = None
+    if engine == "mpi":
+        from ._transport_mpi import MPITransport
+
+        transport = MPITransport(comm)
+        n_parts = transport.size
+    n_parts = 2 if n_parts is None else int(n_parts)
+    lab = partition_nodes(system, part.anchors, n_parts, seed=seed) if labels is None else np.asarray(labels)
+    mask = np.zeros(system.n, bool)
+    mask[part.anchors] = True
+    if lab.shape != (system.n,) or (lab[~mask] < 0).any() or (lab[~mask] >= n_parts).any():
+        raise InputError(f"labels: expected one partition 0..{n_parts - 1} per free node")
+    fidx = np.full(system.n, -1)
+    fidx[part.free] = np.arange(part.free.size)
+    if rho is None:
+        pa_full = np.zeros((system.n, 3))
+        pa_full[part.anchors] = pa
+        rho = default_rho([_Batch(b, fidx, pa_full) for b in system.batches])
+    mff = part.K_ff if system.is_scalar else part.M_ff
+    gersh = float(abs(mff).sum(axis=1).max()) if part.free.size else 1.0
+    step = 1.0 / gersh if step is None else float(step)
+    c_norm = float(np.linalg.norm(part.K_fa @ pa if system.is_scalar else part.M_fa @ pa.reshape(-1)))
+    ranks = range(n_parts) if transport is None else [transport.rank]
+    parts = [Part(system, part, pa, lab, r, method, float(rho), step) for r in ranks]
+    x0 = np.zeros((system.n, 3)) if initial is None else np.asarray(initial, float)
+    for p in parts:
+        p.init_state(x0[p.own])
+    resumed = _resume(parts, transport, checkpoint_dir) if resume else None
+    ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
+    if ckdir is not None:
+        ckdir.mkdir(parents=True, exist_ok=True)
+    status, reason, x_final_from_prev = "max_iterations", f"reached max_rounds={max_rounds}", False
+    start_round = parts[0].round_index
+    t_round = t_ex = 0.0
+    outgoing = [p.outgoing() for p in parts] if transport is None else parts[0].outgoing()
+    local = _InProcess(parts) if transport is None else None
+    for rnd in range(start_round + 1, max_rounds + 1):
+        if fail_at is not None and rnd == fail_at[1] and fail_at[0] in [p.rank for p in parts]:
+            if transport is not None:
+                transport.fail()
+            raise RankFailure(f"partition {fail_at[0]} failed at round {rnd}")
+        ta = time.perf_counter()
+        if transport is None:
+            total, outgoing = local.run_round(outgoing)
+        else:
+            halo = transport.exchange(parts[0], outgoing)
+            tb = time.perf_counter()
+            loc, outgoing = parts[0].round(halo)
+            tc = time.perf_counter()
+            total = transport.allreduce(loc)
+            t_ex += (tb - ta) + (time.perf_counter() - tc)
+        t_round += time.perf_counter() - ta
+        if ckdir is not None and checkpoint_every and rnd % checkpoint_every == 0:
+            for p in parts:
+                _save(ckdir, p.rank, checkpoint_every, p.state())
+        done, reason_now = _test(method, total, tolerance, rho, c_norm, rnd)
+        if not np.isfinite(total).all():
+            raise SolverError(f"partitioned {method}: non-finite residual at round {rnd} (step or rho too large?)")
+        if done:
+            status, reason, x_final_from_prev = OPTIMAL, reason_now, method == "admm"
+            break
+    positions = _collect(parts, transport, system.n, x_final_from_prev)
+    positions[part.anchors] = pa
+    res = float(np.linalg.norm(system.residuals(positions)))
+    info = {"rounds": rnd, "n_parts": n_parts, "engine": engine, "rho": float(rho), "step": step,
+            "cut_halo": [p.n_halo for p in parts], "resumed_from": resumed,
+            "round_time": t_round, "exchange_time": t_ex}
+    return Solution(positions=positions, free=part.free, labels=system.labels, method=f"{method}/{engine}",
+                    status=status, residual_norm=res, solve_time=time.perf_counter() - t0,
+                    iterations=rnd - (1 if x_final_from_prev else 0), stop_reason=reason, info=info)
+
+
+def _test(method: str, total: np.ndarray, tol: float, rho: float, c_norm: float, rnd: int) -> tuple[bool, str]:
+    if method == "gradient":
+        rel = float(np.sqrt(total[0])) / max(c_norm, np.finfo(float).tiny)
+        return rel <= tol, f"relative gradient {rel:.3g} <= {tol:g}"
+    if rnd < 2:
+        return False, ""
+    primal, dual = np.sqrt(total[:2])
+    eps_pri = tol * max(np.sqrt(total[2]), np.sqrt(total[3]))
+    eps_dual = tol * rho * max(np.sqrt(total[4]), np.sqrt(total[3]))
+    return bool(primal <= eps_pri and dual <= eps_dual), \
+        f"primal {primal:.3g} <= {eps_pri:.3g} and dual {dual:.3g} <= {eps_dual:.3g}"
+
+
+def _resume(parts, transport, checkpoint_dir) -> int | None:
+    if checkpoint_dir is None:
+        raise InputError("resume: needs checkpoint_dir")
+    d = Path(checkpoint_dir)
+    mine = [_saved_rounds(d, p.rank) for p in parts]
+    every = mine if transport is None else [r for lst in transport.allgather(mine) for r in lst]
+    rnd = _common_round(every)
+    if rnd is None:
+        return None
+    for p, saved in zip(parts, mine):
+        with np.load(saved[rnd]) as f:
+            p.load({k: f[k] for k in f.files})
+    return rnd
+
+
+def _collect(parts, transport, n: int, from_prev: bool) -> np.ndarray:
+    pieces = [(p.own, p.x_prev if from_prev else p.x[:p.n_own]) for p in parts]
+    if transport is not None:
+        pieces = [piece for lst in transport.allgather(pieces) for piece in lst]
+    out = np.full((n, 3), np.nan)
+    for own, x in pieces:
+        out[own] = x
+    return out
+
+
+def main(argv=None) -> int:
+    """``[mpiexec -n P] python -m optloc.distributed.engine FILE [options]``: solve a problem file."""
+    import argparse
+
+    from ..io import load_problem
+    from ..pipeline import build_system
+
+    ap = argparse.ArgumentParser(prog="python -m optloc.distributed.engine")
+    ap.add_argument("file")
+    ap.add_argument("--method", default="admm", choices=["admm", "gradient"])
+    ap.add_argument("--engine", default="mpi", choices=["inprocess", "mpi"])
+    ap.add_argument("--n-parts", type=int, default=None)
+    ap.add_argument("--tolerance", type=float, default=1e-10)
+    ap.add_argument("--max-rounds", type=int, default=100_000)
+    ap.add_argument("--checkpoint-dir", default=None)
+    ap.add_argument("--checkpoint-every", type=int, default=0)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--fail-at", type=int, nargs=2, default=None, metavar=("RANK", "ROUND"))
+    ap.add_argument("--out", default=None, help="write positions and rounds (.npz) from rank 0")
+    args = ap.parse_args(argv)
+    prob = load_problem(args.file)
+    _, _, system = build_system(prob)
+    net = prob.network
+    sol = solve_partitioned(system, net.anchors, net.positions[net.anchors], method=args.method,
+                            engine=args.engine, n_parts=args.n_parts, tolerance=args.tolerance,
+                            max_rounds=args.max_rounds, checkpoint_dir=args.checkpoint_dir,
+                            checkpoint_every=args.checkpoint_every, resume=args.resume,
+                            fail_at=None if args.fail_at is None else tuple(args.fail_at))
+    rank = 0
+    if args.engine == "mpi":
+        from ._transport_mpi import comm_world
+
+        rank = comm_world().Get_rank()
+    if rank == 0:
+        print(f"{sol.method}: {sol.status} after {sol.iterations} iterations ({sol.stop_reason}); "
+              f"residual {sol.residual_norm:.3g}; resumed from {sol.info['resumed_from']}")
+        if args.out:
+            np.savez(args.out, positions=sol.positions, iterations=sol.iterations,
+                     round_time=sol.info["round_time"], exchange_time=sol.info["exchange_time"])
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - exercised through mpiexec in tests
+    raise SystemExit(main())
