@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optloc import ConstraintSystem, Problem, build_system, load_problem, random_network, solve_closed_form
+from optloc import ConstraintSystem, NotLocalizableError, Problem, build_system, load_problem, random_network, solve_closed_form
 from optloc.distributed._schedules import checked_bounds, cycle_contraction, pattern_from_instants
 from optloc.distributed.laws import aperiodic_sampling, gradient_descent, partial_communication
 from optloc.distributed.primal_dual import primal_dual
@@ -40,18 +40,31 @@ FIG2_LINKS = [[(3, 4), (3, 6), (5, 6), (4, 5)], [(3, 5), (4, 6)]]
 
 
 def localizable_part(system: ConstraintSystem, net):
-    """Drop the components no constraint ties to an anchor; return (system, anchors mask)."""
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors], partial=True)
-    dead = np.zeros(system.n, bool)
+    """Set aside unlocalizable free nodes; return (system, anchors mask, number set aside).
+
+    Components no constraint ties to an anchor are dropped exactly (as
+    ``partial=True`` does).  Nodes that a numerically singular remainder
+    moves (``NotLocalizableError.nodes``) are dropped with their constraints
+    and the test repeated -- a benchmark-only heuristic that slightly changes
+    the remaining system.
+    """
     index = {lab: i for i, lab in enumerate(system.labels)}
-    dead[[index[lab] for lab in ref.unlocalizable]] = True
-    batches = []
-    for b in system.batches:
-        keep = ~dead[b.nodes].any(axis=1)
-        if keep.any():
-            batches.append(b.select(np.flatnonzero(keep)))
-    anchors = net.anchors | dead  # inert: they are in no constraint any more
-    return ConstraintSystem(batches, system.n, labels=system.labels, dedupe=False), anchors, int(dead.sum())
+    dead = np.zeros(system.n, bool)
+    for _ in range(10):
+        try:
+            ref = solve_closed_form(system, net.anchors | dead, net.positions[net.anchors | dead], partial=True)
+            dead[[index[lab] for lab in ref.unlocalizable]] = True
+            system = _drop(system, dead)
+            break
+        except NotLocalizableError as exc:
+            dead[[index[lab] for lab in exc.nodes]] = True
+            system = _drop(system, dead)
+    return system, net.anchors | dead, int(dead.sum())  # the dead are inert: in no constraint any more
+
+
+def _drop(system, dead):
+    batches = [b.select(np.flatnonzero(~dead[b.nodes].any(axis=1))) for b in system.batches]
+    return ConstraintSystem([b for b in batches if b.m], system.n, labels=system.labels, dedupe=False)
 
 
 def reach(sol, level):
@@ -125,7 +138,7 @@ def run_random(n_free: int, budget: int) -> list[str]:
     b = checked_bounds(system, part, net.positions[part.anchors])
     label = f"random mixed {n_free} (kappa {b.condition:.3g}, {dead} set aside)"
     print(f"<!-- {label}: setup {time.perf_counter() - t0:.1f} s -->", flush=True)
-    kw = dict(truth=net.positions, tolerance=1e-13, max_iterations=budget, bounds=b)
+    kw = dict(truth=net.positions, tolerance=1e-13, max_iterations=budget, bounds=b, edges=net.edges)
     t = best_pattern_period(b)
     runs = [
         ("gradient, best step", lambda: gradient_descent(system, anchors, net.positions, **kw)),
