@@ -5,24 +5,42 @@ Every measurement type becomes matrix-weighted linear constraints
 localizability a rank test.
 """
 
-from .constraints import ConstraintBatch, LinearConstraint, displacement_constraints
+from .constraints import (
+    ConstraintBatch,
+    LinearConstraint,
+    displacement_constraints,
+    gravity_alignment,
+    gravity_constraints,
+    tetrahedral_constraints,
+)
 from .exceptions import (
     CollocatedNodesError,
     ConstraintError,
+    ConvergenceError,
     DegenerateNeighbourhoodError,
+    DivergenceWarning,
+    IllConditionedWarning,
     InputError,
     MeasurementError,
     NotLocalizableError,
     OptlocError,
+    OptlocWarning,
     ProblemFileError,
     SolverError,
 )
 from .generators import random_network
 from .io import Problem, load_problem, save_problem, from_networkx, to_networkx
+from .localizability import (
+    LocalizabilityReport,
+    check_localizability,
+    check_problem,
+    generic_localizability,
+    localize_partial,
+)
 from .measurements import Measurements, simulate
 from .network import SENSOR_KINDS, Network
-from .pipeline import build_system, localize
-from .solvers import Solution, solve_closed_form
+from .pipeline import BUILDER_KINDS, build_system, localize
+from .solvers import Formulation, Solution, formulate, solve_closed_form, solve_cvxpy
 from .system import ConstraintSystem
 
 __version__ = "0.1.0"
@@ -36,7 +54,13 @@ __all__ = [
     "ConstraintBatch",
     "ConstraintSystem",
     "displacement_constraints",
+    "tetrahedral_constraints",
+    "gravity_constraints",
+    "gravity_alignment",
     "solve_closed_form",
+    "formulate",
+    "Formulation",
+    "solve_cvxpy",
     "Solution",
     "Problem",
     "load_problem",
@@ -45,6 +69,12 @@ __all__ = [
     "from_networkx",
     "build_system",
     "localize",
+    "BUILDER_KINDS",
+    "check_localizability",
+    "check_problem",
+    "localize_partial",
+    "generic_localizability",
+    "LocalizabilityReport",
     "random_network",
     "OptlocError",
     "InputError",
@@ -55,4 +85,8 @@ __all__ = [
     "ConstraintError",
     "NotLocalizableError",
     "SolverError",
+    "ConvergenceError",
+    "OptlocWarning",
+    "IllConditionedWarning",
+    "DivergenceWarning",
 ]

@@ -23,6 +23,7 @@ __all__ = [
     "ConvergenceError",
     "OptlocWarning",
     "IllConditionedWarning",
+    "DivergenceWarning",
 ]
 
 
@@ -92,3 +93,7 @@ class OptlocWarning(UserWarning):
 
 class IllConditionedWarning(OptlocWarning):
     """A numerical answer is close to a rank or singularity tolerance."""
+
+
+class DivergenceWarning(OptlocWarning):
+    """An iteration was forced past its stability bound or its schedule diverges."""

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .._utils.checks import as_float_array, check_finite
-from ..exceptions import IllConditionedWarning, InputError, NotLocalizableError, OptlocWarning
+from ..exceptions import DivergenceWarning, IllConditionedWarning, InputError, NotLocalizableError
 
 __all__ = ["SpectralBounds", "spectral_bounds", "checked_bounds", "LocalGradient", "cycle_contraction",
            "pattern_from_instants", "lemma5_conditions", "check_step", "check_schedule", "positive",
@@ -282,7 +282,7 @@ def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:
                f"(lambda_max(M_ff) = {b.lam_max:.6g}); the iteration diverges")
         if not force:
             raise InputError(msg + "; pass force=True to run it anyway")
-        warnings.warn(msg, OptlocWarning, stacklevel=3)
+        warnings.warn(msg, DivergenceWarning, stacklevel=3)
     elif a > STEP_WARN_FRACTION * bound and abs(1 - a * b.lam_max) > abs(1 - a * b.lam_min) * (1 + 1e-9):
         # past the optimal step the top mode sets the rate; near the bound it barely contracts
         warnings.warn(f"{what}: k h = {a:.6g} is within {100 * (1 - STEP_WARN_FRACTION):g} % of the bound "
@@ -300,4 +300,4 @@ def check_schedule(rho: float, paper_holds: bool, paper: str, force: bool) -> No
            f"{rho:.6g} >= 1 {verdict}")
     if not force:
         raise InputError(msg + "; pass force=True to run it anyway")
-    warnings.warn(msg, OptlocWarning, stacklevel=3)
+    warnings.warn(msg, DivergenceWarning, stacklevel=3)

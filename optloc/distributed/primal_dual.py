@@ -37,7 +37,7 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from ..exceptions import InputError, OptlocWarning
+from ..exceptions import DivergenceWarning, InputError
 from ..solvers.result import Solution
 from ._schedules import LocalGradient, SpectralBounds, checked_bounds, positive
 from .base import Cost, IterativeMethod, NeighbourStructure, prepare
@@ -211,7 +211,7 @@ def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = No
                    f"the primal-dual iteration diverges (wu Appendix 1)")
             if not force:
                 raise InputError(msg + "; pass force=True to run it anyway")
-            warnings.warn(msg, OptlocWarning, stacklevel=2)
+            warnings.warn(msg, DivergenceWarning, stacklevel=2)
         eps = np.full(part.free.size, e)
         cost = Cost(0, 0)
     method = PrimalDual(system, part.anchors, pa, eps=eps, **options)
