@@ -1,92 +1,240 @@
-"""The ``optloc`` command.
+"""The ``optloc`` command: ``optloc solve FILE`` and ``optloc check FILE``.
 
-Exit status: 0 every free node located; 1 some free nodes cannot be located
-(a one-line message names them, no estimates are shown); 2 bad input (a
-one-line message on stderr, no traceback).
+Exit status
+-----------
+0
+    Every free node located (``solve``), or localizable (``check``).
+1
+    Some free nodes cannot be located: a one-line message names them and no
+    estimate is shown as if it were unique.  With ``solve --partial`` the
+    localizable nodes' estimates are shown and the others listed.
+2
+    Bad input: unreadable or malformed file, unknown or inapplicable option,
+    bad step or schedule (one line on stderr, no traceback, no estimates).
+3
+    The method stopped without a converged answer: an iterative method ran
+    out of iterations or diverged, or a numerical solver failed.  No
+    estimates are shown.  This is apart from 1 because it says nothing
+    about the network: more iterations, a looser ``--tol`` or another
+    ``--method`` may locate every node.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
+import math
 import sys
+import warnings
 
 import numpy as np
 
-from .exceptions import NotLocalizableError, OptlocError
+from ._cli_methods import METHODS, NOT_CONVERGED, check_options, is_root, run_method
+from .exceptions import NotLocalizableError, OptlocError, SolverError
 from .io import load_problem
-from .pipeline import localize
 
 __all__ = ["main"]
 
 
+class _UsageError(Exception):
+    """argparse rejected the command line (reported in one line, exit 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line instead of usage + message, and no SystemExit
+        raise _UsageError(message)
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="optloc", description="3-D network localization as convex optimization.")
+    p = _Parser(prog="optloc", description="3-D network localization as convex optimization.")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("solve", help="locate the free nodes of a problem file")
     s.add_argument("file", help="problem file (JSON, format optloc-problem)")
     s.add_argument("--json", action="store_true", help="print a JSON document instead of a table")
     s.add_argument("--mode", choices=["nullspace", "combinations"], default="nullspace",
                    help="constraint enumeration (default: nullspace)")
+    s.add_argument("--partial", action="store_true",
+                   help="locate the localizable free nodes and list the others (exit 1 if any); "
+                        "closed_form and sequential")
+    s.add_argument("--method", choices=METHODS, default="closed_form", help="default: closed_form")
+    g = s.add_argument_group("cvxpy")
+    g.add_argument("--solver", choices=["clarabel", "osqp", "scs"], help="default: clarabel")
+    g.add_argument("--loss", choices=["squares", "huber", "l1"], help="default: squares")
+    g.add_argument("--huber-threshold", type=float, metavar="X", help="default: auto (robust residual scale)")
+    g = s.add_argument_group("iterative methods")
+    g.add_argument("--tol", type=float, help="relative stopping tolerance (default: the method's)")
+    g.add_argument("--max-iter", type=int, help="iteration budget (default: the method's)")
+    g.add_argument("--engine", choices=["inprocess", "mpi"],
+                   help="admm/gradient on the partitioned engine (mpi: under mpiexec, one partition per rank)")
+    g.add_argument("--n-parts", type=int, help="partitions of --engine inprocess (default 2)")
+    g.add_argument("--tau", type=float, help="flow: seconds to 10%% of the initial error bound")
+    g.add_argument("--gain", type=float, help="aperiodic: gain k_c (default 1)")
+    g.add_argument("--intervals", type=float, nargs="+", metavar="D", help="aperiodic: intervals of one period")
+    c = sub.add_parser("check", help="is every free node localizable by the constraints?")
+    c.add_argument("file", help="problem file (JSON, format optloc-problem)")
+    c.add_argument("--json", action="store_true", help="print a JSON document instead of text")
+    c.add_argument("--mode", choices=["nullspace", "combinations"], default="nullspace")
+    c.add_argument("--tolerance", type=float, help="relative eigenvalue tolerance of the rank decision")
+    c.add_argument("--node-tolerance", type=float, help="null-space norm above which a node is unlocalizable")
     return p
 
 
+def _check(args) -> int:
+    from .localizability import check_problem
+
+    report = check_problem(args.file, mode=args.mode, tolerance=args.tolerance, node_tolerance=args.node_tolerance)
+    print(json.dumps(report.to_dict()) if args.json else report)
+    return 0 if report.localizable else 1
+
+
 def _solve(args) -> int:
+    check_options(args)
     problem = load_problem(args.file)
-    net = problem.network
-    truth_known = net.has_positions(net.free)
+    if args.partial and args.method == "closed_form":
+        return _solve_partial(args, problem)
+    with contextlib.ExitStack() as quiet:
+        if not is_root(args.engine):  # MPI ranks other than 0 print nothing
+            quiet.enter_context(contextlib.redirect_stdout(io.StringIO()))
+            quiet.enter_context(contextlib.redirect_stderr(io.StringIO()))
+        return _run(args, problem)
+
+
+def _run(args, problem) -> int:
     try:
-        loc = localize(problem, mode=args.mode)
+        sol, system = run_method(args, problem)
     except NotLocalizableError as exc:
-        if args.json:
-            print(json.dumps({"estimates": {}, "rmse": None, "unlocalizable_nodes": exc.nodes,
-                              "message": str(exc)}))
-        print(f"optloc: {exc}", file=sys.stderr)
-        return 1
-    sol = loc.solution
-    est = {str(net.labels[i]): sol.positions[i].tolist() for i in net.free.tolist()}
-    known = np.isfinite(net.positions[net.free]).all(axis=1)
+        return _fail(args, args.method, 1, str(exc), nodes=exc.nodes)
+    except SolverError as exc:  # ConvergenceError (divergence) included
+        return _fail(args, args.method, 3, f"{args.method} failed: {exc}", status="failed")
+    if sol.status in NOT_CONVERGED:
+        return _fail(args, sol.method, 3, f"{sol.method} did not converge ({sol.stop_reason}); raise --max-iter, "
+                     f"loosen --tol or use --method closed_form", status=sol.status)
+    if sol.unlocalizable and not args.partial:
+        return _fail(args, sol.method, 1, f"sequential localization did not reach {_names(sol.unlocalizable)} "
+                     f"(--partial shows the others)", nodes=sol.unlocalizable)
+    extra = {"order": [list(t) for t in sol.info["order"]]} if "order" in sol.info else {}
+    _report(args, problem, system, sol, extra, "not reached by sequential localization")
+    return 1 if sol.unlocalizable else 0
+
+
+def _solve_partial(args, problem) -> int:
+    from .localizability import check_localizability
+    from .pipeline import build_system
+
+    _, _, system = build_system(problem, mode=args.mode)
+    net = problem.network
+    report = check_localizability(system, net.anchors, net.positions, tests=["rank"], network=net, solve=True)
+    _report(args, problem, system, report.solution,
+            {"rank": int(report.rank), "expected_rank": int(report.expected_rank)}, report.verdict)
+    return 0 if report.localizable else 1
+
+
+def _report(args, problem, system, sol, extra: dict, others: str) -> None:
+    """Print the located free nodes (table or JSON); ``others`` words the list of the rest."""
+    net = problem.network
+    located = [i for i in sol.free.tolist() if np.isfinite(sol.positions[i]).all()]
+    known = np.isfinite(net.positions[located]).all(axis=1) if located else np.zeros(0, bool)
     rmse = sol.rmse(net.positions) if known.any() else None
     if args.json:
-        doc = {
-            "estimates": est,
-            "rmse": rmse,
-            "unlocalizable_nodes": [],
-            "method": sol.method,
-            "n_constraints": loc.system.n_constraints,
-            "residual_norm": sol.residual_norm,
-            "solve_time": sol.solve_time,
-        }
-        print(json.dumps(doc))
-        return 0
-    title = problem.name or args.file
-    print(f"{title}: {net.n} nodes ({int(net.anchors.sum())} anchors), "
-          f"{loc.system.n_constraints} constraints, closed form in {sol.solve_time:.3f} s")
-    err = sol.errors(net.positions)
+        info = {k: sol.info[k] for k in ("messages", "rounds") if k in sol.info}
+        doc = {"estimates": {str(net.labels[i]): sol.positions[i].tolist() for i in located}, "rmse": rmse,
+               "unlocalizable_nodes": list(sol.unlocalizable), "method": sol.method, "status": sol.status,
+               "iterations": sol.iterations, "stop_reason": sol.stop_reason,
+               "n_constraints": system.n_constraints, "residual_norm": sol.residual_norm,
+               "solve_time": sol.solve_time, **info, **extra}
+        print(json.dumps(_plain(doc)))
+        return
+    its = f", {sol.iterations} iterations" if sol.iterations else ""
+    print(f"{problem.name or args.file}: {net.n} nodes ({int(net.anchors.sum())} anchors), "
+          f"{system.n_constraints} constraints, {sol.method} in {sol.solve_time:.3f} s{its}")
+    err = np.linalg.norm(sol.positions[located] - net.positions[located], axis=1) if located else []
     print(f"{'node':>10} {'x':>12} {'y':>12} {'z':>12}" + (f" {'error':>11}" if known.any() else ""))
-    for row, i in enumerate(net.free.tolist()):
+    for row, i in enumerate(located):
         x, y, z = sol.positions[i]
         line = f"{str(net.labels[i]):>10} {x:12.6g} {y:12.6g} {z:12.6g}"
         if known.any():
             line += f" {err[row]:11.3e}" if np.isfinite(err[row]) else f" {'-':>11}"
         print(line)
     if rmse is not None:
-        note = "" if truth_known else " (over free nodes with known positions)"
-        print(f"RMSE {rmse:.6e}{note}")
-    return 0
+        print(f"RMSE {rmse:.6e}" + ("" if known.all() else " (over free nodes with known positions)"))
+    if "order" in extra:
+        print("order (round): " + ", ".join(f"{lab!r} ({r})" for lab, r, _ in extra["order"]))
+    if sol.unlocalizable:
+        print(f"{others}: " + ", ".join(map(repr, sol.unlocalizable)))
+
+
+def _fail(args, method: str, code: int, message: str, *, nodes=(), status: str = "not_localizable") -> int:
+    """Exit ``code`` with one line on stderr (and, with --json, a document without estimates)."""
+    message = " ".join(str(message).split())
+    if args.json:
+        print(json.dumps(_plain({"estimates": {}, "rmse": None, "unlocalizable_nodes": list(nodes),
+                                 "method": method, "status": status, "message": message})))
+    print(f"optloc: {message}", file=sys.stderr)
+    return code
+
+
+def _names(labels, limit: int = 20) -> str:
+    s = ", ".join(repr(x) for x in list(labels)[:limit])
+    more = f" and {len(labels) - limit} more" if len(labels) > limit else ""
+    return f"{len(labels)} free node(s): {s}{more}"
+
+
+def _plain(x):
+    """JSON-ready: numpy scalars to Python, non-finite floats to null."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"optloc: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status."""
-    args = _parser().parse_args(argv)
-    try:
-        if args.command == "solve":
+    """Run the command line.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments after ``optloc`` (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status (see the module docstring).
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> fig4 = Path(__file__).parents[1] / "problems" / "fang2020_fig4.json"
+    >>> main(["solve", str(fig4), "--method", "sequential"])  # doctest: +ELLIPSIS
+    fang2020 Fig. 4: 7 nodes (4 anchors), 3 constraints, sequential/eliminate in ... s, 3 iterations
+          node            x            y            z       error
+            f1           10           20 ...
+            f2           10           40 ...
+            f3          2.5           30           30 ...
+    RMSE ...
+    order (round): 'f1' (1), 'f2' (2), 'f3' (3)
+    0
+    """
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning  # one line per warning, restored on exit
+        try:
+            args = _parser().parse_args(argv)
+            if args.command == "check":
+                return _check(args)
             return _solve(args)
-    except OptlocError as exc:
-        msg = " ".join(str(exc).split())
-        print(f"optloc: error: {msg}", file=sys.stderr)
-        return 2
-    return 2  # pragma: no cover - argparse rejects unknown commands
+        except (_UsageError, OptlocError) as exc:
+            print(f"optloc: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
