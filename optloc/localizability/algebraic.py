@@ -42,6 +42,7 @@ import scipy.sparse.linalg as spla
 
 from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
+from ._pivots import pivot_nullspace, refine_and_orthonormalize
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
@@ -55,6 +56,10 @@ PIN_TOL = 1e-6
 DENSE_UNKNOWNS = 500
 #: Eigenvalues within this factor of the threshold make the verdict borderline (a warning).
 BORDERLINE = 100.0
+#: Null vectors from the shifted factorization farther than this from the
+#: null space (residual over the spectral gap) are recomputed exactly; well
+#: below NODE_TOL so the per-node verdicts do not depend on the shift.
+NULL_ACCURACY = 1e-9
 #: Refactorizations before giving up (the null space is then flagged incomplete).
 MAX_ROUNDS = 8
 
@@ -200,8 +205,9 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
         dead = unanchored(a, fa)
         pieces = _dead_pieces(a, np.flatnonzero(dead), rtol, norm1)
         alive = np.flatnonzero(~dead)
-        schur, ok, rounds = _pin_until_regular(a, alive, rtol, norm1, pin_tol)
-        stats.update(dead_unknowns=int(dead.sum()), rounds=rounds, pinned=int(schur["P"].size))
+        schur, ok, rounds = _regularize(a, alive, rtol, norm1, pin_tol)
+        stats.update(dead_unknowns=int(dead.sum()), rounds=rounds, pinned=int(schur["P"].size),
+                     null_method=schur.get("method", "pinned"))
         pieces += schur["pieces"]
         stats["null_eigenvalue_max"] = schur["null_eigenvalue_max"]
         complete = ok
@@ -233,7 +239,7 @@ def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENS
         return v, ok
     empty = np.flatnonzero(a.diagonal() <= 0)  # untouched unknowns: exact null vectors
     alive = np.setdiff1d(np.arange(n), empty)
-    schur, ok, _ = _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    schur, ok, _ = _regularize(a, alive, rtol, norm1, pin_tol)
     k = sum(q.shape[1] for _, q in schur["pieces"])
     v = np.zeros((n, empty.size + k))
     v[empty, np.arange(empty.size)] = 1.0
@@ -272,6 +278,49 @@ def _dead_pieces(a, dead: np.ndarray, rtol: float, norm1: float) -> list:
         if v.shape[1]:
             pieces.append((dead[members], v))
     return pieces
+
+
+def _regularize(a, alive, rtol, norm1, pin_tol):
+    """Null vectors and pins from shifted factorizations; iterative pinning if that fails.
+
+    :func:`~optloc.localizability._pivots.pivot_nullspace` gives null vectors
+    directly.  A null direction whose pivot is not small (its last
+    eliminated entry is small) can be missed; removing the pins found so far
+    then leaves a matrix that fails a singularity indicator, and the search
+    repeats on it (a null vector of a principal submatrix of a PSD matrix,
+    extended by zeros, is a null vector of the whole).  After
+    :data:`MAX_ROUNDS` rounds :func:`_pin_until_regular` takes over.
+    """
+    sub = a[alive][:, alive].tocsc()
+    if not alive.size:
+        return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    keep = np.arange(alive.size)
+    pins, vectors = [], []
+    for rounds in range(1, MAX_ROUNDS + 1):
+        piv = pivot_nullspace(sub[keep][:, keep], rtol, norm1)
+        pins.append(keep[piv["pins"]])
+        vectors += [(keep[r], v) for r, v in piv["vectors"]]
+        keep = np.setdiff1d(keep, pins[-1])
+        f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
+        if f is not None and not _suspect(f, rtol, norm1):
+            break
+        if not piv["pins"].size:
+            return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    else:
+        return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    found = {"pins": np.concatenate(pins), "vectors": vectors, "dropped_pins": np.zeros(0, np.int64)}
+    pieces = (refine_and_orthonormalize(sub, found, f.lu.solve, keep, f.lambda_min, NULL_ACCURACY,
+                                        rtol * norm1) if vectors else [])
+    if found["dropped_pins"].size:  # not null after all: back into the factored part
+        keep = np.union1d(keep, found["dropped_pins"])
+        found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
+        f = _factor(sub[keep][:, keep], rtol, norm1)
+        if _suspect(f, rtol, norm1):
+            return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    schur = {"alive": alive, "S": keep, "P": np.sort(found["pins"]), "factorization": f, "Sc": None,
+             "pieces": [(alive[idx], q) for idx, q in pieces], "refined": found.get("refined", 0),
+             "null_eigenvalue_max": max([piv["rayleigh_max"]] + [0.0]) * norm1, "method": "pivots"}
+    return schur, True, rounds
 
 
 def _pin_until_regular(a, alive, rtol, norm1, pin_tol):

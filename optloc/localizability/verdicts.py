@@ -217,7 +217,7 @@ def _solve(system, ns: NullSpace, pa: np.ndarray, freedom: np.ndarray) -> Soluti
         a = (part.K_ff if scalar else part.M_ff).tocsc()[alive][:, alive]
         bl = b[alive]
         xa = np.zeros_like(bl)
-        if p.size:  # Schur complement on the pins, minimum-norm along the null directions
+        if p.size and sch["Sc"] is not None:  # Schur complement on the pins, minimum-norm along the null directions
             a_sp = a[s][:, p]
             rhs = bl[p] - a_sp.T @ f.lu.solve(bl[s]) if s.size else bl[p]
             xa[p] = la.pinvh((sch["Sc"] + sch["Sc"].T) / 2, atol=ns.rtol * max(ns.norm1, 1e-300)) @ rhs

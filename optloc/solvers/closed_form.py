@@ -8,10 +8,12 @@ on ``A^T + A`` (see ``benchmarks/RESULTS.md`` for the measurements behind the
 choice), followed by one step of iterative refinement.
 
 A singular ``M_ff`` is never solved silently: free nodes that no constraint
-couples to an anchor are found structurally, and the rest by the smallest
-eigenvalue of the factored matrix (Lanczos on its inverse); a singular system
-raises :class:`~optloc.exceptions.NotLocalizableError` naming the free nodes
-whose coordinates the null space of ``M_ff`` moves (chen2022 Lemma 4).
+couples to an anchor are found structurally; the factorization's pivots and
+the smallest eigenvalue (Lanczos on its inverse) flag the rest, and then the
+exact null space (:func:`optloc.localizability.rf_nullspace`, the checker's
+own test, so both give one verdict) names the free nodes it moves (chen2022
+Lemma 4): :class:`~optloc.exceptions.NotLocalizableError`, or with
+``partial=True`` a solution of every other node.
 """
 
 from __future__ import annotations
@@ -19,14 +21,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
-import scipy.sparse.linalg as spla
 
 from .._utils.checks import as_float_array, check_finite
-from .._utils.nullspace import psd_nullspace
 from ..exceptions import InputError, NotLocalizableError, SolverError
 from ..system import ConstraintSystem
+from ._singular import ORDERING, factor_spd, unanchored
 from .result import OPTIMAL, PARTIAL, Solution
 
 __all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL"]
@@ -65,10 +64,9 @@ def solve_closed_form(
     refine : bool
         One step of iterative refinement.
     partial : bool
-        Instead of raising, locate the free nodes outside the components of
-        the constraint graph that no constraint ties to an anchor; those are
-        returned as NaN and listed in ``Solution.unlocalizable`` (status
-        ``"partial"``).  A numerically singular remainder still raises.
+        Instead of raising, locate every free node the null space of
+        ``M_ff`` does not move; the others are returned as NaN and listed in
+        ``Solution.unlocalizable`` (status ``"partial"``).
 
     Returns
     -------
@@ -110,19 +108,19 @@ def solve_closed_form(
     dead_nodes = np.zeros(free.size, bool)
     if free.size:
         fa = part.K_fa if system.is_scalar else part.M_fa
-        dead = _unanchored(a, fa)
+        dead = unanchored(a, fa)
         if dead.any():
             bad = np.unique(np.repeat(np.arange(free.size), block)[dead])
-            if not partial:
-                lab = [system.labels[i] for i in free]
-                raise NotLocalizableError(_message(lab, bad, "no constraint couples them to an anchor"),
-                                          nodes=[lab[b] for b in bad], nullity=int(dead.sum()) * (3 // block))
+            if not partial:  # name every unlocalizable node, not only the cut-off ones
+                return _singular(system, anc, pa, rtol, partial, t0)
             dead_nodes[bad] = True
             alive = ~np.repeat(dead_nodes, block)
             a, rhs = a[alive][:, alive], rhs[alive]
         keep = free[~dead_nodes]
         if keep.size:
-            x, extra = _solve_spd(a, rhs, block, rtol, refine, system, keep)
+            x, extra = _solve_spd(a.tocsc(), rhs, rtol, refine)
+            if x is None:
+                return _singular(system, anc, pa, rtol, partial, t0)
             info.update(extra)
             positions[keep] = x.reshape(keep.size, 3)
     res = float(np.linalg.norm(system.residuals(np.nan_to_num(positions)))) if system.n_rows else 0.0
@@ -140,86 +138,43 @@ def solve_closed_form(
     )
 
 
-def _unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
-    """Unknowns with no constraint, or in components of ``a`` with no anchor coupling.
-
-    ``a`` is block diagonal over the components of its graph, so these can be
-    set aside exactly and the rest solved alone.
-    """
-    ncomp, comp = csgraph.connected_components(a != 0, directed=False)
-    coupled = np.diff(fa.tocsr().indptr) > 0
-    anchored = np.zeros(ncomp, bool)
-    anchored[np.unique(comp[coupled])] = True
-    return (a.diagonal() <= 0) | ~anchored[comp]
-
-
-def _solve_spd(a, rhs, block, rtol, refine, system, free):
-    nf = free.size
-    lab = [system.labels[i] for i in free]
-    node_of = np.repeat(np.arange(nf), block)
-    diag = a.diagonal()
-    scale = float(abs(a).sum(axis=0).max())
-    a = a.tocsc()
-    try:
-        lu = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})
-    except RuntimeError:
-        lu = None
-    # Two cheap singularity tests; either one triggers the exact null-space
-    # computation.  Pivots of an unpivoted LDL^T are Schur-complement
-    # diagonals: a tiny one relative to its diagonal entry flags a
-    # (near-)dependent unknown.  Lanczos on the inverse catches
-    # near-singularity the pivots can hide.
-    if lu is not None:
-        pivots = np.abs(lu.U.diagonal()) / np.abs(diag[np.argsort(lu.perm_c)])  # perm_c: original -> position
-        lam_min = _lambda_min(a, lu)
-        suspect = pivots.min() <= rtol or lam_min <= rtol * scale
-    else:
-        lam_min, suspect = 0.0, True
-    if suspect:
-        _, v, complete = psd_nullspace(a, rtol)
-        if v.shape[1]:  # an empty null space means the estimate was pessimistic
-            weight = np.sqrt(np.bincount(node_of, weights=(v**2).sum(axis=1), minlength=nf))
-            bad = np.flatnonzero(weight > NODE_TOL)
-            nullity = int(v.shape[1] * (3 // block))
-            why = (f"M_ff has a null space of dimension {nullity}" if complete else
-                   f"M_ff has a null space of dimension at least {nullity}; only the nodes its first "
-                   f"{v.shape[1]} null vectors move are listed")
-            raise NotLocalizableError(
-                _message(lab, bad, why),
-                nodes=[lab[b] for b in bad],
-                nullity=nullity,
-            )
-    if lu is None:
-        raise SolverError("factorization of M_ff failed although it is not singular within tolerance")
-    x = lu.solve(rhs)
+def _solve_spd(a, rhs, rtol, refine):
+    """Factor and solve; ``None`` when the singularity indicators call for the exact test."""
+    f = factor_spd(a)
+    if f.suspect(rtol):
+        return None, f
+    x = f.lu.solve(rhs)
     if refine:
-        x = x + lu.solve(rhs - a @ x)
+        x = x + f.lu.solve(rhs - a @ x)
     if not np.isfinite(x).all():
         raise SolverError("closed-form solve produced non-finite values")
     info = {
-        "lambda_min": lam_min,
-        "norm1": scale,
-        "cond_estimate": scale / lam_min if lam_min > 0 else np.inf,
-        "fill_nnz": int(lu.L.nnz + lu.U.nnz),
-        "ordering": "MMD_AT_PLUS_A",
+        "lambda_min": f.lambda_min,
+        "norm1": f.norm1,
+        "cond_estimate": f.norm1 / f.lambda_min if f.lambda_min > 0 else np.inf,
+        "fill_nnz": int(f.lu.L.nnz + f.lu.U.nnz),
+        "ordering": ORDERING,
     }
     return x, info
 
 
-def _lambda_min(a: sp.csc_matrix, lu) -> float:
-    """Smallest eigenvalue of an SPD matrix from its factorization."""
-    n = a.shape[0]
-    if n <= 2:
-        return float(np.linalg.eigvalsh(a.toarray())[0])  # at most 2 x 2
-    op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
-    v0 = np.random.default_rng(0).standard_normal(n)  # fixed seed: reproducible verdicts
-    try:
-        mu = spla.eigsh(op, k=1, which="LA", tol=1e-4, return_eigenvectors=False,
-                        v0=v0, maxiter=max(300, n))[0]
-    except spla.ArpackNoConvergence as exc:
-        mu = float(np.max(exc.eigenvalues)) if len(exc.eigenvalues) else np.inf
-    return float(1.0 / mu) if np.isfinite(mu) and mu > 0 else 0.0
+def _singular(system, anchors, pa, rtol, partial, t0) -> Solution:
+    """The exact verdict for a suspect ``M_ff``: raise, or locate what can be located."""
+    from ..localizability.algebraic import rf_nullspace
+    from ..localizability.verdicts import localize_partial
+
+    ns = rf_nullspace(system, anchors, rtol=rtol)
+    freedom = ns.freedom(NODE_TOL)
+    bad = np.flatnonzero(freedom > 0)
+    if ns.nullity and not partial:
+        lab = [system.labels[i] for i in ns.free]
+        why = (f"M_ff has a null space of dimension {ns.nullity}" if ns.complete else
+               f"M_ff has a null space of dimension at least {ns.nullity}")
+        raise NotLocalizableError(_message(lab, bad, why), nodes=[lab[b] for b in bad], nullity=ns.nullity)
+    sol = localize_partial(system, anchors, pa, nullspace=ns)
+    sol.method, sol.solve_time = "closed_form", time.perf_counter() - t0
+    sol.info.update(nullity=ns.nullity, null_method=ns.stats.get("null_method", ns.method))
+    return sol
 
 
 def _message(labels, bad, why: str) -> str:
