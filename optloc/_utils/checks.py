@@ -8,7 +8,7 @@ import numpy as np
 
 from ..exceptions import InputError
 
-__all__ = ["as_float_array", "check_finite", "check_rotations", "as_seed_rng", "choice"]
+__all__ = ["as_float_array", "check_finite", "anchor_block", "check_rotations", "as_seed_rng", "choice"]
 
 
 def as_float_array(value, name: str, shape: tuple | None = None) -> np.ndarray:
@@ -35,6 +35,23 @@ def check_finite(arr: np.ndarray, name: str, labels=None, allow_nan_rows: bool =
         row = int(np.argwhere(bad)[0][0])
         who = labels[row] if labels is not None and arr.ndim >= 1 else row
         raise InputError(f"{name}: non-finite value (NaN or inf) at node {who!r}")
+
+
+def anchor_block(n: int, anchors: np.ndarray, anchor_positions, labels) -> np.ndarray:
+    """Checked ``(n_a, 3)`` anchor positions, in the order of ``anchors``.
+
+    ``anchors`` are the sorted indices of the anchors among ``n`` nodes and
+    ``labels`` the node labels (for messages); ``anchor_positions`` is
+    ``(n_a, 3)`` in anchor order or ``(n, 3)`` (only the anchor rows are read,
+    so free rows may hold NaN).
+    """
+    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
+    if pa.shape[0] == n and anchors.size != n:
+        pa = pa[anchors]
+    if pa.shape[0] != anchors.size:
+        raise InputError(f"anchor_positions: expected {anchors.size} rows (one per anchor), got {pa.shape[0]}")
+    check_finite(pa, "anchor_positions", [labels[a] for a in anchors])
+    return pa
 
 
 def check_rotations(frames: np.ndarray, labels, atol: float = 1e-6) -> None:

@@ -80,7 +80,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
-from .._utils.checks import as_float_array, check_finite, choice
+from .._utils.checks import anchor_block, as_float_array, check_finite, choice
 from ..exceptions import ConvergenceError, InputError, OptlocWarning
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import OPTIMAL, Solution
@@ -101,13 +101,7 @@ def prepare(system: ConstraintSystem, anchors, anchor_positions) -> tuple[Partit
     if not isinstance(system, ConstraintSystem):
         raise TypeError(f"system: expected a ConstraintSystem, got {type(system).__name__}")
     part = system.partition(anchors)
-    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
-    if pa.shape[0] == system.n and part.anchors.size != system.n:
-        pa = pa[part.anchors]
-    if pa.shape[0] != part.anchors.size:
-        raise InputError(f"anchor_positions: expected {part.anchors.size} rows (one per anchor), got {pa.shape[0]}")
-    check_finite(pa, "anchor_positions", [system.labels[a] for a in part.anchors])
-    return part, pa
+    return part, anchor_block(system.n, part.anchors, anchor_positions, system.labels)
 
 
 def check_localizable(system: ConstraintSystem, anchors, anchor_positions) -> Solution:

@@ -37,7 +37,7 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 
-from .._utils.checks import as_float_array, check_finite, choice
+from .._utils.checks import anchor_block, as_float_array, choice
 from ..exceptions import InputError
 from ..solvers.result import OPTIMAL, PARTIAL, Solution
 from ..system import ConstraintSystem
@@ -153,12 +153,7 @@ def sequential_localization(
 
 
 def _initial_positions(system, anc, anchor_positions) -> np.ndarray:
-    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
-    if pa.shape[0] == system.n and anc.size != system.n:
-        pa = pa[anc]
-    if pa.shape[0] != anc.size:
-        raise InputError(f"anchor_positions: expected {anc.size} rows (one per anchor), got {pa.shape[0]}")
-    check_finite(pa, "anchor_positions", [system.labels[a] for a in anc])
+    pa = anchor_block(system.n, anc, anchor_positions, system.labels)
     pos = np.full((system.n, 3), np.nan)
     pos[anc] = pa
     return pos

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import scipy.linalg as la
 
-from .._utils.checks import as_float_array, check_finite
+from .._utils.checks import anchor_block, as_float_array
 from ..exceptions import IllConditionedWarning, InputError, SolverError
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..solvers.result import OPTIMAL, PARTIAL, Solution
@@ -193,12 +193,7 @@ def localize_partial(system: ConstraintSystem, anchors, anchor_positions, *, tol
     ([1.0, 2.0, 3.0], [3], 'partial')
     """
     mask = _mask(anchors, system.n)
-    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
-    if pa.shape[0] == system.n and mask.sum() != system.n:
-        pa = pa[mask]
-    if pa.shape[0] != mask.sum():
-        raise InputError(f"anchor_positions: expected {int(mask.sum())} rows (one per anchor), got {pa.shape[0]}")
-    check_finite(pa, "anchor_positions", [system.labels[a] for a in np.flatnonzero(mask)])
+    pa = anchor_block(system.n, np.flatnonzero(mask), anchor_positions, system.labels)
     ns = nullspace or rf_nullspace(system, mask, rtol=RANK_RTOL if tolerance is None else tolerance)
     return _solve(system, ns, pa, ns.freedom(NODE_TOL if node_tolerance is None else node_tolerance))
 

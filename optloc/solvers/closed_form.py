@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from .._utils.checks import as_float_array, check_finite
-from ..exceptions import InputError, NotLocalizableError, SolverError
+from .._utils.checks import anchor_block
+from ..exceptions import NotLocalizableError, SolverError
 from ..system import ConstraintSystem
 from ._singular import ORDERING, factor_spd, unanchored
 from .result import OPTIMAL, PARTIAL, Solution
@@ -88,12 +88,7 @@ def solve_closed_form(
     t0 = time.perf_counter()
     part = system.partition(anchors)
     free, anc = part.free, part.anchors
-    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
-    if pa.shape[0] == system.n and anc.size != system.n:
-        pa = pa[anc]
-    if pa.shape[0] != anc.size:
-        raise InputError(f"anchor_positions: expected {anc.size} rows (one per anchor), got {pa.shape[0]}")
-    check_finite(pa, "anchor_positions", [system.labels[a] for a in anc])
+    pa = anchor_block(system.n, anc, anchor_positions, system.labels)
     if not anc.size:
         raise NotLocalizableError(
             "not localizable by these constraints: there are no anchors, so nothing fixes "

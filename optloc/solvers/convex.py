@@ -42,7 +42,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
-from .._utils.checks import as_float_array, check_finite, choice
+from .._utils.checks import anchor_block, choice
 from ..exceptions import InputError, NotLocalizableError
 from ..system import ConstraintSystem
 from . import _convex_options as opt
@@ -224,12 +224,7 @@ def solve_cvxpy(system: ConstraintSystem, anchors, anchor_positions, *, solver: 
 # ---------------------------------------------------------------- helpers
 def _anchor_rows(anchor_positions, system: ConstraintSystem, anc: np.ndarray) -> np.ndarray:
     """``(n, 3)`` array with the anchor rows filled (NaN elsewhere)."""
-    pa = as_float_array(anchor_positions, "anchor_positions", (-1, 3))
-    if pa.shape[0] == system.n and anc.size != system.n:
-        pa = pa[anc]
-    if pa.shape[0] != anc.size:
-        raise InputError(f"anchor_positions: expected {anc.size} rows (one per anchor), got {pa.shape[0]}")
-    check_finite(pa, "anchor_positions", [system.labels[a] for a in anc])
+    pa = anchor_block(system.n, anc, anchor_positions, system.labels)
     out = np.full((system.n, 3), np.nan)
     out[anc] = pa
     return out
