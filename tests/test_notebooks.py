@@ -114,6 +114,9 @@ def test_compare_methods_in_process(monkeypatch, capsys):
     assert "SUMMARY " in out
 
 
+# one random realization of the Fig. 5 graph without the edge 8-17 lands near a special position: the
+# notebook shows (and explains) the borderline warning; here it is expected noise
+@pytest.mark.filterwarnings("ignore:rank decision of M_ff is borderline")
 def test_localizability_in_process(monkeypatch, capsys):
     ns = _exec_cells("localizability.ipynb", monkeypatch)
     _check_localizability_results(ns["results"])
