@@ -76,6 +76,16 @@ def _vector(value, where: str, shape) -> np.ndarray:
     return arr
 
 
+def _node_ids(value, where: str, width: int, expected: str, index: Mapping, repr_limit: int | None = None) -> None:
+    """Check that ``value`` is a list of ``width`` known node ids (``expected`` describes it)."""
+    if not isinstance(value, list) or len(value) != width:
+        got = repr(value) if repr_limit is None else repr(value)[:repr_limit]
+        _fail(where, f"expected {expected}, got {got}")
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, str)) or v not in index:
+            _fail(where, f"unknown node id {v!r}")
+
+
 def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
     """Build a :class:`Problem` from the parsed JSON object.
 
@@ -148,22 +158,14 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
     if not isinstance(edges, list):
         _fail(f"{source}.edges", "expected a list of [i, j] pairs")
     for k, e in enumerate(edges):
-        if not isinstance(e, list) or len(e) != 2:
-            _fail(f"edges[{k}]", f"expected a pair [i, j], got {e!r}")
-        for v in e:
-            if isinstance(v, bool) or not isinstance(v, (int, str)) or v not in index:
-                _fail(f"edges[{k}]", f"unknown node id {v!r}")
+        _node_ids(e, f"edges[{k}]", 2, "a pair [i, j]", index)
         if e[0] == e[1]:
             _fail(f"edges[{k}]", f"self-loop at node {e[0]!r}")
     tetrahedra = data.get("tetrahedra", [])
     if not isinstance(tetrahedra, list):
         _fail(f"{source}.tetrahedra", "expected a list of [z, a, b, c] node-id lists")
     for k, t in enumerate(tetrahedra):
-        if not isinstance(t, list) or len(t) != 4:
-            _fail(f"tetrahedra[{k}]", f"expected four node ids [z, a, b, c], got {t!r:.60}")
-        for v in t:
-            if isinstance(v, bool) or not isinstance(v, (int, str)) or v not in index:
-                _fail(f"tetrahedra[{k}]", f"unknown node id {v!r}")
+        _node_ids(t, f"tetrahedra[{k}]", 4, "four node ids [z, a, b, c]", index, repr_limit=60)
     directed = data.get("directed", False)
     if not isinstance(directed, bool):
         _fail(f"{source}.directed", f"expected true or false, got {directed!r}")
