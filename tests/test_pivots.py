@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from optloc import ConstraintSystem, NotLocalizableError, displacement_constraints, random_network, simulate
@@ -20,6 +20,11 @@ def _system(n_free, degree, min_degree, seed, sensors="mixed"):
 
 def _agree(system, anchors, method=None):
     dense = rf_nullspace(system, anchors, dense_limit=10**6)
+    # an eigenvalue within a factor 10 of the threshold makes the count tolerance-dependent
+    # (the checker warns); such draws say nothing about the method
+    a = system.partition(anchors).K_ff.toarray()
+    w = np.linalg.eigvalsh(a) / np.abs(a).sum(axis=0).max()
+    assume(not ((w > 1e-11) & (w < 1e-9)).any())
     sparse = rf_nullspace(system, anchors, dense_limit=0)
     if method is not None:  # borderline directions fall back to iterative pinning, which is slower
         assert sparse.stats["null_method"] == method

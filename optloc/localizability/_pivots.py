@@ -32,7 +32,7 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-__all__ = ["pivot_nullspace", "refine_and_orthonormalize", "CANDIDATE_TOL", "SHIFT", "LOCAL_LIMIT"]
+__all__ = ["pivot_nullspace", "refine_and_orthonormalize", "orthonormal_pieces", "CANDIDATE_TOL", "SHIFT", "LOCAL_LIMIT"]
 
 #: Pivots up to this fraction of ``||A||_1`` are candidates for null directions.
 CANDIDATE_TOL = 1e-5
@@ -165,9 +165,15 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
     # a vector whose Rayleigh quotient passed but which is not null after all
     # (its pin parametrizes a small non-null direction) is dropped, with its pin
     res = np.array([np.linalg.norm(a[:, r] @ v) for r, v in vecs])
-    null = res <= threshold
-    out["dropped_pins"] = pins[~null]
-    return _orthonormal_pieces([(None, r, v) for (r, v), ok in zip(vecs, null) if ok], n)
+    out["null"] = res <= threshold
+    out["dropped_pins"] = pins[~out["null"]]
+    return orthonormal_pieces(out, n)
+
+
+def orthonormal_pieces(out: dict, n: int, *, every: bool = False) -> list:
+    """Orthonormal pieces of the vectors marked null (``every``: of all vectors)."""
+    null = np.ones(len(out["vectors"]), bool) if every else out.get("null", np.ones(len(out["vectors"]), bool))
+    return _orthonormal_pieces([(None, r, v) for (r, v), ok in zip(out["vectors"], null) if ok], n)
 
 
 def _descendants(lcsr: sp.csr_matrix, k: int, limit: int) -> np.ndarray | None:

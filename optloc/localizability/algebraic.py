@@ -42,7 +42,7 @@ import scipy.sparse.linalg as spla
 
 from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
-from ._pivots import pivot_nullspace, refine_and_orthonormalize
+from ._pivots import orthonormal_pieces, pivot_nullspace, refine_and_orthonormalize
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
@@ -304,19 +304,37 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
         f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
         if f is not None and not _suspect(f, rtol, norm1):
             break
-        if not piv["pins"].size:
+        if not piv["pins"].size and f is not None and f.lambda_min <= rtol * norm1:
+            # no small pivot left, but Lanczos sees a null direction: take its vectors, pinned
+            # where a pivoted QR finds a well-conditioned block
+            v = _small_eigvecs(f, keep.size, rtol * norm1)
+            if not v.shape[1]:
+                return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+            rows = _qr_pins(v)
+            pins.append(keep[rows])
+            vectors += [(keep, v[:, c] / np.linalg.norm(v[:, c])) for c in range(v.shape[1])]
+            keep = np.setdiff1d(keep, pins[-1])
+            f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
+            if f is not None and not _suspect(f, rtol, norm1):
+                break
+        elif not piv["pins"].size:
             return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
     else:
         return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
     found = {"pins": np.concatenate(pins), "vectors": vectors, "dropped_pins": np.zeros(0, np.int64)}
     pieces = (refine_and_orthonormalize(sub, found, f.lu.solve, keep, f.lambda_min, NULL_ACCURACY,
                                         rtol * norm1) if vectors else [])
-    if found["dropped_pins"].size:  # not null after all: back into the factored part
-        keep = np.union1d(keep, found["dropped_pins"])
-        found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
-        f = _factor(sub[keep][:, keep], rtol, norm1)
-        if _suspect(f, rtol, norm1):
-            return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+    if found["dropped_pins"].size:  # not null after all: back into the factored part ...
+        keep2 = np.union1d(keep, found["dropped_pins"])
+        f2 = _factor(sub[keep2][:, keep2], rtol, norm1)
+        # their exact residual exceeds the threshold, so they are not null; restoring them may
+        # leave lambda_min of the factored part near the threshold (interlacing allows it),
+        # which the borderline warning reports
+        if f2.lu is not None:
+            keep, f = keep2, f2
+            found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
+        else:  # ... unless that leaves lambda_min within the tolerance: then they count as null
+            pieces = orthonormal_pieces(found, sub.shape[0], every=True)
     schur = {"alive": alive, "S": keep, "P": np.sort(found["pins"]), "factorization": f, "Sc": None,
              "pieces": [(alive[idx], q) for idx, q in pieces], "refined": found.get("refined", 0),
              "null_eigenvalue_max": max([piv["rayleigh_max"]] + [0.0]) * norm1, "method": "pivots"}
