@@ -76,6 +76,14 @@ def _vector(value, where: str, shape) -> np.ndarray:
     return arr
 
 
+def _flag(obj: Mapping, key: str, where: str) -> bool:
+    """``obj[key]`` (default false), which must be a JSON boolean."""
+    value = obj.get(key, False)
+    if not isinstance(value, bool):
+        _fail(f"{where}.{key}", f"expected true or false, got {value!r}")
+    return value
+
+
 def _node_ids(value, where: str, width: int, expected: str, index: Mapping, repr_limit: int | None = None) -> None:
     """Check that ``value`` is a list of ``width`` known node ids (``expected`` describes it)."""
     if not isinstance(value, list) or len(value) != width:
@@ -125,9 +133,7 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
         if isinstance(nid, bool) or not isinstance(nid, (int, str)):
             _fail(f"{where}.id", f"expected an integer or a string, got {nid!r}")
         labels.append(nid)
-        anchor = nd.get("anchor", False)
-        if not isinstance(anchor, bool):
-            _fail(f"{where}.anchor", f"expected true or false, got {anchor!r}")
+        anchor = _flag(nd, "anchor", where)
         anchors[k] = anchor
         if nd.get("position") is not None:
             pos[k] = _vector(nd["position"], f"{where}.position", (3,))
@@ -137,14 +143,8 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
         if s is not None and s not in SENSOR_KINDS:
             _fail(f"{where}.sensor", f"expected one of {list(SENSOR_KINDS)} or null, got {s!r}")
         sensors.append(s)
-        kz = nd.get("knows_z", False)
-        if not isinstance(kz, bool):
-            _fail(f"{where}.knows_z", f"expected true or false, got {kz!r}")
-        knows_z.append(kz)
-        kg = nd.get("knows_gravity", False)
-        if not isinstance(kg, bool):
-            _fail(f"{where}.knows_gravity", f"expected true or false, got {kg!r}")
-        knows_gravity.append(kg)
+        knows_z.append(_flag(nd, "knows_z", where))
+        knows_gravity.append(_flag(nd, "knows_gravity", where))
         if nd.get("frame") is not None:
             frames[k] = _vector(nd["frame"], f"{where}.frame", (3, 3))
             has_frame[k] = True
@@ -166,9 +166,7 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
         _fail(f"{source}.tetrahedra", "expected a list of [z, a, b, c] node-id lists")
     for k, t in enumerate(tetrahedra):
         _node_ids(t, f"tetrahedra[{k}]", 4, "four node ids [z, a, b, c]", index, repr_limit=60)
-    directed = data.get("directed", False)
-    if not isinstance(directed, bool):
-        _fail(f"{source}.directed", f"expected true or false, got {directed!r}")
+    directed = _flag(data, "directed", source)
     seed = data.get("seed")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         _fail(f"{source}.seed", f"expected an integer, got {seed!r}")
