@@ -80,11 +80,12 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
-from .._utils.checks import anchor_block, as_float_array, check_finite, choice
+from .._utils.checks import anchor_block, as_float_array, choice
 from ..exceptions import ConvergenceError, InputError, OptlocWarning
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import OPTIMAL, Solution
 from ..system import ConstraintSystem, Partition
+from ._schedules import initial_free
 
 __all__ = ["Cost", "NeighbourStructure", "IterativeMethod", "prepare", "check_localizable"]
 
@@ -332,16 +333,10 @@ class IterativeMethod:
     def solve(self, initial=None) -> Solution:
         """Run from ``initial`` (``(n, 3)`` or ``(n_f, 3)``; default zeros) to a stop."""
         t0 = time.perf_counter()
-        nf = self.part.free.size
-        x0 = np.zeros((nf, 3)) if initial is None else as_float_array(initial, "initial", (-1, 3))
-        if x0.shape[0] == self.system.n and nf != self.system.n:
-            x0 = x0[self.part.free]
-        if x0.shape != (nf, 3):
-            raise InputError(f"initial: expected shape ({self.system.n}, 3) or ({nf}, 3), got {x0.shape}")
-        check_finite(x0, "initial")
+        x0 = initial_free(initial, self.system.n, self.part.free)
         self.messages = self.rounds = 0
         self.count(self.structure.setup_cost())
-        self.start(np.array(x0, float))
+        self.start(x0.copy())  # x0 also seeds the error and history
         per_step = self.step_cost()
         errors = [] if self.truth is None else [self._error(x0)]
         history, hist_it = ([self.positions(x0)], [0]) if self.history_every else (None, [])
