@@ -30,7 +30,8 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
-import scipy.sparse.linalg as spla
+
+from ..solvers._singular import splu_spd
 
 __all__ = ["pivot_nullspace", "refine_and_orthonormalize", "orthonormal_pieces", "CANDIDATE_TOL", "SHIFT", "LOCAL_LIMIT"]
 
@@ -77,8 +78,7 @@ def pivot_nullspace(a: sp.spmatrix, rtol: float, norm1: float) -> dict:
     n = a.shape[0]
     thr = rtol * norm1
     delta = SHIFT * thr
-    lu = spla.splu((a + delta * sp.identity(n, format="csc")).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                   diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    lu = splu_spd(a + delta * sp.identity(n, format="csc"))
     d = lu.U.diagonal()
     unknown_at = np.argsort(lu.perm_c)  # elimination position -> unknown
     row_at = np.argsort(lu.perm_r)

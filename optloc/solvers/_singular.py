@@ -22,10 +22,65 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-__all__ = ["unanchored", "factor_spd", "Factorization", "lambda_min"]
+__all__ = ["unanchored", "factor_spd", "splu_spd", "Factorization", "lambda_min"]
 
-#: Ordering of the sparse factorization (see benchmarks/RESULTS.md).
-ORDERING = "MMD_AT_PLUS_A"
+#: Ordering of the sparse factorization (see benchmarks/RESULTS.md): METIS
+#: nested dissection above :data:`ND_MIN` unknowns, SuperLU's minimum degree
+#: on ``A^T + A`` below it (and when pymetis is missing).
+ORDERING = "METIS_ND"
+ND_MIN = 2000
+
+
+class _Permuted:
+    """A SuperLU factorization of ``A[p][:, p]`` that reads as one of ``A``.
+
+    ``solve`` takes and returns vectors of ``A``; ``perm_r``/``perm_c`` are the
+    composed permutations, so ``Pr A Pc = L U`` holds as for SuperLU itself.
+    """
+
+    def __init__(self, lu, perm: np.ndarray) -> None:
+        self._lu, self._perm = lu, perm
+        inv = np.argsort(perm)
+        self.L, self.U, self.shape = lu.L, lu.U, lu.shape
+        self.perm_c, self.perm_r = lu.perm_c[inv], lu.perm_r[inv]
+
+    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+        out = np.empty_like(np.asarray(b, float))
+        out[self._perm] = self._lu.solve(np.asarray(b, float)[self._perm], trans)
+        return out
+
+
+def splu_spd(a: sp.spmatrix):
+    """SuperLU of a symmetric PSD matrix: no pivoting, symmetric mode, fill-reducing order.
+
+    Nested dissection (METIS through pymetis) cut the factorization of a
+    10^5-node ``K_ff`` from 41 s to 13 s and its fill by 40 % (mean degree
+    15; ``benchmarks/RESULTS.md``); minimum degree is kept for small matrices.
+
+    Raises ``RuntimeError`` on an exactly zero pivot, as SuperLU does.
+
+    Examples
+    --------
+    >>> lu = splu_spd(sp.csc_matrix(np.array([[2.0, -1], [-1, 2]])))
+    >>> lu.solve(np.array([1.0, 1.0])).round(12).tolist()
+    [1.0, 1.0]
+    """
+    a = a.tocsc()
+    opts = {"SymmetricMode": True}
+    if a.shape[0] >= ND_MIN:
+        try:
+            import pymetis
+        except ImportError:  # pragma: no cover - pymetis is a dependency
+            pymetis = None
+        if pymetis is not None:
+            g = a.tocsr().copy()
+            g.setdiag(0)
+            g.eliminate_zeros()
+            g = (abs(g) + abs(g.T)).tocsr()
+            perm = np.asarray(pymetis.nested_dissection(xadj=g.indptr, adjncy=g.indices)[0])
+            lu = spla.splu(a[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options=opts)
+            return _Permuted(lu, perm)
+    return spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=opts)
 
 
 def unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
@@ -110,7 +165,7 @@ def factor_spd(a: sp.spmatrix) -> Factorization:
     diag = a.diagonal()
     norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
     try:
-        lu = spla.splu(a, permc_spec=ORDERING, diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        lu = splu_spd(a)
     except RuntimeError:
         return Factorization(None, 0.0, 0.0, norm1)
     pivots = np.abs(lu.U.diagonal()) / np.abs(diag[np.argsort(lu.perm_c)])  # perm_c: original -> position

@@ -3,9 +3,10 @@
 For scalar-weight systems ``M = K (x) I_3``: one ``n_f x n_f`` factorization
 and three right-hand sides.  Otherwise the ``3 n_f`` system is factored.  The
 factorization is SciPy's SuperLU in symmetric mode (no pivoting, which is
-stable for these positive definite matrices) with the minimum-degree ordering
-on ``A^T + A`` (see ``benchmarks/RESULTS.md`` for the measurements behind the
-choice), followed by one step of iterative refinement.
+stable for these positive definite matrices) with METIS nested dissection
+(minimum degree on ``A^T + A`` for small matrices; see
+``benchmarks/RESULTS.md`` for the measurements behind the choice), followed by
+one step of iterative refinement.
 
 A singular ``M_ff`` is never solved silently: free nodes that no constraint
 couples to an anchor are found structurally; the factorization's pivots and
@@ -25,7 +26,7 @@ import numpy as np
 from .._utils.checks import anchor_block
 from ..exceptions import NotLocalizableError, SolverError
 from ..system import ConstraintSystem
-from ._singular import ORDERING, factor_spd, unanchored
+from ._singular import factor_spd, unanchored
 from .result import OPTIMAL, PARTIAL, Solution
 
 __all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL"]
@@ -148,7 +149,7 @@ def _solve_spd(a, rhs, rtol, refine):
         "norm1": f.norm1,
         "cond_estimate": f.norm1 / f.lambda_min if f.lambda_min > 0 else np.inf,
         "fill_nnz": int(f.lu.L.nnz + f.lu.U.nnz),
-        "ordering": ORDERING,
+        "ordering": "METIS_ND" if hasattr(f.lu, "_perm") else "MMD_AT_PLUS_A",
     }
     return x, info
 
