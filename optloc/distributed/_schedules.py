@@ -26,8 +26,8 @@ from .._utils.checks import as_float_array, check_finite
 from ..exceptions import DivergenceWarning, IllConditionedWarning, InputError, NotLocalizableError
 
 __all__ = ["SpectralBounds", "spectral_bounds", "checked_bounds", "LocalGradient", "cycle_contraction",
-           "pattern_from_instants", "lemma5_conditions", "check_step", "check_schedule", "positive",
-           "intervals_array", "initial_free", "full_positions", "DENSE_EIG_LIMIT", "STEP_WARN_FRACTION"]
+           "pattern_from_instants", "lemma5_conditions", "check_step", "check_schedule", "refuse_divergent",
+           "positive", "intervals_array", "initial_free", "full_positions", "DENSE_EIG_LIMIT", "STEP_WARN_FRACTION"]
 
 #: Up to this order every eigenvalue of ``M_ff`` is computed (dense); above it
 #: only the extreme ones (Lanczos), and schedule checks bound the whole interval.
@@ -280,9 +280,7 @@ def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:
     if a >= bound:
         msg = (f"{what}: k h = {a:.6g} is at or above the stability bound 2 / lambda_max = {bound:.6g} "
                f"(lambda_max(M_ff) = {b.lam_max:.6g}); the iteration diverges")
-        if not force:
-            raise InputError(msg + "; pass force=True to run it anyway")
-        warnings.warn(msg, DivergenceWarning, stacklevel=3)
+        refuse_divergent(msg, force, stacklevel=3)
     elif a > STEP_WARN_FRACTION * bound and abs(1 - a * b.lam_max) > abs(1 - a * b.lam_min) * (1 + 1e-9):
         # past the optimal step the top mode sets the rate; near the bound it barely contracts
         warnings.warn(f"{what}: k h = {a:.6g} is within {100 * (1 - STEP_WARN_FRACTION):g} % of the bound "
@@ -298,6 +296,14 @@ def check_schedule(rho: float, paper_holds: bool, paper: str, force: bool) -> No
                else f"({paper}'s conditions do not hold either)")
     msg = (f"the sampling schedule diverges: the spectral radius of the error map over one period is "
            f"{rho:.6g} >= 1 {verdict}")
+    refuse_divergent(msg, force, stacklevel=3)
+
+
+def refuse_divergent(msg: str, force: bool, stacklevel: int) -> None:
+    """Raise ``InputError`` for a divergent setting unless ``force``, else warn (``DivergenceWarning``).
+
+    ``stacklevel`` is the caller's, as if it called ``warnings.warn`` itself.
+    """
     if not force:
         raise InputError(msg + "; pass force=True to run it anyway")
-    warnings.warn(msg, DivergenceWarning, stacklevel=3)
+    warnings.warn(msg, DivergenceWarning, stacklevel=stacklevel + 1)

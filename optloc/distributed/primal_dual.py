@@ -32,14 +32,12 @@ of updating ``p`` and ``zeta`` in the same round.  ``lambda_max(Phi) <=
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import scipy.sparse as sp
 
-from ..exceptions import DivergenceWarning, InputError
+from ..exceptions import InputError
 from ..solvers.result import Solution
-from ._schedules import LocalGradient, SpectralBounds, checked_bounds, positive
+from ._schedules import LocalGradient, SpectralBounds, checked_bounds, positive, refuse_divergent
 from .base import Cost, IterativeMethod, NeighbourStructure, prepare
 
 __all__ = ["primal_dual", "max_consensus", "step_bound_by_consensus", "PrimalDual"]
@@ -209,9 +207,7 @@ def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = No
         if e * b.lam_max >= 1:
             msg = (f"epsilon = {e:.6g} is at or above 1 / lambda_max(Phi) = {1 / b.lam_max:.6g}; "
                    f"the primal-dual iteration diverges (wu Appendix 1)")
-            if not force:
-                raise InputError(msg + "; pass force=True to run it anyway")
-            warnings.warn(msg, DivergenceWarning, stacklevel=2)
+            refuse_divergent(msg, force, stacklevel=2)
         eps = np.full(part.free.size, e)
         cost = Cost(0, 0)
     method = PrimalDual(system, part.anchors, pa, eps=eps, **options)
