@@ -161,3 +161,23 @@ def test_cli_exit_codes(tmp_path):
     p.write_text(json.dumps(d))
     r = run_cli("solve", str(p))
     assert r.returncode == 1 and "'f3'" in r.stderr and r.stdout == ""
+
+
+def test_empty_batch_is_valid():
+    from optloc.constraints import ConstraintBatch
+
+    b = ConstraintBatch(np.zeros((0, 3), int), weights=np.zeros((0, 3)))
+    assert b.m == 0 and len(b) == 0
+
+
+@pytest.mark.parametrize("solver", ["closed_form", "gradient"])
+def test_anchor_positions_one_row_per_anchor(solver):
+    from optloc.constraints import ConstraintBatch
+    from optloc.distributed import gradient_descent
+    from optloc import ConstraintSystem
+    from optloc.solvers import solve_closed_form
+
+    system = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 3)
+    fn = solve_closed_form if solver == "closed_form" else gradient_descent
+    with pytest.raises(InputError, match=r"anchor_positions: expected 2 rows \(one per anchor\), got 1"):
+        fn(system, [0, 2], [[0.0, 0.0, 0.0]])

@@ -135,6 +135,8 @@ class ConstraintBatch:
     def validate(self, n: int | None = None) -> None:
         """Check finiteness, distinct nodes, zero-sum blocks and node range."""
         vals = self.weights if self.is_scalar else self._blocks
+        if self.m == 0:  # nothing to check (reshape(0, -1) is undefined)
+            return
         flat = vals.reshape(self.m, -1)
         bad = np.flatnonzero(~np.isfinite(flat).all(axis=1))
         if bad.size:

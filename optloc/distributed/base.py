@@ -57,7 +57,7 @@ Two pieces, used by every method in :mod:`optloc.distributed`:
     * ``max_iterations`` -> status ``"max_iterations"``;
     * divergence (non-finite estimate, or measure above ``divergence_factor``
       times the first one) -> :class:`~optloc.exceptions.ConvergenceError`,
-      or status ``"diverged"`` plus an :class:`~optloc.exceptions.OptlocWarning`
+      or status ``"diverged"`` plus a :class:`~optloc.exceptions.DivergenceWarning`
       when ``on_divergence="return"``: never silently.
 
     ``Solution.info`` holds ``messages``, ``rounds`` (totals, setup included),
@@ -81,7 +81,7 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
 from .._utils.checks import anchor_block, as_float_array, choice
-from ..exceptions import ConvergenceError, InputError, OptlocWarning
+from ..exceptions import ConvergenceError, DivergenceWarning, InputError
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import OPTIMAL, Solution
 from ..system import ConstraintSystem, Partition
@@ -367,7 +367,7 @@ class IterativeMethod:
             msg = f"{self.method}: {reason}; check the step size / penalty and the spectral bounds"
             if self.on_divergence == "raise":
                 raise ConvergenceError(msg)
-            warnings.warn(msg, OptlocWarning, stacklevel=2)
+            warnings.warn(msg, DivergenceWarning, stacklevel=2)
         x = self.estimate()
         pos = self.positions(x)
         res = float(np.linalg.norm(self.system.residuals(pos))) if np.isfinite(pos).all() else float("inf")
