@@ -42,7 +42,7 @@ import scipy.sparse.linalg as spla
 
 from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
-from ._pivots import orthonormal_pieces, pivot_nullspace, refine_and_orthonormalize
+from ._pivots import pivot_nullspace, refine_and_orthonormalize
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
@@ -327,14 +327,12 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
     if found["dropped_pins"].size:  # not null after all: back into the factored part ...
         keep2 = np.union1d(keep, found["dropped_pins"])
         f2 = _factor(sub[keep2][:, keep2], rtol, norm1)
-        # their exact residual exceeds the threshold, so they are not null; restoring them may
-        # leave lambda_min of the factored part near the threshold (interlacing allows it),
-        # which the borderline warning reports
-        if f2.lu is not None:
-            keep, f = keep2, f2
-            found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
-        else:  # ... unless that leaves lambda_min within the tolerance: then they count as null
-            pieces = orthonormal_pieces(found, sub.shape[0], every=True)
+        # their exact residual exceeds the threshold; restored, the factored part must still
+        # pass both singularity indicators
+        if _suspect(f2, rtol, norm1):  # a borderline direction: let iterative pinning decide
+            return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+        keep, f = keep2, f2
+        found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
     schur = {"alive": alive, "S": keep, "P": np.sort(found["pins"]), "factorization": f, "Sc": None,
              "pieces": [(alive[idx], q) for idx, q in pieces], "refined": found.get("refined", 0),
              "null_eigenvalue_max": max([piv["rayleigh_max"]] + [0.0]) * norm1, "method": "pivots"}

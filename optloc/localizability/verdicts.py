@@ -221,6 +221,12 @@ def _solve(system, ns: NullSpace, pa: np.ndarray, freedom: np.ndarray) -> Soluti
             xs = f.lu.solve(r)
             xa[s] = xs + f.lu.solve(r - a[s][:, s] @ xs)  # one step of iterative refinement
         x[alive] = xa
+        # the minimum-norm solution (orthogonal to the null space): a located node whose null
+        # components are below node_tol then moves by at most node_tol times the null coordinates
+        # of the truth, however the pins were chosen
+        x = np.nan_to_num(x)
+        for idx, q in ns.pieces:
+            x[idx] -= q @ (q.T @ x[idx])
     positions = np.full((system.n, 3), np.nan)
     positions[part.anchors] = pa
     if ns.free.size:
