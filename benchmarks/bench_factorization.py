@@ -169,6 +169,20 @@ def build_problem(n_f, rng, min_degree=6, anchor_k=10, block=True):
 # --------------------------------------------------------------------------
 # methods (each returns dict with setup, solve, X, extra info)
 # --------------------------------------------------------------------------
+def _splu_nd(K, B):
+    """optloc's choice: METIS nested dissection (pymetis), then SuperLU in symmetric mode."""
+    from optloc.solvers._singular import ND_MIN, splu_spd
+
+    t0 = time.perf_counter()
+    lu = splu_spd(K) if K.shape[0] >= ND_MIN else None
+    if lu is None:
+        return _splu(K, B, "MMD_AT_PLUS_A", sym=True)
+    t1 = time.perf_counter()
+    X = lu.solve(B)
+    t2 = time.perf_counter()
+    return dict(setup=t1 - t0, solve=t2 - t1, X=X, info=f"nnz(L+U)={lu.L.nnz + lu.U.nnz:.3g}")
+
+
 def _splu(K, B, permc, sym):
     kw = dict(permc_spec=permc)
     if sym:
@@ -298,7 +312,9 @@ def run_method(prob, name, maxiter, budget):
     if blk:
         K, B, Xt = prob["K3"], prob["b3"], prob["x3_true"]
         name = name[len("block:"):]
-    if name.startswith("splu_"):
+    if name == "splu_ND_sym":
+        res = _splu_nd(K, B)
+    elif name.startswith("splu_"):
         _, permc, *rest = name.split("_", 2)
         permc = {"COLAMD": "COLAMD", "MMD": "MMD_AT_PLUS_A"}[permc]
         res = _splu(K, B, permc, sym=bool(rest and rest[0] == "sym"))
@@ -510,7 +526,7 @@ def main(argv=None):
                   f"{args.block_max_size}", flush=True)
         _PROB = prob
 
-        methods = ["splu_COLAMD", "splu_COLAMD_sym", "splu_MMD", "splu_MMD_sym",
+        methods = ["splu_COLAMD", "splu_COLAMD_sym", "splu_MMD", "splu_MMD_sym", "splu_ND_sym",
                    "spsolve", "qdldl", "amg_cg", "amg_cg_evo"]
         if n_f <= args.jacobi_max_size:
             methods += ["cg_jacobi"]
