@@ -225,21 +225,44 @@ def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplana
 
 # ---------------------------------------------------------------- Case 2.2
 def _cliques(adj_sets: list, nbrs: list) -> list:
-    """Maximal cliques of the graph induced on ``nbrs`` (Bron-Kerbosch with pivot)."""
-    local = {u: adj_sets[u].intersection(nbrs) for u in nbrs}
+    """Maximal cliques of the graph induced on ``nbrs`` (Bron-Kerbosch with pivot).
+
+    Sets of local indices are bit masks (Python ints): a neighbourhood has a
+    few dozen nodes, and mask operations are several times faster than sets.
+    """
+    where = {u: k for k, u in enumerate(nbrs)}
+    masks = []
+    for u in nbrs:
+        m = 0
+        for v in adj_sets[u]:
+            k = where.get(v)
+            if k is not None:
+                m |= 1 << k
+        masks.append(m)
     out: list = []
 
-    def expand(r: list, p: set, x: set) -> None:
+    def expand(r: list, p: int, x: int) -> None:
         if not p and not x:
-            out.append(sorted(r))
+            out.append(sorted(nbrs[k] for k in r))
             return
-        pivot = max(p | x, key=lambda u: len(local[u] & p))
-        for u in list(p - local[pivot]):
-            expand(r + [u], p & local[u], x & local[u])
-            p = p - {u}
-            x = x | {u}
+        px, best, pivot = p | x, -1, 0
+        while px:  # pivot: the node with most neighbours in p
+            low = px & -px
+            k = low.bit_length() - 1
+            px ^= low
+            c = (masks[k] & p).bit_count()
+            if c > best:
+                best, pivot = c, k
+        cand = p & ~masks[pivot]
+        while cand:
+            low = cand & -cand
+            k = low.bit_length() - 1
+            cand ^= low
+            expand(r + [k], p & masks[k], x & masks[k])
+            p &= ~low
+            x |= low
 
-    expand([], set(nbrs), set())
+    expand([], (1 << len(nbrs)) - 1, 0)
     return out
 
 
