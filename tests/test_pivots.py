@@ -18,13 +18,14 @@ def _system(n_free, degree, min_degree, seed, sensors="mixed"):
     return net, ConstraintSystem(displacement_constraints(meas).batches, net.n)
 
 
-def _agree(system, anchors, method=None):
+def _agree(system, anchors, method=None, *, skip_borderline=False):
     dense = rf_nullspace(system, anchors, dense_limit=10**6)
-    # an eigenvalue within a factor 10 of the threshold makes the count tolerance-dependent
-    # (the checker warns); such draws say nothing about the method
-    a = system.partition(anchors).K_ff.toarray()
-    w = np.linalg.eigvalsh(a) / np.abs(a).sum(axis=0).max()
-    assume(not ((w > 1e-11) & (w < 1e-9)).any())
+    if skip_borderline:
+        # an eigenvalue within a factor 10 of the threshold makes the count tolerance-dependent
+        # (the checker warns); such draws say nothing about the method
+        a = system.partition(anchors).K_ff.toarray()
+        w = np.linalg.eigvalsh(a) / np.abs(a).sum(axis=0).max()
+        assume(not ((w > 1e-11) & (w < 1e-9)).any())
     sparse = rf_nullspace(system, anchors, dense_limit=0)
     if method is not None:  # borderline directions fall back to iterative pinning, which is slower
         assert sparse.stats["null_method"] == method
@@ -37,7 +38,7 @@ def _agree(system, anchors, method=None):
 @given(st.integers(40, 250), st.sampled_from([(7, 4), (9, 5), (12, 8)]), st.integers(0, 10**6))
 def test_verdict_matches_dense(n_free, degrees, seed):
     net, system = _system(n_free, *degrees, seed)
-    _agree(system, net.anchors)
+    _agree(system, net.anchors, skip_borderline=True)
 
 
 def test_spread_modes_are_found():
@@ -58,6 +59,7 @@ def test_rayleigh_test_rejects_a_small_pivot_that_is_not_null():
     assert out["candidates"] == 1 and out["pins"].size == 0 and not out["vectors"]
 
 
+@pytest.mark.filterwarnings("ignore::optloc.IllConditionedWarning")  # this draw is borderline by the factor-100 rule
 def test_partial_closed_form_locates_the_rest_exactly():
     net, system = _system(400, 8, 4, 11)
     dense = rf_nullspace(system, net.anchors, dense_limit=10**6)

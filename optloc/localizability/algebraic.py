@@ -42,7 +42,7 @@ import scipy.sparse.linalg as spla
 
 from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
-from ._pivots import orthonormal_pieces, pivot_nullspace, refine_and_orthonormalize
+from ._pivots import pivot_nullspace, refine_and_orthonormalize
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
@@ -60,9 +60,6 @@ BORDERLINE = 100.0
 #: null space (residual over the spectral gap) are recomputed exactly; well
 #: below NODE_TOL so the per-node verdicts do not depend on the shift.
 NULL_ACCURACY = 1e-9
-#: Restored candidates count as null when the eigenvalue they bring back is below this
-#: fraction of the threshold (between it and the threshold the decision is left to pinning).
-CLEARLY_NULL = 0.1
 #: Refactorizations before giving up (the null space is then flagged incomplete).
 MAX_ROUNDS = 8
 
@@ -332,15 +329,10 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
         f2 = _factor(sub[keep2][:, keep2], rtol, norm1)
         # their exact residual exceeds the threshold; restored, the factored part must still
         # pass both singularity indicators
-        if not _suspect(f2, rtol, norm1):
-            keep, f = keep2, f2
-            found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
-        elif f2.lu is not None and f2.lambda_min <= CLEARLY_NULL * rtol * norm1:
-            # restoring them brings back an eigenvalue far below the threshold: they are null
-            # and only their refinement was inaccurate (the factored part is ill-conditioned)
-            pieces = orthonormal_pieces(found, sub.shape[0], every=True)
-        else:  # a borderline direction: let iterative pinning decide
+        if _suspect(f2, rtol, norm1):  # a borderline direction: let iterative pinning decide
             return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+        keep, f = keep2, f2
+        found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
     schur = {"alive": alive, "S": keep, "P": np.sort(found["pins"]), "factorization": f, "Sc": None,
              "pieces": [(alive[idx], q) for idx, q in pieces], "refined": found.get("refined", 0),
              "null_eigenvalue_max": max([piv["rayleigh_max"]] + [0.0]) * norm1, "method": "pivots"}

@@ -20,11 +20,12 @@ Lemma 4): :class:`~optloc.exceptions.NotLocalizableError`, or with
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
 from .._utils.checks import anchor_block
-from ..exceptions import NotLocalizableError, SolverError
+from ..exceptions import IllConditionedWarning, NotLocalizableError, SolverError
 from ..system import ConstraintSystem
 from ._singular import factor_spd, unanchored
 from .result import OPTIMAL, PARTIAL, Solution
@@ -160,6 +161,10 @@ def _singular(system, anchors, pa, rtol, partial, t0) -> Solution:
     from ..localizability.verdicts import localize_partial
 
     ns = rf_nullspace(system, anchors, rtol=rtol)
+    if ns.borderline:
+        warnings.warn("the rank decision of M_ff is borderline (an eigenvalue within a factor 100 of "
+                      f"{rtol:g} * ||M_ff||_1): which nodes are listed as unlocalizable depends on the "
+                      "tolerance", IllConditionedWarning, stacklevel=3)
     freedom = ns.freedom(NODE_TOL)
     bad = np.flatnonzero(freedom > 0)
     if ns.nullity and not partial:
