@@ -77,7 +77,7 @@ class _Batch:
             self.sinv = 1.0 / (0.5 * rho + self.ww)
         else:
             r = self.aat.shape[1]
-            self.sinv = np.linalg.inv(self.aat + 0.5 * rho * np.eye(r))
+            self.sinv = np.linalg.inv(self.aat + 0.5 * rho * np.eye(r))  # batch of r x r (r <= 6)
 
     def prox(self, v: np.ndarray, rho: float) -> np.ndarray:
         q = rho * v - 2.0 * self.atb

@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from abc import ABC, abstractmethod
 from typing import NamedTuple
 
 import numpy as np
@@ -241,7 +242,7 @@ class NeighbourStructure:
         return Cost(2 * (self.n - ncomp), 2 * depth)
 
 
-class IterativeMethod:
+class IterativeMethod(ABC):
     """Base of the neighbour-only iterations: stopping rules, history, counting.
 
     Parameters
@@ -294,17 +295,17 @@ class IterativeMethod:
         self.messages = self.rounds = 0
 
     # ------------------------------------------------------------ hooks
+    @abstractmethod
     def start(self, x0: np.ndarray) -> None:
         """Set up the state from the ``(n_f, 3)`` initial estimate."""
-        raise NotImplementedError
 
+    @abstractmethod
     def step(self) -> float:
         """Advance one iteration; return the relative stopping measure."""
-        raise NotImplementedError
 
+    @abstractmethod
     def estimate(self) -> np.ndarray:
         """Current ``(n_f, 3)`` free estimate."""
-        raise NotImplementedError
 
     def step_cost(self) -> Cost:
         """Messages and rounds of one step."""

@@ -417,13 +417,13 @@ def _schur(sub, p, rtol, norm1, f=None, index=None):
     if not p.size:
         return out
     a_sp = sub[s][:, p].tocsc()
-    sc = sub[p][:, p].toarray()
+    sc = sub[p][:, p].toarray()  # pins x pins: one per null direction, not n x n
     gram = np.eye(p.size)
     for lo in range(0, p.size, CHUNK):
         ch = slice(lo, min(lo + CHUNK, p.size))
         if not s.size:
             break
-        y = f.lu.solve(a_sp[:, ch].toarray())
+        y = f.lu.solve(a_sp[:, ch].toarray())  # |S| x CHUNK block of right-hand sides
         sc[:, ch] -= (a_sp.T @ y)
         gram[:, ch] += a_sp.T @ f.lu.solve(y)  # Y^T y = A_PS A_SS^{-1} y
     sc, gram = (sc + sc.T) / 2, (gram + gram.T) / 2
