@@ -23,9 +23,10 @@ import time
 import cvxpy as cp
 import numpy as np
 
-from optloc import (ConstraintBatch, ConstraintSystem, NotLocalizableError, displacement_constraints,
+from optloc import (ConstraintSystem, NotLocalizableError, displacement_constraints,
                     random_network, simulate)
 from optloc.exceptions import SolverError
+from optloc.generators import corrupt_constraints
 from optloc.solvers import solve_closed_form
 from optloc.solvers.convex import SOLVERS, formulate
 
@@ -75,27 +76,13 @@ def run_size(n_free: int, solvers, min_degree: int, seed: int) -> None:
               flush=True)
 
 
-def corrupt(system, frac, seed, size=0.3):
-    rng = np.random.default_rng(seed)
-    out = []
-    for b in system.batches:
-        w = b.weights.copy()
-        for c in np.flatnonzero(rng.random(b.m) < frac):
-            j, k = rng.choice(b.k, 2, replace=False)
-            delta = size * np.abs(w[c]).max()
-            w[c, j] += delta
-            w[c, k] -= delta
-        out.append(ConstraintBatch(b.nodes, weights=w, source=b.source))
-    return ConstraintSystem(out, system.n, dedupe=False)
-
-
 def robust_table(seeds=(0, 1)) -> None:
     print("| seed | clean LS | corrupted LS | Huber M=0.05 | Huber M=auto (M) | L1 | L1 time s (clarabel) |")
     print("|---|---|---|---|---|---|---|")
     for seed in seeds:
         net = random_network(60, n_anchors=6, degree=14, seed=seed)
         clean = ConstraintSystem(displacement_constraints(simulate(net, NOISE, seed=seed)).batches, net.n)
-        bad = corrupt(clean, 0.05, seed)
+        bad = corrupt_constraints(clean, 0.05, seed=seed)
         a, pa, truth = net.anchors, net.positions[net.anchors], net.positions
         r = [solve_closed_form(clean, a, pa).rmse(truth), solve_closed_form(bad, a, pa).rmse(truth),
              formulate(bad, a, pa, loss="huber", huber_threshold=0.05).solve().rmse(truth)]

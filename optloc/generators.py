@@ -11,7 +11,7 @@ from ._utils.checks import as_seed_rng
 from .exceptions import InputError
 from .network import SENSOR_KINDS, Network
 
-__all__ = ["random_network", "random_geometric_edges"]
+__all__ = ["random_network", "random_geometric_edges", "corrupt_constraints"]
 
 
 def random_geometric_edges(points: np.ndarray, degree: float, min_degree: int = 0) -> np.ndarray:
@@ -119,3 +119,56 @@ def _sensor_kinds(sensors, n: int, rng: np.random.Generator) -> list:
     if (p < 0).any() or p.sum() <= 0:
         raise InputError("sensors: shares must be non-negative and not all zero")
     return [kinds[c] for c in rng.choice(len(kinds), size=n, p=p / p.sum())]
+
+
+def corrupt_constraints(system, fraction: float, *, size: float = 0.3, seed=None):
+    """A copy of a scalar-weight system with gross errors in a share of its constraints.
+
+    In each chosen constraint, ``size * max|w|`` moves from one weight to
+    another, so the weights still sum to zero (a valid constraint) but the
+    true positions leave a residual ``size * max|w| * (p_j - p_k)``: an
+    outlier of the size of the network where noise leaves a small residual.
+    Used to test robust losses.
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+        Scalar-weight constraints.
+    fraction : float
+        Probability that a constraint is corrupted, in ``[0, 1]``.
+    size : float
+        Moved weight as a multiple of the constraint's largest weight.
+    seed : int, numpy.random.Generator or None
+
+    Returns
+    -------
+    ConstraintSystem
+
+    Examples
+    --------
+    >>> from optloc import ConstraintSystem, displacement_constraints, simulate
+    >>> net = random_network(30, seed=0)
+    >>> s = ConstraintSystem(displacement_constraints(simulate(net, seed=1)).batches, net.n)
+    >>> bad = corrupt_constraints(s, 1.0, seed=2)
+    >>> bad.n_constraints == s.n_constraints, bool(abs(bad.residuals(net.positions)).max() > 1)
+    (True, True)
+    """
+    from .constraints.base import ConstraintBatch
+    from .system import ConstraintSystem
+
+    if not system.is_scalar:
+        raise InputError("corrupt_constraints: expected scalar-weight constraints, got block constraints")
+    if not 0.0 <= float(fraction) <= 1.0:
+        raise InputError(f"fraction: expected a value in [0, 1], got {fraction!r}")
+    rng = as_seed_rng(seed)
+    out = []
+    for b in system.batches:
+        w = b.weights.copy()
+        rows = np.flatnonzero(rng.random(b.m) < fraction)
+        j = rng.integers(b.k, size=rows.size)
+        k = (j + 1 + rng.integers(b.k - 1, size=rows.size)) % b.k  # a second, different slot
+        delta = size * np.abs(w[rows]).max(axis=1)
+        w[rows, j] += delta
+        w[rows, k] -= delta
+        out.append(ConstraintBatch(b.nodes, weights=w, source=b.source, owner=b.owner))
+    return ConstraintSystem(out, system.n, labels=system.labels, dedupe=False)

@@ -10,6 +10,7 @@ from optloc import (ConstraintBatch, ConstraintSystem, InputError, NotLocalizabl
                     build_system, displacement_constraints, load_problem, random_network, simulate,
                     solve_closed_form)
 from optloc.exceptions import ConvergenceError
+from optloc.generators import corrupt_constraints
 from optloc.solvers.convex import SOLVERS, formulate, solve_cvxpy
 
 from .conftest import PROBLEMS
@@ -66,31 +67,11 @@ def test_both_forms_have_the_same_objective():
 
 
 # ---------------------------------------------------------------- robust losses
-def corrupt(system, frac, seed, size=0.3):
-    """Gross errors: in a ``frac`` share of constraints, move ``size * max|w|`` between two weights.
-
-    The weights still sum to zero (a valid constraint), but the true positions
-    leave a residual ``size * max|w| * (p_j - p_k)``: metres where the noise
-    leaves centimetres.
-    """
-    rng = np.random.default_rng(seed)
-    out = []
-    for b in system.batches:
-        w = b.weights.copy()
-        for c in np.flatnonzero(rng.random(b.m) < frac):
-            j, k = rng.choice(b.k, 2, replace=False)
-            delta = size * np.abs(w[c]).max()
-            w[c, j] += delta
-            w[c, k] -= delta
-        out.append(ConstraintBatch(b.nodes, weights=w, source=b.source))
-    return ConstraintSystem(out, system.n, dedupe=False)
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_robust_losses_resist_gross_errors(seed):
     net = random_network(60, n_anchors=6, degree=14, seed=seed)
     clean = ConstraintSystem(displacement_constraints(simulate(net, NOISE, seed=seed)).batches, net.n)
-    bad = corrupt(clean, 0.05, seed)
+    bad = corrupt_constraints(clean, 0.05, seed=seed)
     a, pa, truth = net.anchors, net.positions[net.anchors], net.positions
     rmse = {"clean LS": solve_closed_form(clean, a, pa).rmse(truth),
             "corrupted LS": solve_cvxpy(bad, a, pa).rmse(truth),
