@@ -10,6 +10,7 @@ from optloc import ConstraintSystem, NotLocalizableError, displacement_constrain
 from optloc.localizability import rf_nullspace
 from optloc.localizability._pivots import pivot_nullspace
 from optloc.solvers import solve_closed_form
+from optloc.solvers.closed_form import RANK_RTOL
 
 
 def _system(n_free, degree, min_degree, seed, sensors="mixed"):
@@ -25,7 +26,7 @@ def _agree(system, anchors, method=None, *, skip_borderline=False):
         # (the checker warns); such draws say nothing about the method
         a = system.partition(anchors).K_ff.toarray()
         w = np.linalg.eigvalsh(a) / np.abs(a).sum(axis=0).max()
-        assume(not ((w > 1e-11) & (w < 1e-9)).any())
+        assume(not ((w > RANK_RTOL / 10) & (w < RANK_RTOL * 10)).any())
     sparse = rf_nullspace(system, anchors, dense_limit=0)
     if method is not None:  # borderline directions fall back to iterative pinning, which is slower
         assert sparse.stats["null_method"] == method

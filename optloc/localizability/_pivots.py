@@ -33,7 +33,7 @@ import scipy.sparse.csgraph as csgraph
 
 from ..solvers._singular import splu_spd
 
-__all__ = ["pivot_nullspace", "refine_and_orthonormalize", "orthonormal_pieces", "CANDIDATE_TOL", "SHIFT", "LOCAL_LIMIT"]
+__all__ = ["pivot_nullspace", "refine_and_orthonormalize", "CANDIDATE_TOL", "SHIFT", "LOCAL_LIMIT"]
 
 #: Pivots up to this fraction of ``||A||_1`` are candidates for null directions.
 CANDIDATE_TOL = 1e-5
@@ -44,6 +44,12 @@ LOCAL_LIMIT = 400
 #: Entries below this fraction of a vector's largest are dropped from its support.
 SUPPORT_TOL = 1e-14
 _CHUNK = 128
+#: Largest union support of a group of local vectors decided by a dense eigendecomposition.
+LOCAL_GROUP_LIMIT = 1000
+#: Local null eigenvalues must be at rounding level, below this fraction of ``||A||_1``
+#: (about 50 eps; exact local defects give 1e-19..1e-17).  A small but non-zero one
+#: belongs to a near-null direction whose eigenvector has tails far away: decided globally.
+LOCAL_EXACT = 1e-14
 
 
 def pivot_nullspace(a: sp.spmatrix, rtol: float, norm1: float) -> dict:
@@ -127,22 +133,37 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
                               accuracy: float, threshold: float) -> list:
     """Exact null vectors where the shifted ones are not accurate enough, then an orthonormal basis.
 
-    A unit vector ``v`` with residual ``||A v||`` lies within ``||A v|| / gap``
-    of the null space (``gap``: a lower bound on the smallest non-null
-    eigenvalue, e.g. ``lambda_min`` of ``A`` with the pins removed, by
-    interlacing).  Vectors above ``accuracy`` are replaced by the exact null
-    vector with the same pin coordinates, ``(-A_SS^{-1} A_SP v_P, v_P)``
-    (``solve`` applies ``A_SS^{-1}``; ``keep`` are the unknowns ``S``); the
-    shift otherwise truncates the small far-reaching tails that decide
-    whether distant nodes move.  Vectors whose residual then exceeds
-    ``threshold`` are dropped and their pins listed in ``out["dropped_pins"]``.
+    Local vectors first: the candidates whose supports overlap form groups,
+    and a group whose union support ``U`` is small is replaced by the null
+    space of the dense ``A[U, U]`` when that has exactly one eigenvalue per
+    member at rounding level (``<= LOCAL_EXACT * ||A||_1``) and the next one
+    above ``threshold``.  ``A`` is PSD, so a vector on ``U`` with
+    ``x^T A[U, U] x = 0`` is a null vector of ``A``; its accuracy depends on
+    the gap of ``A[U, U]`` only, not on soft modes elsewhere in the network,
+    along which a global solve would spread its rounding.
+
+    The other vectors (spread ones, and groups that fail the test): a unit
+    ``v`` with residual ``||A v||`` lies within ``||A v|| / gap`` of the null
+    space (``gap``: a lower bound on the smallest non-null eigenvalue, e.g.
+    ``lambda_min`` of ``A`` with the pins removed, by interlacing).  Those
+    above ``accuracy`` are replaced by the exact null vector with the same
+    pin coordinates, ``(-A_SS^{-1} A_SP v_P, v_P)`` (``solve`` applies
+    ``A_SS^{-1}``; ``keep`` are the unknowns ``S``); the shift otherwise
+    truncates the small far-reaching tails that decide whether distant nodes
+    move.  Vectors whose Rayleigh quotient ``v^T A v`` then exceeds
+    ``threshold`` are dropped and their pins listed in ``out["dropped_pins"]``,
+    and so are the pins of directions a Rayleigh-Ritz step on each piece finds
+    above ``threshold`` (nearly dependent candidates); ``out["ritz_max"]`` is
+    the largest Ritz value kept.
     """
     n = a.shape[0]
     a = a.tocsc()
     pins = out["pins"]
     vecs = out["vectors"]
-    res = np.array([np.linalg.norm(a[:, r] @ v) for r, v in vecs])
-    bad = np.flatnonzero(res > accuracy * max(gap, 1e-300))
+    pieces, local = _local_pieces(a, vecs, n, threshold, float(abs(a).sum(axis=0).max()))
+    glob = np.flatnonzero(~local)
+    res, _ = _residuals(a, [vecs[j] for j in glob], n)
+    bad = glob[res > accuracy * max(gap, 1e-300)]
     if bad.size:
         pos = np.full(n, -1)
         pos[pins] = np.arange(pins.size)
@@ -162,18 +183,80 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
                 rows = np.flatnonzero(np.abs(full) > SUPPORT_TOL * np.abs(full).max())
                 vecs[j] = (rows, full[rows] / np.linalg.norm(full[rows]))
     out["refined"] = int(bad.size)
-    # a vector whose Rayleigh quotient passed but which is not null after all
-    # (its pin parametrizes a small non-null direction) is dropped, with its pin
-    res = np.array([np.linalg.norm(a[:, r] @ v) for r, v in vecs])
-    out["null"] = res <= threshold
-    out["dropped_pins"] = pins[~out["null"]]
-    return orthonormal_pieces(out, n)
+    out["local"] = int(local.sum())
+    # a vector whose shifted Rayleigh quotient passed but which is not null after all (its
+    # pin parametrizes a small non-null direction) is dropped, with its pin.  The test is
+    # the exact Rayleigh quotient, as for every other rank decision: the residual of the
+    # vector with its pin fixed is the quotient over the pin's (possibly small) coordinate
+    null = local.copy()
+    null[glob] = _residuals(a, [vecs[j] for j in glob], n)[1] <= threshold
+    out["null"] = null
+    rest = np.flatnonzero(null & ~local)
+    pieces = _orthonormal_pieces([vecs[j] for j in rest], n, pieces, rest)
+    # each vector passing does not make their span null: nearly dependent candidates leave a
+    # small non-null component that orthonormalization blows up.  Rayleigh-Ritz per piece
+    # keeps the null part, and the pins where it is best conditioned; the others are dropped
+    final, drop, out["ritz_max"] = [], [pins[~null]], 0.0
+    for support, q, members in pieces:
+        w, c = la.eigh(q.T @ (a[support][:, support] @ q))
+        ok = w <= threshold
+        out["ritz_max"] = max([out["ritz_max"], *w[ok]])
+        if not ok.all():
+            q = q @ c[:, ok]
+            at = np.searchsorted(support, pins[members])
+            order = la.qr(q[at].T, pivoting=True, mode="economic")[2] if ok.any() else np.zeros(0, int)
+            drop.append(pins[members[np.setdiff1d(np.arange(members.size), order[:ok.sum()])]])
+        if q.shape[1]:
+            final.append((support, q))
+    out["dropped_pins"] = np.concatenate(drop)
+    return final
 
 
-def orthonormal_pieces(out: dict, n: int, *, every: bool = False) -> list:
-    """Orthonormal pieces of the vectors marked null (``every``: of all vectors)."""
-    null = np.ones(len(out["vectors"]), bool) if every else out.get("null", np.ones(len(out["vectors"]), bool))
-    return _orthonormal_pieces([(None, r, v) for (r, v), ok in zip(out["vectors"], null) if ok], n)
+def _residuals(a: sp.csc_matrix, vecs: list, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``||A v||`` and ``v^T A v`` for each unit ``(unknowns, values)`` vector, by one sparse product."""
+    if not vecs:
+        return np.zeros(0), np.zeros(0)
+    rows = np.concatenate([r for r, _ in vecs])
+    cols = np.repeat(np.arange(len(vecs)), [r.size for r, _ in vecs])
+    v = sp.csc_matrix((np.concatenate([x for _, x in vecs]), (rows, cols)), shape=(n, len(vecs)))
+    av = (a @ v).tocsc()
+    return (np.sqrt(np.asarray(av.multiply(av).sum(axis=0)).ravel()),
+            np.asarray(av.multiply(v).sum(axis=0)).ravel())
+
+
+def _groups(vecs: list, n: int, which: np.ndarray) -> list:
+    """Indices ``which`` grouped by overlapping supports (connected components)."""
+    if not which.size:
+        return []
+    rows = np.concatenate([vecs[j][0] for j in which])
+    cols = np.repeat(np.arange(which.size), [vecs[j][0].size for j in which])
+    inc = sp.csr_matrix((np.ones(rows.size), (cols, rows)), shape=(which.size, n))
+    ncomp, comp = csgraph.connected_components(inc @ inc.T, directed=False)
+    order = np.argsort(comp, kind="stable")
+    bounds = np.searchsorted(comp[order], np.arange(ncomp + 1))
+    return [which[order[bounds[g]:bounds[g + 1]]] for g in range(ncomp)]
+
+
+def _local_pieces(a: sp.csc_matrix, vecs: list, n: int, threshold: float, norm1: float) -> tuple[list, np.ndarray]:
+    """Orthonormal null bases of the groups of small vectors that pass the local test."""
+    local = np.zeros(len(vecs), bool)
+    small = np.flatnonzero(np.array([r.size <= LOCAL_LIMIT for r, _ in vecs], bool))
+    pieces = []
+    for members in _groups(vecs, n, small):
+        support = np.unique(np.concatenate([vecs[j][0] for j in members]))
+        if support.size > LOCAL_GROUP_LIMIT:
+            continue
+        w, u = la.eigh(a[support][:, support].toarray())
+        k = members.size
+        if w[k - 1] > min(threshold, LOCAL_EXACT * norm1) or (w.size > k and w[k] <= threshold):
+            continue  # a near-null or a missed direction: decided globally
+        basis = u[:, :k]
+        proj = [np.linalg.norm(basis[np.searchsorted(support, vecs[j][0])].T @ vecs[j][1]) for j in members]
+        if min(proj) < 0.99:  # the candidates do not lie in this null space
+            continue
+        pieces.append((support, basis, members))
+        local[members] = True
+    return pieces, local
 
 
 def _descendants(lcsr: sp.csr_matrix, k: int, limit: int) -> np.ndarray | None:
@@ -191,37 +274,41 @@ def _descendants(lcsr: sp.csr_matrix, k: int, limit: int) -> np.ndarray | None:
     return seen
 
 
-def _orthonormal_pieces(kept: list, n: int) -> list:
-    """Orthonormal basis of the kept vectors, grouped by overlapping support.
+def _orthonormal_pieces(vecs: list, n: int, pieces: list, ids: np.ndarray) -> list:
+    """Orthonormal basis of ``pieces`` (orthonormal, disjoint supports) and the vectors ``vecs``.
 
-    Vectors with small supports are orthonormalized within their groups; the
-    large ones are made orthogonal to those groups and then to each other, so
-    no dense array wider than the number of large vectors is formed.
+    Pieces are ``(support, basis, members)``, ``members`` the ``ids`` of the
+    vectors whose span they are (one pin each).
+
+    Vectors with small supports are orthonormalized within their groups of
+    overlapping support; the large ones are made orthogonal to all those
+    pieces and then to each other, so no dense array wider than the number
+    of large vectors is formed.
     """
-    small = [(r, v) for _, r, v in kept if r.size <= LOCAL_LIMIT]
-    large = [(r, v) for _, r, v in kept if r.size > LOCAL_LIMIT]
-    pieces = []
-    if small:
-        rows = np.concatenate([r for r, _ in small])
-        cols = np.repeat(np.arange(len(small)), [r.size for r, _ in small])
-        inc = sp.csr_matrix((np.ones(rows.size), (cols, rows)), shape=(len(small), n))
-        ncomp, comp = csgraph.connected_components(inc @ inc.T, directed=False)
-        for g in range(ncomp):
-            members = np.flatnonzero(comp == g)
-            support = np.unique(np.concatenate([small[m][0] for m in members]))
-            block = np.zeros((support.size, members.size))
-            for c, m in enumerate(members):
-                block[np.searchsorted(support, small[m][0]), c] = small[m][1]
-            pieces.append((support, la.qr(block, mode="economic")[0]))
+    pieces = list(pieces)
+    taken = np.zeros(n, bool)
+    for support, _, _ in pieces:
+        taken[support] = True
+    # a small vector that meets a given piece is treated as large, so it is made orthogonal to it
+    is_small = np.array([r.size <= LOCAL_LIMIT and not taken[r].any() for r, _ in vecs], bool)
+    small = np.flatnonzero(is_small)
+    big = np.flatnonzero(~is_small)
+    large = [vecs[j] for j in big]
+    for members in _groups(vecs, n, small):
+        support = np.unique(np.concatenate([vecs[m][0] for m in members]))
+        block = np.zeros((support.size, members.size))
+        for c, m in enumerate(members):
+            block[np.searchsorted(support, vecs[m][0]), c] = vecs[m][1]
+        pieces.append((support, la.qr(block, mode="economic")[0], ids[members]))
     if large:
         dense = np.zeros((n, len(large)))
         for c, (r, v) in enumerate(large):
             dense[r, c] = v
         dense /= np.linalg.norm(dense, axis=0)
         for _ in range(2):  # twice is enough for orthogonality to working precision
-            for support, q in pieces:
+            for support, q, _ in pieces:
                 dense[support] -= q @ (q.T @ dense[support])
         q = la.qr(dense, mode="economic")[0]
         rows = np.flatnonzero(np.abs(q).max(axis=1) > SUPPORT_TOL)
-        pieces.append((rows, q[rows]))
+        pieces.append((rows, q[rows], ids[big]))
     return pieces

@@ -335,7 +335,7 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
         found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
     schur = {"alive": alive, "S": keep, "P": np.sort(found["pins"]), "factorization": f, "Sc": None,
              "pieces": [(alive[idx], q) for idx, q in pieces], "refined": found.get("refined", 0),
-             "null_eigenvalue_max": max([piv["rayleigh_max"]] + [0.0]) * norm1, "method": "pivots"}
+             "null_eigenvalue_max": found.get("ritz_max", 0.0), "method": "pivots"}
     return schur, True, rounds
 
 

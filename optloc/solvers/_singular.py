@@ -117,6 +117,10 @@ def unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
     return (a.diagonal() <= 0) | ~anchored[comp]
 
 
+#: Relative residual of one solve above which a factorization is not trusted.
+BACKWARD_TOL = 1e-8
+
+
 @dataclass
 class Factorization:
     """A sparse SPD factorization with its singularity indicators.
@@ -129,7 +133,9 @@ class Factorization:
         Smallest ``|U_kk| / A_kk`` (Schur-complement diagonal over the
         original diagonal); 0 when the factorization failed.
     lambda_min : float
-        Smallest eigenvalue estimated by Lanczos on the inverse (0 on failure).
+        Smallest eigenvalue estimated by Lanczos on the inverse (0 on failure,
+        or when one solve with the factors has a residual above
+        :data:`BACKWARD_TOL`).
     norm1 : float
         ``||a||_1``, the scale the tolerances are relative to.
     pivots : numpy.ndarray or None
@@ -179,9 +185,19 @@ def lambda_min(a: sp.csc_matrix, lu) -> float:
         return float(np.linalg.eigvalsh(a.toarray())[0])  # at most 2 x 2
     op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
     v0 = np.random.default_rng(0).standard_normal(n)  # fixed seed: reproducible verdicts
+    # Lanczos trusts the factors; an unpivoted factorization of a matrix with a hidden
+    # null direction can be far from it (growth), and Lanczos then reports a moderate
+    # eigenvalue.  One solve checks the factors: a large backward error means "suspect",
+    # and ||v0|| / ||A^-1 v0|| bounds lambda_min from above.
+    x0 = lu.solve(v0)
+    if not np.isfinite(x0).all():
+        return 0.0
+    if np.linalg.norm(a @ x0 - v0) > BACKWARD_TOL * np.linalg.norm(v0):
+        return 0.0
+    bound = float(np.linalg.norm(v0) / max(np.linalg.norm(x0), 1e-300))
     try:
         mu = spla.eigsh(op, k=1, which="LA", tol=1e-4, return_eigenvectors=False,
                         v0=v0, maxiter=max(300, n))[0]
     except spla.ArpackNoConvergence as exc:
         mu = float(np.max(exc.eigenvalues)) if len(exc.eigenvalues) else np.inf
-    return float(1.0 / mu) if np.isfinite(mu) and mu > 0 else 0.0
+    return min(float(1.0 / mu), bound) if np.isfinite(mu) and mu > 0 else 0.0

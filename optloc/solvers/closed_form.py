@@ -33,9 +33,14 @@ from .result import OPTIMAL, PARTIAL, Solution
 __all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL"]
 
 #: ``M_ff`` counts as singular when ``lambda_min <= RANK_RTOL * ||M_ff||_1``.
-#: Solutions of systems above it lose about ``-log10(cond) `` of 16 digits, so
-#: 1e-10 keeps at least six digits whenever a result is returned.
-RANK_RTOL = 1e-10
+#: Exact null directions computed in double precision sit at 1e-19..1e-15 of
+#: the norm (rounding); large sparse networks have genuine soft modes from
+#: 1e-12 up (e.g. 1.4e-12 on a 1e5-node network of mean degree 10), which a
+#: threshold of 1e-10 would misread as null, moving every node.  1e-12 keeps
+#: three orders above rounding; solutions keep at least four digits, and an
+#: eigenvalue within a factor 100 of it (``cond >= 1e10``) gives an
+#: ``IllConditionedWarning``.
+RANK_RTOL = 1e-12
 #: A free node is unlocalizable when a unit null vector of ``M_ff`` has a
 #: component above this on one of its coordinates.
 NODE_TOL = 1e-6
