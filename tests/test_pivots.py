@@ -6,7 +6,8 @@ import scipy.sparse as sp
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from optloc import ConstraintSystem, NotLocalizableError, displacement_constraints, random_network, simulate
+from optloc import (ConstraintSystem, IllConditionedWarning, NotLocalizableError, displacement_constraints,
+                    random_network, simulate)
 from optloc.localizability import rf_nullspace
 from optloc.localizability._pivots import pivot_nullspace
 from optloc.solvers import solve_closed_form
@@ -73,3 +74,43 @@ def test_partial_closed_form_locates_the_rest_exactly():
     ok = np.isfinite(sol.positions[net.free]).all(axis=1)
     assert (~ok).sum() == bad.size and sol.status == "partial"
     np.testing.assert_allclose(sol.positions[net.free[ok]], net.positions[net.free[ok]], atol=1e-6 * 100)
+
+
+def test_hidden_null_direction_is_found():
+    # The matrix left after pinning hides one exact null direction (eigenvalue 3e-18 of the
+    # norm) behind a soft one (1.6e-10): its unpivoted factors are inaccurate (one solve has
+    # a residual of 0.1) and Lanczos on them reported 1.6e-10, so a null vector was missed.
+    # The backward-error check of the factors catches it.
+    net, system = _system(806, 7, 4, 489723)
+    dense, sparse = _agree(system, net.anchors)
+    assert dense.nullity == 651
+
+
+def _weak_chain(s):
+    # p0 - 2 p1 + p2 = 0 and s (p1 - 2 p2 + p3) = 0 on points of a line: node 3 is fixed only
+    # by the second row, so lambda_min(K_ff) / ||K_ff||_1 is about s^2 / 4
+    from optloc.constraints import ConstraintBatch
+    pos = np.outer(np.arange(4.0), [1.0, 2.0, -1.0])
+    batch = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [s, -2 * s, s]])
+    return ConstraintSystem([batch], 4), pos
+
+
+def test_ill_conditioned_but_nonsingular_is_solved_with_a_warning():
+    system, pos = _weak_chain(np.sqrt(4e-11))
+    k = system.partition([0, 2]).K_ff.toarray()
+    ratio = np.linalg.eigvalsh(k)[0] / np.abs(k).sum(axis=0).max()
+    assert RANK_RTOL < ratio < 100 * RANK_RTOL
+    with pytest.warns(IllConditionedWarning, match="ill-conditioned"):
+        sol = solve_closed_form(system, [0, 2], pos)
+    np.testing.assert_allclose(sol.positions, pos, atol=1e-4)
+    assert sol.unlocalizable == []
+    # the earlier threshold, 1e-10, called this direction null and refused node 3
+    with pytest.raises(NotLocalizableError) as err, pytest.warns(IllConditionedWarning):
+        solve_closed_form(system, [0, 2], pos, rtol=1e-10)
+    assert err.value.nodes == [3]
+    # without the weak row node 3 is not localizable at any threshold
+    from optloc.constraints import ConstraintBatch
+    only = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 4)
+    with pytest.raises(NotLocalizableError) as err:
+        solve_closed_form(only, [0, 2], pos)
+    assert err.value.nodes == [3]

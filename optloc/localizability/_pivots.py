@@ -200,7 +200,7 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
     for support, q, members in pieces:
         w, c = la.eigh(q.T @ (a[support][:, support] @ q))
         ok = w <= threshold
-        out["ritz_max"] = max([out["ritz_max"], *w[ok]])
+        out["ritz_max"] = float(max([out["ritz_max"], *w[ok]]))
         if not ok.all():
             q = q @ c[:, ok]
             at = np.searchsorted(support, pins[members])

@@ -43,7 +43,7 @@ import scipy.sparse.linalg as spla
 from .._utils.nullspace import psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
 from ._pivots import pivot_nullspace, refine_and_orthonormalize
-from ..solvers.closed_form import NODE_TOL, RANK_RTOL
+from ..solvers.closed_form import BORDERLINE, NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
 __all__ = ["NullSpace", "rf_nullspace", "psd_null", "PIN_TOL", "DENSE_UNKNOWNS"]
@@ -54,8 +54,6 @@ PIN_TOL = 1e-6
 #: Up to this many unknowns the null space comes from a dense
 #: eigendecomposition (robust, and faster than pinning at this size).
 DENSE_UNKNOWNS = 500
-#: Eigenvalues within this factor of the threshold make the verdict borderline (a warning).
-BORDERLINE = 100.0
 #: Null vectors from the shifted factorization farther than this from the
 #: null space (residual over the spectral gap) are recomputed exactly; well
 #: below NODE_TOL so the per-node verdicts do not depend on the shift.

@@ -30,7 +30,7 @@ from ..system import ConstraintSystem
 from ._singular import factor_spd, unanchored
 from .result import OPTIMAL, PARTIAL, Solution
 
-__all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL"]
+__all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL", "BORDERLINE"]
 
 #: ``M_ff`` counts as singular when ``lambda_min <= RANK_RTOL * ||M_ff||_1``.
 #: Exact null directions computed in double precision sit at 1e-19..1e-15 of
@@ -41,6 +41,9 @@ __all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL"]
 #: eigenvalue within a factor 100 of it (``cond >= 1e10``) gives an
 #: ``IllConditionedWarning``.
 RANK_RTOL = 1e-12
+#: An eigenvalue within this factor of the threshold, on either side, makes the
+#: result tolerance-dependent or few-digit: ``IllConditionedWarning``.
+BORDERLINE = 100.0
 #: A free node is unlocalizable when a unit null vector of ``M_ff`` has a
 #: component above this on one of its coordinates.
 NODE_TOL = 1e-6
@@ -125,6 +128,11 @@ def solve_closed_form(
                 return _singular(system, anc, pa, rtol, partial, t0)
             info.update(extra)
             positions[keep] = x.reshape(keep.size, 3)
+            if extra["lambda_min"] <= BORDERLINE * rtol * extra["norm1"]:
+                warnings.warn(f"M_ff is nonsingular but ill-conditioned (lambda_min / ||M_ff||_1 = "
+                              f"{extra['lambda_min'] / extra['norm1']:.1e}, within a factor {BORDERLINE:g} of "
+                              f"the threshold {rtol:g}): fewer than six digits of the estimates are certain",
+                              IllConditionedWarning, stacklevel=2)
     res = float(np.linalg.norm(system.residuals(np.nan_to_num(positions)))) if system.n_rows else 0.0
     return Solution(
         positions=positions,
