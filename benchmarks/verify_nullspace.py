@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+import optloc._utils.nullspace as dense_nullspace
 from optloc import ConstraintSystem, displacement_constraints, random_network, simulate
 from optloc.localizability import rf_nullspace
 from optloc.solvers.closed_form import RANK_RTOL
@@ -45,6 +46,7 @@ def main() -> None:
         if ((w > RANK_RTOL / 10) & (w < RANK_RTOL * 10)).any():
             skipped += 1
             continue
+        dense_nullspace.DENSE_LIMIT = 10**6  # the reference is a full dense eigendecomposition at any size
         dense = rf_nullspace(system, net.anchors, dense_limit=10**6)
         sparse = rf_nullspace(system, net.anchors, dense_limit=0)
         if sparse.nullity != dense.nullity or (sparse.freedom() != dense.freedom()).any():

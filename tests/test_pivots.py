@@ -79,8 +79,8 @@ def test_partial_closed_form_locates_the_rest_exactly():
 def test_hidden_null_direction_is_found():
     # The matrix left after pinning hides one exact null direction (eigenvalue 3e-18 of the
     # norm) behind a soft one (1.6e-10): its unpivoted factors are inaccurate (one solve has
-    # a residual of 0.1) and Lanczos on them reported 1.6e-10, so a null vector was missed.
-    # The backward-error check of the factors catches it.
+    # a residual of 0.1 of the right-hand side) and Lanczos on them reported 1.6e-10, so a
+    # null vector was missed.  The check of one solve catches it: ||A^-1 v|| is 1e16 ||v||.
     net, system = _system(806, 7, 4, 489723)
     dense, sparse = _agree(system, net.anchors)
     assert dense.nullity == 651

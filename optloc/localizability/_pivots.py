@@ -203,9 +203,12 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
         out["ritz_max"] = float(max([out["ritz_max"], *w[ok]]))
         if not ok.all():
             q = q @ c[:, ok]
-            at = np.searchsorted(support, pins[members])
-            order = la.qr(q[at].T, pivoting=True, mode="economic")[2] if ok.any() else np.zeros(0, int)
-            drop.append(pins[members[np.setdiff1d(np.arange(members.size), order[:ok.sum()])]])
+            inside = np.flatnonzero(np.isin(pins[members], support))
+            if inside.size < ok.sum():  # pins trimmed from the support: no safe choice here
+                out["ritz_failed"] = True
+            at = np.searchsorted(support, pins[members[inside]])
+            order = la.qr(q[at].T, pivoting=True, mode="economic")[2] if ok.any() and inside.size else []
+            drop.append(pins[members[np.setdiff1d(np.arange(members.size), inside[order[:ok.sum()]])]])
         if q.shape[1]:
             final.append((support, q))
     out["dropped_pins"] = np.concatenate(drop)

@@ -322,6 +322,8 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
     found = {"pins": np.concatenate(pins), "vectors": vectors, "dropped_pins": np.zeros(0, np.int64)}
     pieces = (refine_and_orthonormalize(sub, found, f.lu.solve, keep, f.lambda_min, NULL_ACCURACY,
                                         rtol * norm1) if vectors else [])
+    if found.get("ritz_failed"):  # no well-conditioned pins for the null part: decide by pinning
+        return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
     if found["dropped_pins"].size:  # not null after all: back into the factored part ...
         keep2 = np.union1d(keep, found["dropped_pins"])
         f2 = _factor(sub[keep2][:, keep2], rtol, norm1)
@@ -409,7 +411,7 @@ def _schur(sub, p, rtol, norm1, f=None, index=None):
     index = np.arange(n) if index is None else index
     s = np.setdiff1d(np.arange(n), p)
     if f is None and s.size:
-        f = factor_spd(sub[s][:, s])
+        f = _factor(sub[s][:, s], rtol, norm1)  # shifted if a pivot is exactly zero
     out = {"alive": index, "S": s, "P": p, "factorization": f, "Sc": None, "pieces": [],
            "null_eigenvalue_max": 0.0}
     if not p.size:

@@ -117,8 +117,9 @@ def unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
     return (a.diagonal() <= 0) | ~anchored[comp]
 
 
-#: Relative residual of one solve above which a factorization is not trusted.
-BACKWARD_TOL = 1e-8
+#: Normwise backward error of one solve above which a factorization is not trusted
+#: (a stable one gives a small multiple of the machine epsilon).
+BACKWARD_TOL = 1e-10
 
 
 @dataclass
@@ -134,8 +135,8 @@ class Factorization:
         original diagonal); 0 when the factorization failed.
     lambda_min : float
         Smallest eigenvalue estimated by Lanczos on the inverse (0 on failure,
-        or when one solve with the factors has a residual above
-        :data:`BACKWARD_TOL`).
+        or when one solve with the factors has a normwise backward error
+        above :data:`BACKWARD_TOL`).
     norm1 : float
         ``||a||_1``, the scale the tolerances are relative to.
     pivots : numpy.ndarray or None
@@ -187,14 +188,18 @@ def lambda_min(a: sp.csc_matrix, lu) -> float:
     v0 = np.random.default_rng(0).standard_normal(n)  # fixed seed: reproducible verdicts
     # Lanczos trusts the factors; an unpivoted factorization of a matrix with a hidden
     # null direction can be far from it (growth), and Lanczos then reports a moderate
-    # eigenvalue.  One solve checks the factors: a large backward error means "suspect",
-    # and ||v0|| / ||A^-1 v0|| bounds lambda_min from above.
+    # eigenvalue.  One solve checks the factors: x0 solves (A + E) x0 = v0 with
+    # ||E|| = eta ||A|| (normwise backward error), so a large eta means "suspect", and
+    # lambda_min(A) <= ||v0|| / ||x0|| + eta ||A|| bounds it from above.
     x0 = lu.solve(v0)
     if not np.isfinite(x0).all():
         return 0.0
-    if np.linalg.norm(a @ x0 - v0) > BACKWARD_TOL * np.linalg.norm(v0):
+    norm_a = float(abs(a).sum(axis=0).max())
+    nx, nv = np.linalg.norm(x0), np.linalg.norm(v0)
+    eta = np.linalg.norm(a @ x0 - v0) / (norm_a * nx + nv)
+    if eta > BACKWARD_TOL:
         return 0.0
-    bound = float(np.linalg.norm(v0) / max(np.linalg.norm(x0), 1e-300))
+    bound = float(nv / max(nx, 1e-300) + eta * norm_a)
     try:
         mu = spla.eigsh(op, k=1, which="LA", tol=1e-4, return_eigenvectors=False,
                         v0=v0, maxiter=max(300, n))[0]
