@@ -82,6 +82,8 @@ def test_constraint_weights_must_sum_to_zero():
         ConstraintBatch([[0, 1]], weights=[[np.nan, 1.0]])
     with pytest.raises(ConstraintError, match="twice"):
         ConstraintBatch([[0, 0]], weights=[[1.0, -1.0]])
+    with pytest.raises(ConstraintError, match=r"weights must have shape \(1, 2\)"):
+        ConstraintBatch([[0, 1]], weights=[[1.0, -1.0, 0.0]])
 
 
 @pytest.mark.parametrize(

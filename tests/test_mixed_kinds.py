@@ -66,3 +66,33 @@ def test_mixed_problem_file_round_trip(tmp_path):
     np.testing.assert_allclose(second, first, atol=1e-10)
     err = np.abs(first - net.positions).max() / np.ptp(net.positions)
     assert 1e-9 < err < 0.03  # bounded (the angle-only nodes amplify 1e-3 rad about tenfold)
+
+
+def test_coordinate_blocks_are_solved_separately():
+    # displacement (scalar), tetrahedral and gravity rows never couple x or y with z: the
+    # closed form factors an x-y block and a z block, with the same answer as the whole M_ff
+    import scipy.sparse.linalg as spla
+
+    from optloc import ConstraintSystem
+    from optloc.constraints import ConstraintBatch
+    from optloc.solvers import solve_closed_form
+    from optloc.solvers.closed_form import coordinate_blocks
+
+    net, _ = mixed_network()
+    loc = localize(Problem(net, seed=3))
+    part = loc.system.partition(net.anchors)
+    assert [g.tolist() for g in coordinate_blocks(part.M_ff)] == [[0, 1], [2]]
+    assert loc.solution.info["coordinate_blocks"] == [[0, 1], [2]]
+    pa = net.positions[net.anchors]
+    whole = -spla.spsolve(part.M_ff.tocsc(), part.M_fa @ pa.reshape(-1)).reshape(-1, 3)
+    np.testing.assert_allclose(loc.solution.positions[part.free], whole, atol=1e-9)
+    # a user block that ties x to z of two free nodes joins all coordinates in one block
+    i, j = (int(v) for v in part.free[:2])
+    d = net.positions[j] - net.positions[i]
+    w = np.zeros((1, 2, 1, 3))
+    w[0, 0, 0], w[0, 1, 0] = [d[2], 0, -d[0]], [-d[2], 0, d[0]]  # (p_j - p_i) x-z cross term = 0
+    tied = ConstraintSystem(list(loc.system.batches) + [ConstraintBatch([[i, j]], blocks=w, source="user")], net.n)
+    assert [g.tolist() for g in coordinate_blocks(tied.partition(net.anchors).M_ff)] == [[0, 1, 2]]
+    sol = solve_closed_form(tied, net.anchors, pa)
+    assert "coordinate_blocks" not in sol.info
+    np.testing.assert_allclose(sol.positions, net.positions, atol=1e-8)

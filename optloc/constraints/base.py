@@ -81,7 +81,12 @@ class ConstraintBatch:
         m, k = self.nodes.shape
         if (weights is None) == (blocks is None):
             raise ConstraintError(f"{source}: give exactly one of weights or blocks")
-        self.weights = None if weights is None else np.asarray(weights, dtype=float).reshape(m, k)
+        self.weights = None if weights is None else np.asarray(weights, dtype=float)
+        if self.weights is not None:
+            if self.weights.size != m * k:
+                raise ConstraintError(f"{source}: weights must have shape ({m}, {k}) (one per node of each "
+                                      f"constraint), got {self.weights.shape}")
+            self.weights = self.weights.reshape(m, k)
         self._blocks = None if blocks is None else np.asarray(blocks, dtype=float)
         if self._blocks is not None and (self._blocks.ndim != 4 or self._blocks.shape[:2] != (m, k)
                                          or self._blocks.shape[3] != 3):

@@ -23,6 +23,8 @@ import time
 import warnings
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
 
 from .._utils.checks import anchor_block
 from ..exceptions import IllConditionedWarning, NotLocalizableError, SolverError
@@ -30,7 +32,7 @@ from ..system import ConstraintSystem
 from ._singular import factor_spd, unanchored
 from .result import OPTIMAL, PARTIAL, Solution
 
-__all__ = ["solve_closed_form", "RANK_RTOL", "NODE_TOL", "BORDERLINE"]
+__all__ = ["solve_closed_form", "coordinate_blocks", "RANK_RTOL", "NODE_TOL", "BORDERLINE"]
 
 #: ``M_ff`` counts as singular when ``lambda_min <= RANK_RTOL * ||M_ff||_1``.
 #: Exact null directions computed in double precision sit at 1e-19..1e-15 of
@@ -123,7 +125,7 @@ def solve_closed_form(
             a, rhs = a[alive][:, alive], rhs[alive]
         keep = free[~dead_nodes]
         if keep.size:
-            x, extra = _solve_spd(a.tocsc(), rhs, rtol, refine)
+            x, extra = _solve_blocks(a.tocsc(), rhs, rtol, refine, block)
             if x is None:
                 return _singular(system, anc, pa, rtol, partial, t0)
             info.update(extra)
@@ -148,20 +150,75 @@ def solve_closed_form(
     )
 
 
-def _solve_spd(a, rhs, rtol, refine):
-    """Factor and solve; ``None`` when the singularity indicators call for the exact test."""
+def coordinate_blocks(a) -> list[np.ndarray]:
+    """Groups of coordinates (0, 1, 2 = x, y, z) that ``M_ff`` couples, from its sparsity.
+
+    Unknown ``u`` is coordinate ``u % 3`` of a node.  Tetrahedral and gravity
+    constraints never couple x or y with z, so their ``M_ff`` is, after a
+    permutation, block diagonal with an x-y block and a z block.
+
+    Examples
+    --------
+    >>> import scipy.sparse as sp
+    >>> m = sp.csr_matrix(np.array([[2.0, 1, 0], [1, 2, 0], [0, 0, 1]]))
+    >>> [g.tolist() for g in coordinate_blocks(m)]
+    [[0, 1], [2]]
+    """
+    coo = a.tocoo()
+    couple = np.zeros((3, 3), bool)
+    nz = coo.data != 0
+    couple[coo.row[nz] % 3, coo.col[nz] % 3] = True
+    np.fill_diagonal(couple, True)
+    _, label = csgraph.connected_components(sp.csr_matrix(couple | couple.T), directed=False)
+    return [np.flatnonzero(label == g) for g in np.unique(label)]
+
+
+def _solve_blocks(a, rhs, rtol, refine, block):
+    """``_solve_spd`` on each coordinate block of ``M_ff`` (one block for ``K_ff``).
+
+    The blocks are factored one after the other (less fill and memory than
+    the whole matrix); each is tested against the whole matrix's norm, so the
+    decision to call the exact test is the one the whole matrix would give.
+    """
+    groups = coordinate_blocks(a) if block == 3 else [np.arange(1)]
+    if len(groups) == 1:
+        return _solve_spd(a, rhs, rtol, refine)
+    norm1 = float(abs(a).sum(axis=0).max())
+    nodes = a.shape[0] // 3
+    x = np.empty_like(rhs)
+    info = {"lambda_min": np.inf, "norm1": norm1, "fill_nnz": 0,
+            "coordinate_blocks": [g.tolist() for g in groups]}
+    for g in groups:
+        idx = (3 * np.arange(nodes)[:, None] + g).ravel()
+        xg, part = _solve_spd(a[idx][:, idx].tocsc(), rhs[idx], rtol, refine, norm1)
+        if xg is None:
+            return None, part
+        x[idx] = xg
+        info["lambda_min"] = min(info["lambda_min"], part["lambda_min"])
+        info["fill_nnz"] += part["fill_nnz"]
+        info["ordering"] = part["ordering"]
+    info["cond_estimate"] = norm1 / info["lambda_min"] if info["lambda_min"] > 0 else np.inf
+    return x, info
+
+
+def _solve_spd(a, rhs, rtol, refine, scale=None):
+    """Factor and solve; ``None`` when the singularity indicators call for the exact test.
+
+    ``scale`` replaces ``||a||_1`` in the eigenvalue test (a block of a larger matrix).
+    """
     f = factor_spd(a)
-    if f.suspect(rtol):
+    if f.lu is None or f.min_pivot <= rtol or f.lambda_min <= rtol * (f.norm1 if scale is None else scale):
         return None, f
     x = f.lu.solve(rhs)
     if refine:
         x = x + f.lu.solve(rhs - a @ x)
     if not np.isfinite(x).all():
         raise SolverError("closed-form solve produced non-finite values")
+    norm1 = f.norm1 if scale is None else scale
     info = {
         "lambda_min": f.lambda_min,
-        "norm1": f.norm1,
-        "cond_estimate": f.norm1 / f.lambda_min if f.lambda_min > 0 else np.inf,
+        "norm1": norm1,
+        "cond_estimate": norm1 / f.lambda_min if f.lambda_min > 0 else np.inf,
         "fill_nnz": int(f.lu.L.nnz + f.lu.U.nnz),
         "ordering": "METIS_ND" if hasattr(f.lu, "_perm") else "MMD_AT_PLUS_A",
     }
