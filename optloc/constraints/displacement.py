@@ -44,6 +44,7 @@ from itertools import combinations
 import numpy as np
 
 from .._utils.checks import choice
+from .._utils.cliques import adjacency_sets as _adjacency_sets, neighbourhood_cliques as _cliques
 from ..exceptions import InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
@@ -224,62 +225,12 @@ def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplana
 
 
 # ---------------------------------------------------------------- Case 2.2
-def _cliques(adj_sets: list, nbrs: list) -> list:
-    """Maximal cliques of the graph induced on ``nbrs`` (Bron-Kerbosch with pivot).
-
-    Sets of local indices are bit masks (Python ints): a neighbourhood has a
-    few dozen nodes, and mask operations are several times faster than sets.
-    """
-    where = {u: k for k, u in enumerate(nbrs)}
-    masks = []
-    for u in nbrs:
-        m = 0
-        for v in adj_sets[u]:
-            k = where.get(v)
-            if k is not None:
-                m |= 1 << k
-        masks.append(m)
-    out: list = []
-
-    def expand(r: list, p: int, x: int) -> None:
-        if not p and not x:
-            out.append(sorted(nbrs[k] for k in r))
-            return
-        px, best, pivot = p | x, -1, 0
-        while px:  # pivot: the node with most neighbours in p
-            low = px & -px
-            k = low.bit_length() - 1
-            px ^= low
-            c = (masks[k] & p).bit_count()
-            if c > best:
-                best, pivot = c, k
-        cand = p & ~masks[pivot]
-        while cand:
-            low = cand & -cand
-            k = low.bit_length() - 1
-            cand ^= low
-            expand(r + [k], p & masks[k], x & masks[k])
-            p &= ~low
-            x |= low
-
-    expand([], (1 << len(nbrs)) - 1, 0)
-    return out
-
-
 def _neighbour_cliques(net, adj_sets, i) -> tuple[list, str]:
     nbrs = net.neighbors(i).tolist()
     if len(nbrs) < 3:
         return [], f"{len(nbrs)} neighbours (need at least 3, or 4 off a plane)"
     cliques = [c for c in _cliques(adj_sets, nbrs) if len(c) >= 3]
     return cliques, "" if cliques else "no three mutually adjacent neighbours"
-
-
-def _adjacency_sets(net) -> list:
-    adj = net.adjacency
-    if net.directed:
-        adj = ((adj + adj.T) > 0).tocsr()
-        adj.sort_indices()
-    return [set(adj.indices[adj.indptr[u] : adj.indptr[u + 1]].tolist()) for u in range(net.n)]
 
 
 def _case22(meas, i, tol, coplanar, rows, branches) -> str:

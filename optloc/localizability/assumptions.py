@@ -21,6 +21,7 @@ from __future__ import annotations
 import networkx as nx
 import numpy as np
 
+from .._utils.cliques import adjacency_sets, neighbourhood_cliques
 from .report import TestResult
 from .theorems import SPAN_TOL
 
@@ -73,10 +74,10 @@ def fang2020_assumption1(network) -> TestResult:
     bad_anchor = _anchor_fault(g, network, mutual=True)
     bad_free, unknown = [], 0
     pos = network.positions
+    adj = adjacency_sets(network)
     for i in network.free.tolist():
-        sub = g.subgraph(g[i])
         ok = False
-        for clique in nx.find_cliques(sub):
+        for clique in neighbourhood_cliques(adj, sorted(adj[i])):
             if len(clique) >= 4:
                 col = _colinear(pos[[i] + clique])
                 if col is None:
