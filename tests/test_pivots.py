@@ -114,3 +114,64 @@ def test_ill_conditioned_but_nonsingular_is_solved_with_a_warning():
     with pytest.raises(NotLocalizableError) as err:
         solve_closed_form(only, [0, 2], pos)
     assert err.value.nodes == [3]
+
+
+def _pair_with_soft_tail(n0=600, lam_u=1e-15, lam_s=1e-9, theta=1e-3, seed=1):
+    """Base nodes plus a pendant pair (a, b): every row is orthogonal to u = (e_a - e_b)/sqrt(2) and to
+    a spread direction s, except two weak rows that make K on span{u, s} equal to
+    ``lam_s q_s q_s^T + lam_u q_u q_u^T`` (relative to ||K||_1), ``q_u = cos(theta) u + sin(theta) s``."""
+    import scipy.linalg as la
+    from scipy.spatial import cKDTree
+
+    from optloc.constraints import ConstraintBatch
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, n0 ** (1 / 3), (n0, 3))
+    anchors = list(range(8))
+    a, b, n = n0, n0 + 1, n0 + 2
+    s = np.zeros(n)
+    s[:n0] = np.sin(pts[:, 0]) + np.cos(1.3 * pts[:, 1]) + 0.3 * rng.standard_normal(n0)
+    s[anchors] = 0
+    s /= np.linalg.norm(s)
+    u = np.zeros(n)
+    u[a], u[b] = 1 / np.sqrt(2), -1 / np.sqrt(2)
+    v = np.c_[u, s]
+    rows: dict = {}
+
+    def add(r, w):
+        rows.setdefault(len(r), ([], []))
+        rows[len(r)][0].append(list(r))
+        rows[len(r)][1].append(list(w))
+
+    def ortho(r):
+        ns = la.null_space(np.vstack([np.ones(len(r)), v[r].T]))
+        return ns @ rng.standard_normal(ns.shape[1])
+
+    _, nb = cKDTree(pts).query(pts, 12)
+    for i in range(n0):
+        for _ in range(2):
+            add(nb[i], ortho(nb[i]))
+    for _ in range(3):
+        r = np.r_[a, b, rng.choice(np.arange(8, n0), 2, replace=False)]
+        add(r, ortho(r))
+
+    def build():
+        return ConstraintSystem([ConstraintBatch(np.array(x), weights=np.array(y)) for x, y in rows.values()], n)
+
+    n1 = abs(build().partition(anchors).K_ff).sum(axis=0).max()
+    qu, qs = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
+    for g in (np.sqrt(lam_s * n1) * qs, np.sqrt(lam_u * n1) * qu):
+        r = np.r_[a, b, rng.choice(np.arange(8, n0), 3, replace=False)]
+        add(r, np.linalg.lstsq(np.vstack([np.ones(r.size), u[r], s[r]]), np.r_[0, g], rcond=None)[0])
+    return build(), anchors
+
+
+def test_local_null_vector_keeps_its_far_tail():
+    # The null direction (eigenvalue 1e-15 of the norm, not rounding) is the pair's local vector
+    # plus 1e-3 of a soft mode (1e-9, far above the threshold) over the whole network, so the
+    # dense null basis moves every base node by about 3e-5 > NODE_TOL.  A dense eigendecomposition
+    # of the pair's block alone, or a refinement that held a second candidate's pin (a copy of
+    # the same direction, dropped later) fixed, returned the bare pair: 2 nodes instead of all.
+    # Found by an adversarial review (helper), with the reproducer this test is cut from.
+    system, anchors = _pair_with_soft_tail()
+    dense, sparse = _agree(system, anchors)
+    assert dense.nullity == 3 and (dense.freedom() > 0).sum() > 500

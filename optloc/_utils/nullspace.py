@@ -7,7 +7,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["psd_nullspace", "DENSE_LIMIT"]
+__all__ = ["psd_nullspace", "gram_nullspace", "DENSE_LIMIT"]
 
 #: Largest number of null vectors sought by the sparse path.
 MAX_NULL_VECTORS = 256
@@ -51,3 +51,28 @@ def psd_nullspace(a: sp.spmatrix, rtol: float, *, max_k: int = MAX_NULL_VECTORS
         if k >= limit:
             return w[keep], v[:, keep], False
         k *= 2
+
+
+def gram_nullspace(r: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenpairs of ``r^T r`` with eigenvalue ``<= threshold``, from the SVD of ``r``.
+
+    Same answer as ``eigh(r^T r)`` in exact arithmetic, but the null vectors
+    carry errors of about ``eps ||r|| / sigma_gap`` instead of ``eps ||r||^2 /
+    lambda_gap``: with a soft mode at ``1e-11`` of the norm next to the null
+    space, the eigenvectors of the Gram matrix mix with it at 1e-5, enough to
+    move distant nodes past a 1e-6 node tolerance; the singular vectors do not.
+
+    Examples
+    --------
+    >>> r = np.array([[1.0, -1.0, 0.0], [0.0, 1.0, -1.0]])
+    >>> w, v = gram_nullspace(r, 1e-12)
+    >>> w.shape, np.round(np.abs(v[:, 0]), 6).tolist()
+    ((1,), [0.57735, 0.57735, 0.57735])
+    """
+    rows, n = r.shape
+    _, sv, vt = la.svd(r, full_matrices=rows < n)
+    lam = np.zeros(n)
+    lam[: sv.size] = sv**2
+    keep = lam <= threshold
+    order = np.argsort(lam[keep])
+    return lam[keep][order], vt.T[:, keep][:, order]

@@ -46,6 +46,11 @@ SUPPORT_TOL = 1e-14
 _CHUNK = 128
 #: Largest union support of a group of local vectors decided by a dense eigendecomposition.
 LOCAL_GROUP_LIMIT = 1000
+#: Largest tail (per unknown) the exact refinement may add to the local null vectors; a
+#: tenth of NODE_TOL, so no node verdict depends on leaving the tails out.
+TAIL_TOL = 1e-7
+#: Tails within this factor of their rounding level are not determined in floating point.
+NOISE_FACTOR = 10.0
 #: Local null eigenvalues must be at rounding level, below this fraction of ``||A||_1``
 #: (about 50 eps; exact local defects give 1e-19..1e-17).  A small but non-zero one
 #: belongs to a near-null direction whose eigenvector has tails far away: decided globally.
@@ -140,7 +145,11 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
     above ``threshold``.  ``A`` is PSD, so a vector on ``U`` with
     ``x^T A[U, U] x = 0`` is a null vector of ``A``; its accuracy depends on
     the gap of ``A[U, U]`` only, not on soft modes elsewhere in the network,
-    along which a global solve would spread its rounding.
+    along which a global solve would spread its rounding.  A local vector may
+    still belong to a null direction with a tail far away (a small genuine
+    eigenvalue coupled to a soft mode): :func:`_tail_probe` estimates the
+    tails all exact refinements would add, and when they are above
+    :data:`TAIL_TOL` and above rounding, every vector is refined globally.
 
     The other vectors (spread ones, and groups that fail the test): a unit
     ``v`` with residual ``||A v||`` lies within ``||A v|| / gap`` of the null
@@ -160,7 +169,13 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
     a = a.tocsc()
     pins = out["pins"]
     vecs = out["vectors"]
-    pieces, local = _local_pieces(a, vecs, n, threshold, float(abs(a).sum(axis=0).max()))
+    norm1 = float(abs(a).sum(axis=0).max())
+    pieces, local = _local_pieces(a, vecs, n, threshold, norm1)
+    if pieces and keep.size:
+        real, noise = _tail_probe(a, pieces, solve, keep, n, norm1)
+        out["tail_probe"] = (real, noise)
+        if real > max(TAIL_TOL, NOISE_FACTOR * noise):  # real tails: refine them all through the pins
+            pieces, local = [], np.zeros(len(vecs), bool)
     glob = np.flatnonzero(~local)
     res, _ = _residuals(a, [vecs[j] for j in glob], n)
     bad = glob[res > accuracy * max(gap, 1e-300)]
@@ -260,6 +275,35 @@ def _local_pieces(a: sp.csc_matrix, vecs: list, n: int, threshold: float, norm1:
         pieces.append((support, basis, members))
         local[members] = True
     return pieces, local
+
+
+def _tail_probe(a: sp.csc_matrix, pieces: list, solve, keep: np.ndarray, n: int, norm1: float,
+                probes: int = 8) -> tuple[float, float]:
+    """Largest tail the exact refinement would add to the local null vectors, and its rounding level.
+
+    The exact null vector with the pin coordinates of ``q`` differs from it by
+    ``-A_SS^{-1} (A q)_S``: a local vector whose small residual couples to a
+    soft mode elsewhere has a tail over that mode.  Random-sign sums of all
+    local residuals, solved with the pinned factorization, estimate
+    ``sqrt(sum_q tail_q^2)`` per unknown (the change of the null basis' norm
+    there) with ``probes`` solves instead of one per vector.  The same solve
+    of residuals of the size of rounding (``eps ||A||_1`` on the same rows)
+    gives the level below which tails are not determined in floating point.
+    """
+    rows = np.concatenate([sup.repeat(q.shape[1]) for sup, q, _ in pieces])
+    cols = np.concatenate([np.tile(np.arange(q.shape[1]), sup.size) for sup, q, _ in pieces])
+    offsets = np.cumsum([0] + [q.shape[1] for _, q, _ in pieces])
+    cols = cols + np.repeat(offsets[:-1], [q.size for _, q, _ in pieces])
+    vals = np.concatenate([q.ravel() for _, q, _ in pieces])
+    qmat = sp.csc_matrix((vals, (rows, cols)), shape=(n, offsets[-1]))
+    rng = np.random.default_rng(0)  # fixed: reproducible verdicts
+    res = (a @ qmat) @ rng.choice([-1.0, 1.0], size=(offsets[-1], probes))
+    touched = np.abs(res).max(axis=1) > 0
+    eps = np.zeros_like(res)
+    eps[touched] = rng.choice([-1.0, 1.0], size=(int(touched.sum()), probes)) * np.finfo(float).eps * norm1
+    t = solve(np.hstack([res[keep], eps[keep]]))
+    level = np.sqrt((t**2).reshape(t.shape[0], 2, probes).mean(axis=2))
+    return float(level[:, 0].max()), float(level[:, 1].max())
 
 
 def _descendants(lcsr: sp.csr_matrix, k: int, limit: int) -> np.ndarray | None:

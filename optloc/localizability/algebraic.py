@@ -40,7 +40,7 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from .._utils.nullspace import psd_nullspace
+from .._utils.nullspace import gram_nullspace, psd_nullspace
 from ..solvers._singular import Factorization, factor_spd, unanchored
 from ._pivots import pivot_nullspace, refine_and_orthonormalize
 from ..solvers.closed_form import BORDERLINE, NODE_TOL, RANK_RTOL
@@ -193,7 +193,12 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
     norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
     stats: dict = {"unknowns": n_unk}
     if n_unk <= dense_limit:
-        w, v, complete = psd_nullspace(a, rtol)
+        rf = _rf_dense(system, part, scalar)
+        if rf is not None:  # the SVD of R_f: null vectors accurate to the gap of its singular values
+            w, v = gram_nullspace(rf, rtol * norm1)
+            complete = True
+        else:
+            w, v, complete = psd_nullspace(a, rtol)
         stats["null_eigenvalue_max"] = float(w.max()) if w.size else 0.0
         pieces = [(np.arange(n_unk), v)] if v.shape[1] else []
         alive = np.arange(n_unk)
@@ -214,6 +219,23 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
     stats["time_s"] = time.perf_counter() - t0
     return NullSpace(part.free, 1 if scalar else 3, pieces, bool(complete and ok),
                      None if f is None else f.lambda_min, norm1, rtol, method, stats, schur)
+
+
+#: Largest dense ``R_f`` (entries) the dense path decomposes by SVD instead of ``eigh(M_ff)``.
+DENSE_RF_ENTRIES = 5 * 10**7
+
+
+def _rf_dense(system: ConstraintSystem, part, scalar: bool) -> np.ndarray | None:
+    """Dense ``R_f`` (``C_f`` of a scalar system), without empty rows; None when too large."""
+    if scalar:
+        rf = system.C.tocsc()[:, part.free]
+    else:
+        rf = system.R.tocsc()[:, (3 * part.free[:, None] + np.arange(3)).ravel()]
+    rf = rf.tocsr()
+    rf = rf[np.diff(rf.indptr) > 0]
+    if rf.shape[0] * rf.shape[1] > DENSE_RF_ENTRIES:
+        return None
+    return rf.toarray()
 
 
 def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENSE_UNKNOWNS,
@@ -320,19 +342,27 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
     else:
         return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
     found = {"pins": np.concatenate(pins), "vectors": vectors, "dropped_pins": np.zeros(0, np.int64)}
-    pieces = (refine_and_orthonormalize(sub, found, f.lu.solve, keep, f.lambda_min, NULL_ACCURACY,
-                                        rtol * norm1) if vectors else [])
-    if found.get("ritz_failed"):  # no well-conditioned pins for the null part: decide by pinning
-        return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
-    if found["dropped_pins"].size:  # not null after all: back into the factored part ...
-        keep2 = np.union1d(keep, found["dropped_pins"])
-        f2 = _factor(sub[keep2][:, keep2], rtol, norm1)
-        # their exact residual exceeds the threshold; restored, the factored part must still
-        # pass both singularity indicators
-        if _suspect(f2, rtol, norm1):  # a borderline direction: let iterative pinning decide
+    for _ in range(MAX_ROUNDS):
+        pieces = (refine_and_orthonormalize(sub, found, f.lu.solve, keep, f.lambda_min, NULL_ACCURACY,
+                                            rtol * norm1) if found["vectors"] else [])
+        if found.get("ritz_failed"):  # no well-conditioned pins for the null part: decide by pinning
             return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
-        keep, f = keep2, f2
-        found["pins"] = np.setdiff1d(found["pins"], found["dropped_pins"])
+        if not found["dropped_pins"].size:
+            break
+        # not null after all: back into the factored part, which must still pass both
+        # singularity indicators (else a borderline direction: iterative pinning decides)
+        keep = np.union1d(keep, found["dropped_pins"])
+        f = _factor(sub[keep][:, keep], rtol, norm1)
+        if _suspect(f, rtol, norm1):
+            return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
+        # the refinement and the tail probe held the dropped pins fixed, which can suppress
+        # the far tail of a null vector along the direction a dropped pin belonged to: redo
+        # them with the remaining pins
+        stay = ~np.isin(found["pins"], found["dropped_pins"])
+        found = {"pins": found["pins"][stay], "vectors": [v for v, ok in zip(found["vectors"], stay) if ok],
+                 "dropped_pins": np.zeros(0, np.int64)}
+    else:
+        return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
     schur = {"alive": alive, "S": keep, "P": np.sort(found["pins"]), "factorization": f, "Sc": None,
              "pieces": [(alive[idx], q) for idx, q in pieces], "refined": found.get("refined", 0),
              "null_eigenvalue_max": found.get("ritz_max", 0.0), "method": "pivots"}
