@@ -16,11 +16,15 @@ Tolerances (relative, documented once here and used everywhere):
   :data:`~optloc.solvers.closed_form.NODE_TOL`); its freedom is the rank of
   that ``3 x k`` block (singular values above ``node_tol``).
 
-Method.  Up to ``dense_limit`` unknowns: dense eigendecomposition
-(:func:`~optloc._utils.nullspace.psd_nullspace`).  Above, nothing dense of
+Method.  Up to ``dense_limit`` unknowns: the SVD of the dense ``R_f``
+(:func:`~optloc._utils.nullspace.gram_nullspace`; the eigendecomposition of
+``M_ff`` when ``R_f`` is too large to hold).  Above, nothing dense of
 size n x n: unknowns no constraint ties to an anchor are set aside exactly
 (:func:`~optloc.solvers._singular.unanchored`, null spaces per component);
-the rest ``A`` is factored (SuperLU, no pivoting) and every unknown whose
+the rest ``A`` goes first to the one-factorization search of
+:mod:`optloc.localizability._pivots` (pivot candidates, exact local groups,
+a tail probe, refinement through the pins, a Rayleigh-Ritz step).  When that
+cannot decide, the fallback: ``A`` is factored (SuperLU, no pivoting) and every unknown whose
 pivot is tiny relative to its diagonal is *pinned* (removed) and the rest
 refactored, until the factorization of ``A[S, S]`` passes both singularity
 indicators.  Then ``Null(A)`` is exactly ``{(-Y c, c) : Sc c = 0}`` with
