@@ -6,7 +6,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from optloc import ConstraintBatch, ConstraintSystem, InputError, build_system, load_problem, random_network
+from optloc import (ConstraintBatch, ConstraintSystem, InputError, OptlocWarning, build_system,
+                    displacement_constraints, load_problem, random_network, simulate)
 from optloc.localizability import (
     chen2022_problem1,
     check_localizability,
@@ -87,6 +88,16 @@ def test_distributed_agrees_with_centralized_on_bundled_problems(name):
     d3 = distributed_check(s, anchors, seed=1)
     assert d3.converged and d3.unlocalizable_nodes == central.unlocalizable_nodes
     assert d3.nullity == central.nullity and d3.exchanges > d3.iterations
+
+
+def test_unconverged_distributed_check_gives_no_verdict():
+    # a random network with soft modes near the null space: three iterations resolve nothing,
+    # and the check must not call the network localizable
+    net = random_network(300, n_anchors=8, degree=10, min_degree=8, seed=1)
+    s = ConstraintSystem(displacement_constraints(simulate(net, seed=1)).batches, net.n)
+    with pytest.warns(OptlocWarning, match="did not converge"):
+        d = distributed_check(s, net.anchors, seed=0, max_iterations=3)
+    assert not d.converged and not d.localizable
 
 
 def test_distributed_finds_an_isolated_node_and_counts_messages():

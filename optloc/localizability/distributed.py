@@ -25,13 +25,14 @@ norm ``> node_tol`` on its rows).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as la
 
 from .._utils.checks import as_seed_rng
-from ..exceptions import InputError
+from ..exceptions import InputError, OptlocWarning
 from ..solvers.closed_form import NODE_TOL, RANK_RTOL
 from ..system import ConstraintSystem
 
@@ -48,9 +49,11 @@ class DistributedCheck:
     Attributes
     ----------
     decisions : dict
-        Free node label -> True when the node decided it is localizable.
+        Free node label -> True when the node decided it is localizable
+        (provisional when ``converged`` is False).
     localizable : bool
-        Every free node decided it is.
+        Every free node decided it is, and the iteration converged: an
+        unconverged check never reports a network localizable.
     unlocalizable_nodes : list
     nullity : int
         Null Ritz vectors found (times 3 for scalar systems).
@@ -134,8 +137,12 @@ def distributed_check(system: ConstraintSystem, anchors, *, block_size: int = 16
     weight = np.sqrt(np.bincount(np.arange(nu) // block, weights=(v**2).sum(axis=1), minlength=free.size))
     ok = weight <= ntol
     labels = [system.labels[i] for i in free]
+    if not converged:
+        warnings.warn(f"the distributed check did not converge in {max_iterations} iterations (null Ritz "
+                      "vectors not resolved): no verdict; raise max_iterations or block_size, or use "
+                      "check_localizability", OptlocWarning, stacklevel=2)
     return DistributedCheck(
-        decisions={labels[j]: bool(ok[j]) for j in range(free.size)}, localizable=bool(ok.all()),
+        decisions={labels[j]: bool(ok[j]) for j in range(free.size)}, localizable=bool(ok.all()) and converged,
         unlocalizable_nodes=[labels[j] for j in np.flatnonzero(~ok)], nullity=int(null.sum()) * (3 // block),
         iterations=counts["iterations"], exchanges=counts["exchanges"], reductions=counts["reductions"],
         converged=converged, ritz_values=theta)
