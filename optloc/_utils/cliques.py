@@ -1,4 +1,9 @@
-"""Maximal cliques in neighbourhoods: the Case 2.2 builder and fang2020 Assumption 1 both need them."""
+"""Maximal cliques in neighbourhoods: the Case 2.2 builder and fang2020 Assumption 1 both need them.
+
+Sets of local indices are bit masks (Python ints): a neighbourhood has a few
+dozen nodes, and mask operations are several times faster than sets (and
+than ``networkx.find_cliques`` on subgraph views).
+"""
 
 from __future__ import annotations
 
@@ -10,9 +15,27 @@ def neighbourhood_cliques(adj_sets: list, nbrs: list) -> list:
 
     ``adj_sets[u]`` is the set of neighbours of ``u``; cliques are sorted lists.
 
-    Sets of local indices are bit masks (Python ints): a neighbourhood has a
-    few dozen nodes, and mask operations are several times faster than sets.
+    Examples
+    --------
+    >>> adj = [{1, 2, 3}, {0, 2}, {0, 1}, {0}]
+    >>> sorted(neighbourhood_cliques(adj, [1, 2, 3]))
+    [[1, 2], [3]]
     """
+    masks = _masks(adj_sets, nbrs)
+    return [sorted(nbrs[k] for k in r) for r in _bron_kerbosch(masks, (1 << len(nbrs)) - 1, 0)]
+
+
+def adjacency_sets(net) -> list:
+    """Neighbour sets of every node of a :class:`~optloc.network.Network` (edges taken undirected)."""
+    adj = net.adjacency
+    if net.directed:
+        adj = ((adj + adj.T) > 0).tocsr()
+        adj.sort_indices()
+    return [set(adj.indices[adj.indptr[u] : adj.indptr[u + 1]].tolist()) for u in range(net.n)]
+
+
+def _masks(adj_sets: list, nbrs: list) -> list:
+    """Adjacency within ``nbrs`` as one bit mask per member."""
     where = {u: k for k, u in enumerate(nbrs)}
     masks = []
     for u in nbrs:
@@ -22,11 +45,16 @@ def neighbourhood_cliques(adj_sets: list, nbrs: list) -> list:
             if k is not None:
                 m |= 1 << k
         masks.append(m)
-    out: list = []
+    return masks
+
+
+def _bron_kerbosch(masks: list, p: int, x: int) -> list:
+    """Maximal cliques (lists of local indices) within candidates ``p``, excluding extensions by ``x``."""
+    found: list = []
 
     def expand(r: list, p: int, x: int) -> None:
         if not p and not x:
-            out.append(sorted(nbrs[k] for k in r))
+            found.append(r)
             return
         px, best, pivot = p | x, -1, 0
         while px:  # pivot: the node with most neighbours in p
@@ -45,14 +73,5 @@ def neighbourhood_cliques(adj_sets: list, nbrs: list) -> list:
             p &= ~low
             x |= low
 
-    expand([], (1 << len(nbrs)) - 1, 0)
-    return out
-
-
-def adjacency_sets(net) -> list:
-    """Neighbour sets of every node of a :class:`~optloc.network.Network` (edges taken undirected)."""
-    adj = net.adjacency
-    if net.directed:
-        adj = ((adj + adj.T) > 0).tocsr()
-        adj.sort_indices()
-    return [set(adj.indices[adj.indptr[u] : adj.indptr[u + 1]].tolist()) for u in range(net.n)]
+    expand([], p, x)
+    return found
