@@ -177,8 +177,9 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
         if real > max(TAIL_TOL, NOISE_FACTOR * noise):  # real tails: refine them all through the pins
             pieces, local = [], np.zeros(len(vecs), bool)
     glob = np.flatnonzero(~local)
-    res, _ = _residuals(a, [vecs[j] for j in glob], n)
-    bad = glob[res > accuracy * max(gap, 1e-300)]
+    res, ray = _residuals(a, [vecs[j] for j in glob], n)
+    refine = res > accuracy * max(gap, 1e-300)
+    bad = glob[refine]
     if bad.size:
         pos = np.full(n, -1)
         pos[pins] = np.arange(pins.size)
@@ -203,8 +204,10 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
     # pin parametrizes a small non-null direction) is dropped, with its pin.  The test is
     # the exact Rayleigh quotient, as for every other rank decision: the residual of the
     # vector with its pin fixed is the quotient over the pin's (possibly small) coordinate
+    if bad.size:  # only the refined vectors changed
+        ray[refine] = _residuals(a, [vecs[j] for j in bad], n)[1]
     null = local.copy()
-    null[glob] = _residuals(a, [vecs[j] for j in glob], n)[1] <= threshold
+    null[glob] = ray <= threshold
     out["null"] = null
     rest = np.flatnonzero(null & ~local)
     pieces = _orthonormal_pieces([vecs[j] for j in rest], n, pieces, rest)
@@ -264,7 +267,7 @@ def _local_pieces(a: sp.csc_matrix, vecs: list, n: int, threshold: float, norm1:
         support = np.unique(np.concatenate([vecs[j][0] for j in members]))
         if support.size > LOCAL_GROUP_LIMIT:
             continue
-        w, u = la.eigh(a[support][:, support].toarray())
+        w, u = la.eigh(a[support][:, support].toarray())  # at most LOCAL_GROUP_LIMIT square
         k = members.size
         if w[k - 1] > min(threshold, LOCAL_EXACT * norm1) or (w.size > k and w[k] <= threshold):
             continue  # a near-null or a missed direction: decided globally

@@ -239,7 +239,7 @@ def _rf_dense(system: ConstraintSystem, part, scalar: bool) -> np.ndarray | None
     rf = rf[np.diff(rf.indptr) > 0]
     if rf.shape[0] * rf.shape[1] > DENSE_RF_ENTRIES:
         return None
-    return rf.toarray()
+    return rf.toarray()  # rows x unknowns, at most DENSE_RF_ENTRIES (the dense path: <= dense_limit unknowns)
 
 
 def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENSE_UNKNOWNS,

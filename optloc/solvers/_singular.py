@@ -176,11 +176,14 @@ def factor_spd(a: sp.spmatrix) -> Factorization:
     except RuntimeError:
         return Factorization(None, 0.0, 0.0, norm1)
     pivots = np.abs(lu.U.diagonal()) / np.abs(diag[np.argsort(lu.perm_c)])  # perm_c: original -> position
-    return Factorization(lu, float(pivots.min()), lambda_min(a, lu), norm1, pivots)
+    return Factorization(lu, float(pivots.min()), lambda_min(a, lu, norm1), norm1, pivots)
 
 
-def lambda_min(a: sp.csc_matrix, lu) -> float:
-    """Smallest eigenvalue of an SPD matrix from its factorization (Lanczos on the inverse)."""
+def lambda_min(a: sp.csc_matrix, lu, norm1: float | None = None) -> float:
+    """Smallest eigenvalue of an SPD matrix from its factorization (Lanczos on the inverse).
+
+    ``norm1`` is ``||a||_1`` when the caller has it.
+    """
     n = a.shape[0]
     if n <= 2:
         return float(np.linalg.eigvalsh(a.toarray())[0])  # at most 2 x 2
@@ -194,7 +197,7 @@ def lambda_min(a: sp.csc_matrix, lu) -> float:
     x0 = lu.solve(v0)
     if not np.isfinite(x0).all():
         return 0.0
-    norm_a = float(abs(a).sum(axis=0).max())
+    norm_a = float(abs(a).sum(axis=0).max()) if norm1 is None else norm1
     nx, nv = np.linalg.norm(x0), np.linalg.norm(v0)
     eta = np.linalg.norm(a @ x0 - v0) / (norm_a * nx + nv)
     if eta > BACKWARD_TOL:
