@@ -32,18 +32,18 @@ def run(n_free: int, degree: float, min_degree: int, seed: int, compare_dense: i
     system.partition(net.anchors)
     build = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ns = rf_nullspace(system, net.anchors, dense_limit=0)
+    ns = rf_nullspace(system.anchored(net.anchors), dense_limit=0)
     verdict = time.perf_counter() - t0
     t0 = time.perf_counter()
     freedom = ns.freedom()
     t_free = time.perf_counter() - t0
     t0 = time.perf_counter()
-    sol = localize_partial(system, net.anchors, net.positions[net.anchors], nullspace=ns)
+    sol = localize_partial(system.anchored(net.anchors, net.positions[net.anchors]), nullspace=ns)
     t_solve = time.perf_counter() - t0
     err = sol.errors(net.positions)
     agree = None
     if compare_dense and n_free <= compare_dense:
-        dense = rf_nullspace(system, net.anchors, dense_limit=10**9)
+        dense = rf_nullspace(system.anchored(net.anchors), dense_limit=10**9)
         agree = bool((dense.freedom() == freedom).all() and dense.nullity == ns.nullity)
     return dict(n_free=n_free, edges=len(net.edges), constraints=system.n_constraints, build=build,
                 verdict=verdict, freedom=t_free, solve=t_solve, nullity=ns.nullity, rank=ns.rank,

@@ -39,7 +39,7 @@ def run(n_free: int, degree: float, min_degree: int, seed: int) -> dict:
     t["assemble"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     try:
-        sol = solve_closed_form(system, net.anchors, net.positions[net.anchors], partial=True)
+        sol = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]), partial=True)
         rmse = sol.rmse(net.positions)
         verdict = f"{len(sol.unlocalizable)} unlocalizable, rest solved" if sol.unlocalizable else "localizable"
         cond = sol.info.get("cond_estimate")

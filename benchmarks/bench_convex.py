@@ -46,7 +46,7 @@ def localizable_network(n_free: int, min_degree: int, seed: int, tries: int = 4)
     for _ in range(tries):
         try:
             t0 = time.perf_counter()
-            ref = solve_closed_form(system, anchors, net.positions[anchors])
+            ref = solve_closed_form(system.anchored(anchors, net.positions[anchors]))
             return net, system, anchors, ref, time.perf_counter() - t0, int(anchors.sum() - net.anchors.sum())
         except NotLocalizableError as exc:
             anchors[np.asarray(exc.nodes, dtype=int)] = True
@@ -61,7 +61,7 @@ def run_size(n_free: int, solvers, min_degree: int, seed: int) -> None:
           "| 1.0 |", flush=True)
     for solver in solvers:
         t0 = time.perf_counter()
-        f = formulate(system, anchors, net.positions[anchors])
+        f = formulate(system.anchored(anchors, net.positions[anchors]))
         t_form = time.perf_counter() - t0
         try:
             sol = f.solve(solver)
@@ -84,10 +84,10 @@ def robust_table(seeds=(0, 1)) -> None:
         clean = ConstraintSystem(displacement_constraints(simulate(net, NOISE, seed=seed)).batches, net.n)
         bad = corrupt_constraints(clean, 0.05, seed=seed)
         a, pa, truth = net.anchors, net.positions[net.anchors], net.positions
-        r = [solve_closed_form(clean, a, pa).rmse(truth), solve_closed_form(bad, a, pa).rmse(truth),
-             formulate(bad, a, pa, loss="huber", huber_threshold=0.05).solve().rmse(truth)]
-        fa = formulate(bad, a, pa, loss="huber")
-        l1 = formulate(bad, a, pa, loss="l1").solve()
+        r = [solve_closed_form(clean.anchored(a, pa)).rmse(truth), solve_closed_form(bad.anchored(a, pa)).rmse(truth),
+             formulate(bad.anchored(a, pa), loss="huber", huber_threshold=0.05).solve().rmse(truth)]
+        fa = formulate(bad.anchored(a, pa), loss="huber")
+        l1 = formulate(bad.anchored(a, pa), loss="l1").solve()
         print(f"| {seed} | {r[0]:.4f} | {r[1]:.3f} | {r[2]:.4f} | {fa.solve().rmse(truth):.3f} ({fa.huber_threshold:.2f}) "
               f"| {l1.rmse(truth):.4f} | {l1.solve_time:.2f} |", flush=True)
 

@@ -71,24 +71,23 @@ def _reach(sol, fractions):
 
 
 def case(name, system, anchors, positions, grad_cap, admm_cap):
-    ref = solve_closed_form(system, anchors, positions[anchors])
+    ref = solve_closed_form(system.anchored(anchors, positions[anchors]))
     lam = _extremes(system, anchors)
     kappa = lam[1] / lam[0]
     fr = (1e-3, 1e-6)
     rows = []
     t = time.perf_counter()
-    cheb = solve_chebyshev(system, anchors, positions, truth=ref.positions, check=False, tolerance=1e-13)
+    cheb = solve_chebyshev(system.anchored(anchors, positions), truth=ref.positions, check=False, tolerance=1e-13)
     rows.append(("Chebyshev (adaptive bounds)", _reach(cheb, fr), cheb.iterations, time.perf_counter() - t))
     t = time.perf_counter()
-    admm = solve_admm(system, anchors, positions, truth=ref.positions, check=False, tolerance=1e-12,
-                      max_iterations=admm_cap)
+    admm = solve_admm(system.anchored(anchors, positions), truth=ref.positions, check=False, tolerance=1e-12, max_iterations=admm_cap)
     rows.append(("ADMM (default rho)", _reach(admm, fr), admm.iterations, time.perf_counter() - t))
     g = _Gradient(system, anchors, positions, truth=ref.positions, max_iterations=grad_cap, tolerance=0)
     g.lam = lam
     t = time.perf_counter()
     grad = g.solve()
     reach = _reach(grad, fr)
-    st = NeighbourStructure(system, anchors)
+    st = NeighbourStructure(system.anchored(anchors))
     per, setup = st.product_cost(), st.setup_cost()
     rate = np.log((kappa + 1) / (kappa - 1))
     for i, f in enumerate(fr):
@@ -122,7 +121,7 @@ def main() -> None:
         net = random_network(n, n_anchors=8, min_degree=12, seed=0)
         _, _, system = build_system(Problem(net))
         anchors = net.anchors.copy()
-        part = solve_closed_form(system, anchors, net.positions[anchors], partial=True)
+        part = solve_closed_form(system.anchored(anchors, net.positions[anchors]), partial=True)
         anchors[[net.labels.index(lab) for lab in part.unlocalizable]] = True
         case(f"random mixed {n} (seed 0, {len(part.unlocalizable)} unlocalizable made anchors)", system, anchors,
              net.positions, args.grad_cap, args.admm_cap)

@@ -52,7 +52,7 @@ def localizable_part(system: ConstraintSystem, net):
     dead = np.zeros(system.n, bool)
     for _ in range(10):
         try:
-            ref = solve_closed_form(system, net.anchors | dead, net.positions[net.anchors | dead], partial=True)
+            ref = solve_closed_form(system.anchored(net.anchors | dead, net.positions[net.anchors | dead]), partial=True)
             dead[[index[lab] for lab in ref.unlocalizable]] = True
             system = _drop(system, dead)
             break
@@ -116,14 +116,11 @@ def run_fig2(budget: int) -> list[str]:
     t37 = pattern_from_instants([0.0, 0.2], 0.3)
     t43 = pattern_from_instants([0.0, 0.02], 0.03)
     runs = [
-        ("gradient, best step", lambda: gradient_descent(system, net.anchors, net.positions, **kw)),
-        ("aperiodic (37), T = 0.1", lambda: aperiodic_sampling(system, net.anchors, net.positions,
-                                                                intervals=t37, **kw)),
-        ("aperiodic (43), k_c = 17, T = 0.01", lambda: aperiodic_sampling(system, net.anchors, net.positions,
-                                                                           intervals=t43, gain=17.0, **kw)),
-        ("partial (44), T = 0.1", lambda: partial_communication(system, net.anchors, net.positions,
-                                                                 intervals=t37, links=FIG2_LINKS, **kw)),
-        ("primal-dual (wu), consensus step", lambda: primal_dual(system, net.anchors, net.positions, **kw)),
+        ("gradient, best step", lambda: gradient_descent(system.anchored(net.anchors, net.positions), **kw)),
+        ("aperiodic (37), T = 0.1", lambda: aperiodic_sampling(system.anchored(net.anchors, net.positions), intervals=t37, **kw)),
+        ("aperiodic (43), k_c = 17, T = 0.01", lambda: aperiodic_sampling(system.anchored(net.anchors, net.positions), intervals=t43, gain=17.0, **kw)),
+        ("partial (44), T = 0.1", lambda: partial_communication(system.anchored(net.anchors, net.positions), intervals=t37, links=FIG2_LINKS, **kw)),
+        ("primal-dual (wu), consensus step", lambda: primal_dual(system.anchored(net.anchors, net.positions), **kw)),
     ]
     return [_timed(name, "chen2022 Fig. 2", f) for name, f in runs]
 
@@ -141,10 +138,10 @@ def run_random(n_free: int, budget: int) -> list[str]:
     kw = dict(truth=net.positions, tolerance=1e-13, max_iterations=budget, bounds=b, edges=net.edges)
     t = best_pattern_period(b)
     runs = [
-        ("gradient, best step", lambda: gradient_descent(system, anchors, net.positions, **kw)),
+        ("gradient, best step", lambda: gradient_descent(system.anchored(anchors, net.positions), **kw)),
         (f"aperiodic (37), intervals (2T, T), T = {t:.3g}",
-         lambda: aperiodic_sampling(system, anchors, net.positions, intervals=[2 * t, t], **kw)),
-        ("primal-dual (wu), consensus step", lambda: primal_dual(system, anchors, net.positions, **kw)),
+         lambda: aperiodic_sampling(system.anchored(anchors, net.positions), intervals=[2 * t, t], **kw)),
+        ("primal-dual (wu), consensus step", lambda: primal_dual(system.anchored(anchors, net.positions), **kw)),
     ]
     return [_timed(name, label, f) for name, f in runs]
 

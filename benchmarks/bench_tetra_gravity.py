@@ -121,7 +121,7 @@ def run(kind: str, n_free: int, solve: bool = True) -> dict:
     if not solve:
         return {"kind": kind, "n_free": n_free, "build": t2 - t1, "system": t3 - t2, "solve": float("nan"),
                 "rows": system.n_rows, "err": float("nan"), "fill": "-"}
-    sol = solve_closed_form(system, net.anchors, net.positions)
+    sol = solve_closed_form(system.anchored(net.anchors, net.positions))
     t4 = time.perf_counter()
     err = float(np.abs(sol.positions - net.positions).max() / np.ptp(net.positions))
     return {"kind": kind, "n_free": n_free, "setup": t1 - t0, "build": t2 - t1, "system": t3 - t2,
@@ -139,8 +139,7 @@ def noise_compare(sizes=(200, 2000), seeds: int = 5) -> None:
                 net = gravity_problem(n_free, seed=seed)
                 meas = simulate(net, {"relative_position": 0.01, "gravity": 1e-3}, seed=seed)
                 try:
-                    sol = solve_closed_form(ConstraintSystem(gravity_constraints(meas, weights=mode), net.n),
-                                            net.anchors, net.positions)
+                    sol = solve_closed_form(ConstraintSystem(gravity_constraints(meas, weights=mode), net.n).anchored(net.anchors, net.positions))
                 except NotLocalizableError:  # lambda_min(M_ff) below 1e-10 ||M_ff||: numerically singular
                     refused += 1
                     continue

@@ -47,8 +47,8 @@ def main() -> None:
             skipped += 1
             continue
         dense_nullspace.DENSE_LIMIT = 10**6  # the reference is a full dense eigendecomposition at any size
-        dense = rf_nullspace(system, net.anchors, dense_limit=10**6)
-        sparse = rf_nullspace(system, net.anchors, dense_limit=0)
+        dense = rf_nullspace(system.anchored(net.anchors), dense_limit=10**6)
+        sparse = rf_nullspace(system.anchored(net.anchors), dense_limit=0)
         if sparse.nullity != dense.nullity or (sparse.freedom() != dense.freedom()).any():
             mismatches += 1
             print(f"MISMATCH n_free={n} degree={degree} min_degree={min_degree} seed={seed}: nullity "

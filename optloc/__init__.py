@@ -17,6 +17,7 @@ from .exceptions import (
     CollocatedNodesError,
     ConstraintError,
     ConvergenceError,
+    RankFailure,
     DegenerateNeighbourhoodError,
     DivergenceWarning,
     IllConditionedWarning,
@@ -30,20 +31,34 @@ from .exceptions import (
 )
 from .generators import random_network
 from .io import Problem, load_problem, save_problem, from_networkx, to_networkx
-from .localizability import (
-    LocalizabilityReport,
-    check_localizability,
-    check_problem,
-    generic_localizability,
-    localize_partial,
-)
+from .localizability import LocalizabilityReport, check_localizability, generic_localizability
 from .measurements import Measurements, simulate
+from .methods import METHODS, Method
 from .network import SENSOR_KINDS, Network
-from .pipeline import BUILDER_KINDS, build_system, localize
-from .solvers import Formulation, Solution, formulate, solve_closed_form, solve_cvxpy
-from .system import ConstraintSystem
+from .pipeline import BUILDER_KINDS, Assembly, Localization, build_system, check_problem, localize
+from .solvers import Solution, localize_partial, solve_closed_form
+from .system import AnchoredSystem, ConstraintSystem
 
 __version__ = "0.1.0"
+
+#: The CVXPY layer, imported on first use (``import optloc`` does not import cvxpy).
+_LAZY = {"formulate": "optloc.solvers.convex", "solve_cvxpy": "optloc.solvers.convex",
+         "Formulation": "optloc.solvers.formulation"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        from importlib import import_module
+
+        value = getattr(import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'optloc' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "Network",
@@ -53,6 +68,7 @@ __all__ = [
     "LinearConstraint",
     "ConstraintBatch",
     "ConstraintSystem",
+    "AnchoredSystem",
     "displacement_constraints",
     "tetrahedral_constraints",
     "gravity_constraints",
@@ -68,7 +84,11 @@ __all__ = [
     "to_networkx",
     "from_networkx",
     "build_system",
+    "Assembly",
     "localize",
+    "Localization",
+    "METHODS",
+    "Method",
     "BUILDER_KINDS",
     "check_localizability",
     "check_problem",
@@ -86,6 +106,7 @@ __all__ = [
     "NotLocalizableError",
     "SolverError",
     "ConvergenceError",
+    "RankFailure",
     "OptlocWarning",
     "IllConditionedWarning",
     "DivergenceWarning",

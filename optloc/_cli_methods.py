@@ -83,59 +83,56 @@ def _iteration_options(args) -> dict:
 def _closed_form(args, system, net, anchors, pa, initial) -> Solution:
     from .solvers.closed_form import solve_closed_form
 
-    return solve_closed_form(system, anchors, pa)
+    return solve_closed_form(system.anchored(anchors, pa))
 
 
 def _cvxpy(args, system, net, anchors, pa, initial) -> Solution:
     from .solvers.convex import solve_cvxpy
 
-    return solve_cvxpy(system, anchors, pa, solver=args.solver or "clarabel", loss=args.loss or "squares",
-                       huber_threshold="auto" if args.huber_threshold is None else args.huber_threshold)
+    return solve_cvxpy(system.anchored(anchors, pa), solver=args.solver or "clarabel", loss=args.loss or "squares", huber_threshold="auto" if args.huber_threshold is None else args.huber_threshold)
 
 
 def _admm(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.admm import solve_admm
 
-    return solve_admm(system, anchors, pa, initial=initial, edges=net.edges, **_iteration_options(args))
+    return solve_admm(system.anchored(anchors, pa), initial=initial, edges=net.edges, **_iteration_options(args))
 
 
 def _chebyshev(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.accelerated import solve_chebyshev
 
-    return solve_chebyshev(system, anchors, pa, initial=initial, edges=net.edges, **_iteration_options(args))
+    return solve_chebyshev(system.anchored(anchors, pa), initial=initial, edges=net.edges, **_iteration_options(args))
 
 
 def _gradient(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.laws import gradient_descent
 
-    return gradient_descent(system, anchors, pa, initial=initial, edges=net.edges, **_iteration_options(args))
+    return gradient_descent(system.anchored(anchors, pa), initial=initial, edges=net.edges, **_iteration_options(args))
 
 
 def _flow(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.laws import gradient_flow
 
     tol = {} if args.tol is None else {"tolerance": args.tol}
-    return gradient_flow(system, anchors, pa, tau=args.tau, initial=initial, edges=net.edges, **tol)
+    return gradient_flow(system.anchored(anchors, pa), tau=args.tau, initial=initial, edges=net.edges, **tol)
 
 
 def _aperiodic(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.laws import aperiodic_sampling
 
-    return aperiodic_sampling(system, anchors, pa, intervals=args.intervals,
-                              gain=1.0 if args.gain is None else args.gain, initial=initial, edges=net.edges,
-                              **_iteration_options(args))
+    return aperiodic_sampling(system.anchored(anchors, pa), intervals=args.intervals, gain=1.0 if args.gain is None else args.gain, initial=initial, edges=net.edges, **_iteration_options(args))
 
 
 def _primal_dual(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.primal_dual import primal_dual
 
-    return primal_dual(system, anchors, pa, initial=initial, edges=net.edges, **_iteration_options(args))
+    return primal_dual(system.anchored(anchors, pa), initial=initial, edges=net.edges, **_iteration_options(args))
 
 
 def _sequential(args, system, net, anchors, pa, initial) -> Solution:
     from .distributed.sequential import sequential_localization
 
-    return sequential_localization(system, anchors, pa, rule="eliminate")
+    return sequential_localization(system.anchored(anchors, pa), rule="eliminate")
 
 
 _RUNNERS = {"closed_form": _closed_form, "cvxpy": _cvxpy, "admm": _admm, "chebyshev": _chebyshev,
@@ -148,12 +145,11 @@ def _partitioned(args, system, anchors, pa, initial) -> Solution:
     from .distributed.base import check_localizable
     from .distributed.engine import solve_partitioned
 
-    check_localizable(system, anchors, pa)  # the engine itself does not test M_ff
+    check_localizable(system.anchored(anchors, pa))  # the engine itself does not test M_ff
     kw = {} if args.tol is None else {"tolerance": args.tol}
     if args.max_iter is not None:
         kw["max_rounds"] = args.max_iter
-    return solve_partitioned(system, anchors, pa, method=args.method, engine=args.engine, n_parts=args.n_parts,
-                             initial=np.zeros((system.n, 3)) if initial is None else initial, **kw)
+    return solve_partitioned(system.anchored(anchors, pa), method=args.method, engine=args.engine, n_parts=args.n_parts, initial=np.zeros((system.n, 3)) if initial is None else initial, **kw)
 
 
 def is_root(engine: str | None) -> bool:

@@ -125,7 +125,7 @@ def _solve_partial(args, problem) -> int:
 
     _, _, system = build_system(problem, mode=args.mode)
     net = problem.network
-    report = check_localizability(system, net.anchors, net.positions, tests=["rank"], network=net, solve=True)
+    report = check_localizability(system.anchored(net.anchors), positions=net.positions, tests=["rank"], network=net, solve=True)
     _report(args, problem, system, report.solution,
             {"rank": int(report.rank), "expected_rank": int(report.expected_rank)}, report.verdict)
     return 0 if report.localizable else 1

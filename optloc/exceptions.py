@@ -21,6 +21,7 @@ __all__ = [
     "NotLocalizableError",
     "SolverError",
     "ConvergenceError",
+    "RankFailure",
     "OptlocWarning",
     "IllConditionedWarning",
     "DivergenceWarning",
@@ -80,6 +81,10 @@ class NotLocalizableError(OptlocError, RuntimeError):
 
 class SolverError(OptlocError, RuntimeError):
     """A numerical solver failed or returned an unusable status."""
+
+
+class RankFailure(SolverError):
+    """A partition of the partitioned engine failed during a run (real, or simulated in tests)."""
 
 
 class ConvergenceError(SolverError):

@@ -11,15 +11,17 @@ solve three right-hand sides.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 
+from ._utils.checks import anchor_block, anchor_mask
 from .constraints.base import ConstraintBatch
 from .exceptions import InputError
 
-__all__ = ["ConstraintSystem", "Partition"]
+__all__ = ["ConstraintSystem", "Partition", "AnchoredSystem"]
 
 #: Decimal digits kept when recognizing two constraints as the same.
 _DEDUPE_DIGITS = 10
@@ -192,6 +194,27 @@ class ConstraintSystem:
             self._cache["M"] = m
         return self._cache["M"]
 
+    def anchored(self, anchors, positions=None) -> AnchoredSystem:
+        """This system with its anchors (and their positions): what solvers and checks take.
+
+        Parameters
+        ----------
+        anchors : array_like
+            Boolean mask of length ``n`` or anchor indices.
+        positions : array_like, optional
+            Anchor positions, ``(n_a, 3)`` in increasing anchor order or
+            ``(n, 3)`` (only the anchor rows are read, so free rows may be
+            NaN).  Checks of the constraints alone need none.
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+        >>> a = ConstraintSystem([b], 3).anchored([2, 0], [[0, 0, 0], [1, 1, 1], [2, 2, 2]])
+        >>> a.anchors.tolist(), a.free.tolist(), a.anchor_positions.tolist()
+        ([0, 2], [1], [[0.0, 0.0, 0.0], [2.0, 2.0, 2.0]])
+        """
+        return AnchoredSystem(self, anchors, positions)
+
     def partition(self, anchors) -> Partition:
         """Split by an anchor set (boolean mask or indices).
 
@@ -202,16 +225,7 @@ class ConstraintSystem:
         >>> part.free.tolist(), part.M_ff.shape
         ([1], (3, 3))
         """
-        mask = np.zeros(self.n, bool)
-        a = np.asarray(anchors)
-        if a.dtype == bool:
-            if a.shape != (self.n,):
-                raise InputError(f"anchors: expected a mask of length {self.n}, got shape {a.shape}")
-            mask = a.copy()
-        else:
-            if a.size and (a.min() < 0 or a.max() >= self.n):
-                raise InputError(f"anchors: index out of range 0..{self.n - 1}")
-            mask[a.astype(int)] = True
+        mask = anchor_mask(anchors, self.n)
         key = ("part", mask.tobytes())
         if key not in self._cache:
             free, anc = np.flatnonzero(~mask), np.flatnonzero(mask)
@@ -242,6 +256,115 @@ class ConstraintSystem:
             g = self.G.tocsc()
             touched |= (np.diff(g.indptr).reshape(self.n, 3) > 0).any(axis=1)
         return touched
+
+
+@dataclass(frozen=True, eq=False)
+class AnchoredSystem:
+    """A :class:`ConstraintSystem` with its anchor set and anchor positions.
+
+    The first argument of every solver, law and check.  Made once (usually
+    by :meth:`ConstraintSystem.anchored`), which validates the anchors and
+    their positions; the free/anchor :class:`Partition` is computed once and
+    cached.
+
+    Parameters
+    ----------
+    system : ConstraintSystem
+    anchors : array_like
+        Boolean mask of length ``n`` or anchor indices (any order; stored sorted).
+    anchor_positions : array_like, optional
+        ``(n_a, 3)`` in increasing anchor order, or ``(n, 3)`` (anchor rows
+        read).  None when only the constraints are checked.
+
+    Attributes
+    ----------
+    anchors : numpy.ndarray
+        Sorted anchor indices.
+    anchor_positions : numpy.ndarray or None
+        Checked ``(n_a, 3)`` positions, finite.
+
+    Examples
+    --------
+    >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+    >>> a = AnchoredSystem(ConstraintSystem([b], 3), [0, 2], [[0, 0, 0], [2, 4, 6]])
+    >>> a.n_free, a.partition.K_ff.toarray().tolist()
+    (1, [[4.0]])
+    """
+
+    system: ConstraintSystem
+    anchors: np.ndarray
+    anchor_positions: np.ndarray | None = None
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.system, ConstraintSystem):
+            raise TypeError(f"system: expected a ConstraintSystem, got {type(self.system).__name__}")
+        mask = anchor_mask(self.anchors, self.system.n)
+        anchors = np.flatnonzero(mask)
+        object.__setattr__(self, "anchors", anchors)
+        if self.anchor_positions is not None:
+            pa = anchor_block(self.system.n, anchors, self.anchor_positions, self.system.labels)
+            pa.setflags(write=False)
+            object.__setattr__(self, "anchor_positions", pa)
+        self._cache["mask"] = mask
+
+    def __repr__(self) -> str:
+        pos = "with" if self.has_positions else "without"
+        return f"AnchoredSystem({self.system!r}, anchors={self.anchors.size}, {pos} positions)"
+
+    @property
+    def n(self) -> int:
+        """Number of nodes."""
+        return self.system.n
+
+    @property
+    def labels(self) -> list:
+        """Node labels."""
+        return self.system.labels
+
+    @property
+    def mask(self) -> np.ndarray:
+        """Boolean anchor mask of length ``n`` (a copy)."""
+        return self._cache["mask"].copy()
+
+    @cached_property
+    def free(self) -> np.ndarray:
+        """Free node indices, increasing."""
+        return np.flatnonzero(~self._cache["mask"])
+
+    @property
+    def n_free(self) -> int:
+        """Number of free nodes."""
+        return int(self.free.size)
+
+    @property
+    def has_positions(self) -> bool:
+        """True when the anchor positions are known."""
+        return self.anchor_positions is not None
+
+    @cached_property
+    def partition(self) -> Partition:
+        """The free/anchor :class:`Partition` (``M_ff``, ``M_fa``, ``K_ff``, ``K_fa``)."""
+        return self.system.partition(self._cache["mask"])
+
+    def require_positions(self, what: str = "this method") -> np.ndarray:
+        """The ``(n_a, 3)`` anchor positions, or an ``InputError`` saying ``what`` needs them."""
+        if self.anchor_positions is None:
+            raise InputError(f"{what}: the anchor positions are needed (give them to ConstraintSystem.anchored)")
+        return self.anchor_positions
+
+    def full_positions(self, free_positions=None) -> np.ndarray:
+        """``(n, 3)`` positions: anchors at their positions, free nodes from ``free_positions`` (or NaN)."""
+        out = np.full((self.n, 3), np.nan)
+        if self.anchor_positions is not None:
+            out[self.anchors] = self.anchor_positions
+        if free_positions is not None:
+            out[self.free] = np.asarray(free_positions, float).reshape(self.n_free, 3)
+        return out
+
+    def with_positions(self, positions) -> AnchoredSystem:
+        """The same system and anchors with other anchor positions."""
+        return AnchoredSystem(self.system, self.anchors, positions)
 
 
 def _coords(nodes: np.ndarray) -> np.ndarray:

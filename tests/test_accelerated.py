@@ -8,7 +8,7 @@ import scipy.linalg as la
 
 from optloc.constraints import ConstraintBatch
 from optloc.distributed import IterativeMethod, NeighbourStructure
-from optloc.distributed.accelerated import modified_chebyshev, solve_chebyshev, spectral_bounds
+from optloc.distributed.accelerated import modified_chebyshev, solve_chebyshev, neighbour_spectral_bounds
 from optloc.exceptions import ConvergenceError, InputError, NotLocalizableError
 from optloc.io import load_problem
 from optloc.pipeline import build_system
@@ -74,10 +74,10 @@ def test_modified_chebyshev_matches_stieltjes(seed):
 def test_spectral_bounds_bracket_the_spectrum():
     system, net = _load("fang2020_fig5.json")
     ev = la.eigvalsh(system.partition(net.anchors).K_ff.toarray())
-    est = spectral_bounds(system, net.anchors, seed=1)
+    est = neighbour_spectral_bounds(system.anchored(net.anchors), seed=1)
     assert ev[0] <= est.theta_min * (1 + 1e-9) and est.theta_max <= ev[-1] * (1 + 1e-9)
     assert ev[-1] <= est.gershgorin
-    structure = NeighbourStructure(system, net.anchors)
+    structure = NeighbourStructure(system.anchored(net.anchors))
     per, red = structure.product_cost(), structure.reduction_cost()
     assert est.cost.rounds == est.steps * per.rounds + 2 * red.rounds
 
@@ -85,8 +85,8 @@ def test_spectral_bounds_bracket_the_spectrum():
 @pytest.mark.parametrize("name", BUNDLED)
 def test_chebyshev_matches_closed_form(name):
     system, net = _load(name)
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    sol = solve_chebyshev(system, net.anchors, net.positions, truth=ref.positions, tolerance=1e-12)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    sol = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-12)
     assert sol.status == "optimal"
     x, xr = sol.positions[sol.free], ref.positions[ref.free]
     assert np.linalg.norm(x - xr) <= 1e-6 * np.linalg.norm(xr)
@@ -95,8 +95,8 @@ def test_chebyshev_matches_closed_form(name):
 
 def test_ten_times_fewer_rounds_than_best_step_gradient():
     system, net = _load("random_mixed_100.json")
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    cheb = solve_chebyshev(system, net.anchors, net.positions, truth=ref.positions, tolerance=1e-9)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    cheb = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-9)
     grad = BestStepGradient(system, net.anchors, net.positions, truth=ref.positions, tolerance=1e-9,
                             max_iterations=500_000).solve()
     assert grad.status == cheb.status == "optimal"
@@ -108,33 +108,32 @@ def test_upper_bound_below_lambda_max_is_reported_not_silent():
     system, net = _load("fang2020_fig5.json")
     lam_max = la.eigvalsh(system.partition(net.anchors).K_ff.toarray())[-1]
     with pytest.raises(ConvergenceError, match="chebyshev: diverged at iteration"):
-        solve_chebyshev(system, net.anchors, net.positions, bounds=(0.01, 0.3 * lam_max), adaptive=False)
+        solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(0.01, 0.3 * lam_max), adaptive=False)
     with pytest.warns(UserWarning, match="diverged"):
-        sol = solve_chebyshev(system, net.anchors, net.positions, bounds=(0.01, 0.3 * lam_max), adaptive=False,
-                              on_divergence="return")
+        sol = solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(0.01, 0.3 * lam_max), adaptive=False, on_divergence="return")
     assert sol.status == "diverged"
 
 
 def test_bad_bounds_and_unlocalizable():
     system, net = _load("fang2020_fig4.json")
     with pytest.raises(InputError, match="bounds: expected 0 < a < b"):
-        solve_chebyshev(system, net.anchors, net.positions, bounds=(2.0, 1.0))
+        solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(2.0, 1.0))
     b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     with pytest.raises(NotLocalizableError, match="free nodes 3"):
-        solve_chebyshev(ConstraintSystem([b], 4), [0, 2], np.zeros((2, 3)))
+        solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 2], np.zeros((2, 3))))
 
 
 def test_relay_through_owner_costs_a_round_unless_members_are_neighbours():
     # node 0 measured 1, 2, 3 and built a constraint over them; 1 and 2 are free
     b = ConstraintBatch([[1, 2, 3]], weights=[[1.0, -2.0, 1.0]], owner=[0])
     system = ConstraintSystem([b], 4)
-    relay = NeighbourStructure(system, [0, 3])
+    relay = NeighbourStructure(system.anchored([0, 3]))
     assert relay.product_cost() == (4, 2)          # 1, 2 -> 0; 0 -> 1, 2
     assert relay.owner_exchange_cost() == (4, 2)
-    direct = NeighbourStructure(system, [0, 3], edges=[[1, 2]])
+    direct = NeighbourStructure(system.anchored([0, 3]), edges=[[1, 2]])
     assert direct.local.tolist() == [True]
     assert direct.product_cost() == (2, 1)          # 1 <-> 2
     assert direct.setup_cost() == (3, 1)            # anchor 3 -> members 1, 2 and owner 0
     assert direct.reduction_cost() == (2 * 3, 2)    # star at 0: depth 1, up and down
     with pytest.raises(InputError, match="edges: node index out of range"):
-        NeighbourStructure(system, [0, 3], edges=[[1, 9]])
+        NeighbourStructure(system.anchored([0, 3]), edges=[[1, 9]])

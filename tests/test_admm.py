@@ -58,8 +58,8 @@ def test_bundled_problems_match_closed_form(name):
     prob = load_problem(PROBLEMS / name)
     _, _, system = build_system(prob)
     net = prob.network
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    sol = solve_admm(system, net.anchors, net.positions, truth=ref.positions)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    sol = solve_admm(system.anchored(net.anchors, net.positions), truth=ref.positions)
     assert sol.status == "optimal", sol.stop_reason
     assert _relerr(sol, ref) < 1e-6
     assert sol.info["errors"][-1] < 1e-6 * sol.info["errors"][0]
@@ -70,8 +70,8 @@ def test_bundled_problems_match_closed_form(name):
 def test_random_networks_match_closed_form(seed):
     net = random_network(25, n_anchors=8, min_degree=12, seed=seed)
     _, _, system = build_system(Problem(net))
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    sol = solve_admm(system, net.anchors, net.positions[net.anchors], adaptive=seed == 1)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    sol = solve_admm(system.anchored(net.anchors, net.positions[net.anchors]), adaptive=seed == 1)
     assert sol.status == "optimal"
     assert _relerr(sol, ref) < 1e-6
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-5 * 100)
@@ -80,15 +80,15 @@ def test_random_networks_match_closed_form(seed):
 def test_block_constraints_recover_truth():
     system, anchors, pos = block_system()
     assert not system.is_scalar and {b.r for b in system.batches} == {1, 2, 3, 6}
-    sol = solve_admm(system, anchors, pos[anchors], truth=pos)
+    sol = solve_admm(system.anchored(anchors, pos[anchors]), truth=pos)
     assert sol.status == "optimal"
     np.testing.assert_allclose(sol.positions, pos, rtol=0, atol=1e-6 * np.abs(pos).max())
 
 
 def test_rounds_and_messages_are_counted_per_iteration():
     system, anchors, pos = block_system(1)
-    sol = solve_admm(system, anchors, pos[anchors], max_iterations=7, tolerance=0)
-    st = NeighbourStructure(system, anchors)
+    sol = solve_admm(system.anchored(anchors, pos[anchors]), max_iterations=7, tolerance=0)
+    st = NeighbourStructure(system.anchored(anchors))
     per = st.owner_exchange_cost()
     setup = st.setup_cost()
     assert sol.status == "max_iterations" and sol.iterations == 7
@@ -100,20 +100,20 @@ def test_rounds_and_messages_are_counted_per_iteration():
 
 def test_history_every_k_and_invariance_to_weight_scale():
     system, anchors, pos = block_system(2)
-    sol = solve_admm(system, anchors, pos[anchors], history_every=5, max_iterations=20, tolerance=0)
+    sol = solve_admm(system.anchored(anchors, pos[anchors]), history_every=5, max_iterations=20, tolerance=0)
     assert sol.info["history_iterations"] == [0, 5, 10, 15, 20]
     assert len(sol.history) == 5 and sol.history[0].shape == (system.n, 3)
     # scaling every weight by 10 scales the default rho by 100: same iterates
     scaled = ConstraintSystem([ConstraintBatch(b.nodes, blocks=10 * b.blocks, owner=b.owner) for b in system.batches],
                               system.n)
-    sol10 = solve_admm(scaled, anchors, pos[anchors], history_every=5, max_iterations=20, tolerance=0)
+    sol10 = solve_admm(scaled.anchored(anchors, pos[anchors]), history_every=5, max_iterations=20, tolerance=0)
     np.testing.assert_allclose(sol10.history[-1], sol.history[-1], rtol=1e-9, atol=1e-9)
 
 
 def test_adaptive_penalty_changes_rho_and_converges():
     system, anchors, pos = block_system(3)
-    fixed = solve_admm(system, anchors, pos[anchors], rho=1e3, max_iterations=1)
-    sol = solve_admm(system, anchors, pos[anchors], rho=1e3, adaptive=True)
+    fixed = solve_admm(system.anchored(anchors, pos[anchors]), rho=1e3, max_iterations=1)
+    sol = solve_admm(system.anchored(anchors, pos[anchors]), rho=1e3, adaptive=True)
     assert sol.status == "optimal"
     assert sol.info["rho_changes"] > 0 and sol.info["rho"] < fixed.info["rho"]
     np.testing.assert_allclose(sol.positions, pos, atol=1e-5 * np.abs(pos).max())
@@ -124,7 +124,7 @@ def test_not_localizable_is_refused():
     b = ConstraintBatch([[0, 1, 2], [1, 2, 4]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
     system = ConstraintSystem([b], 5)
     with pytest.raises(NotLocalizableError, match="free nodes 3"):
-        solve_admm(system, [0, 2, 4], np.zeros((3, 3)))
+        solve_admm(system.anchored([0, 2, 4], np.zeros((3, 3))))
 
 
 @pytest.mark.parametrize("kw, match", [({"rho": -1.0}, "rho: expected a positive"),
@@ -134,4 +134,4 @@ def test_not_localizable_is_refused():
 def test_bad_settings(kw, match):
     system, anchors, pos = block_system()
     with pytest.raises(InputError, match=match):
-        solve_admm(system, anchors, pos[anchors], check=False, **kw)
+        solve_admm(system.anchored(anchors, pos[anchors]), check=False, **kw)

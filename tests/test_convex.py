@@ -41,13 +41,13 @@ CASES = list(_bundled()) + [pytest.param(*_random(s), id=f"random{s}") for s in 
 def test_agrees_with_closed_form(system, net, solver):
     a, pa = net.anchors, net.positions[net.anchors]
     try:
-        ref = solve_closed_form(system, a, pa)
+        ref = solve_closed_form(system.anchored(a, pa))
     except NotLocalizableError as exc:
         with pytest.raises(NotLocalizableError) as got:
-            formulate(system, a, pa)
+            formulate(system.anchored(a, pa))
         assert got.value.nodes == exc.nodes
         return
-    sol = solve_cvxpy(system, a, pa, solver=solver)
+    sol = solve_cvxpy(system.anchored(a, pa), solver=solver)
     assert sol.method == f"cvxpy:{solver}" and sol.status == "optimal"
     scale = np.abs(ref.positions).max()
     assert np.abs(sol.positions - ref.positions).max() <= AGREE * scale
@@ -57,7 +57,7 @@ def test_agrees_with_closed_form(system, net, solver):
 
 def test_both_forms_have_the_same_objective():
     system, net = _random(3, noise=NOISE)
-    f = formulate(system, net.anchors, net.positions[net.anchors])
+    f = formulate(system.anchored(net.anchors, net.positions[net.anchors]))
     quad, resid = f.problem_for("clarabel"), f.problem_for("osqp")
     assert quad is f.problem and quad is not resid
     s1, s2 = f.solve("clarabel"), f.solve("osqp")
@@ -73,11 +73,11 @@ def test_robust_losses_resist_gross_errors(seed):
     clean = ConstraintSystem(displacement_constraints(simulate(net, NOISE, seed=seed)).batches, net.n)
     bad = corrupt_constraints(clean, 0.05, seed=seed)
     a, pa, truth = net.anchors, net.positions[net.anchors], net.positions
-    rmse = {"clean LS": solve_closed_form(clean, a, pa).rmse(truth),
-            "corrupted LS": solve_cvxpy(bad, a, pa).rmse(truth),
+    rmse = {"clean LS": solve_closed_form(clean.anchored(a, pa)).rmse(truth),
+            "corrupted LS": solve_cvxpy(bad.anchored(a, pa)).rmse(truth),
             # threshold from the noise level: residual noise is about 0.01 here
-            "corrupted Huber": solve_cvxpy(bad, a, pa, loss="huber", huber_threshold=0.05).rmse(truth),
-            "corrupted L1": solve_cvxpy(bad, a, pa, loss="l1").rmse(truth)}
+            "corrupted Huber": solve_cvxpy(bad.anchored(a, pa), loss="huber", huber_threshold=0.05).rmse(truth),
+            "corrupted L1": solve_cvxpy(bad.anchored(a, pa), loss="l1").rmse(truth)}
     # figures of benchmarks/RESULTS.md ("CVXPY formulation", robust losses)
     assert rmse["corrupted LS"] > 100 * rmse["clean LS"]
     assert rmse["corrupted Huber"] < 0.05 * rmse["corrupted LS"]
@@ -88,21 +88,21 @@ def test_robust_losses_resist_gross_errors(seed):
 def test_huber_with_a_large_threshold_is_least_squares():
     system, net = _random(4, noise=NOISE)
     a, pa = net.anchors, net.positions[net.anchors]
-    ls = solve_closed_form(system, a, pa)
+    ls = solve_closed_form(system.anchored(a, pa))
     big = float(np.abs(system.R @ ls.positions.reshape(-1)).max()) * 2  # every residual inside the quadratic part
-    hub = solve_cvxpy(system, a, pa, loss="huber", huber_threshold=big)
+    hub = solve_cvxpy(system.anchored(a, pa), loss="huber", huber_threshold=big)
     assert np.abs(hub.positions - ls.positions).max() <= 1e-6 * np.abs(ls.positions).max()
-    small = solve_cvxpy(system, a, pa, loss="huber", huber_threshold=1e-4)
+    small = solve_cvxpy(system.anchored(a, pa), loss="huber", huber_threshold=1e-4)
     assert np.abs(small.positions - ls.positions).max() > 1e-4  # the loss matters when it bites
 
 
 def test_auto_huber_threshold_is_a_robust_residual_scale():
     system, net = _random(4, noise=NOISE)
-    f = formulate(system, net.anchors, net.positions[net.anchors], loss="huber")
+    f = formulate(system.anchored(net.anchors, net.positions[net.anchors]), loss="huber")
     r = np.abs(system.R @ f.reference.positions.reshape(-1))
     assert f.huber_threshold == pytest.approx(1.345 * 1.4826 * np.median(r))
     exact, net0 = _random(0)
-    assert formulate(exact, net0.anchors, net0.positions[net0.anchors], loss="huber").huber_threshold == 1.0
+    assert formulate(exact.anchored(net0.anchors, net0.positions[net0.anchors]), loss="huber").huber_threshold == 1.0
 
 
 # ---------------------------------------------------------------- user constraints
@@ -120,13 +120,13 @@ def test_box_cutting_the_truth_puts_the_node_on_the_face(exact):
     upper[i, 0] = cut
     free_of_box = net.free[net.free != i]
     for solver in SOLVERS:
-        sol = solve_cvxpy(system, a, pa, solver=solver, bounds=(-np.inf, upper))
+        sol = solve_cvxpy(system.anchored(a, pa), solver=solver, bounds=(-np.inf, upper))
         assert sol.positions[i, 0] == pytest.approx(cut, abs=1e-6)
         assert sol.positions[i, 0] <= cut + 1e-7
         assert sol.residual_norm > 1e-3  # the truth is cut off, so the fit is no longer exact
         assert np.abs(sol.positions[free_of_box] - net.positions[free_of_box]).max() > 1e-3  # neighbours follow
     # a box containing the truth changes nothing
-    inside = solve_cvxpy(system, a, pa, bounds=(net.positions.min(0) - 1, net.positions.max(0) + 1))
+    inside = solve_cvxpy(system.anchored(a, pa), bounds=(net.positions.min(0) - 1, net.positions.max(0) + 1))
     assert_allclose(inside.positions, net.positions, atol=1e-6 * 100)
 
 
@@ -134,20 +134,20 @@ def test_known_altitude_is_met_exactly(exact):
     system, net, a, pa = exact
     i, h = int(net.free[3]), 42.0
     for solver in SOLVERS:
-        f = formulate(system, a, pa, known={i: (None, None, h)})
+        f = formulate(system.anchored(a, pa), known={i: (None, None, h)})
         sol = f.solve(solver)
         assert sol.positions[i, 2] == pytest.approx(h, abs=1e-7)
         assert abs(sol.positions[i, 2] - net.positions[i, 2]) > 1.0  # it did move
     known = np.full((net.n, 3), np.nan)
     known[i, 2] = net.positions[i, 2]
-    sol = solve_cvxpy(system, a, pa, known=known)  # a true altitude leaves the exact answer
+    sol = solve_cvxpy(system.anchored(a, pa), known=known)  # a true altitude leaves the exact answer
     assert_allclose(sol.positions, net.positions, atol=1e-6 * 100)
 
 
 def test_plane_holds_every_listed_node(exact):
     system, net, a, pa = exact
     nodes, normal = net.free[:3], np.array([0.0, 0.6, 0.8])
-    sol = solve_cvxpy(system, a, pa, planes=[(nodes, normal, 30.0)])
+    sol = solve_cvxpy(system.anchored(a, pa), planes=[(nodes, normal, 30.0)])
     assert_allclose(sol.positions[nodes] @ normal, 30.0, atol=1e-7)
 
 
@@ -156,16 +156,16 @@ def test_range_limit_is_active(exact, solver):
     system, net, a, pa = exact
     i, j = int(net.free[1]), int(net.free[2])
     d = np.linalg.norm(net.positions[i] - net.positions[j])
-    sol = solve_cvxpy(system, a, pa, solver=solver, range_limits=[(i, j, 0.5 * d)])
+    sol = solve_cvxpy(system.anchored(a, pa), solver=solver, range_limits=[(i, j, 0.5 * d)])
     assert np.linalg.norm(sol.positions[i] - sol.positions[j]) == pytest.approx(0.5 * d, rel=1e-6)
-    loose = solve_cvxpy(system, a, pa, solver=solver, range_limits=[(i, j, 2 * d)])
+    loose = solve_cvxpy(system.anchored(a, pa), solver=solver, range_limits=[(i, j, 2 * d)])
     assert_allclose(loose.positions, net.positions, atol=1e-6 * 100)
 
 
 def test_constraint_hook_and_add_constraints(exact):
     system, net, a, pa = exact
     i = int(net.free[5])
-    f = formulate(system, a, pa, constraints=lambda p: [p[i, 1] >= net.positions[i, 1] + 3])
+    f = formulate(system.anchored(a, pa), constraints=lambda p: [p[i, 1] >= net.positions[i, 1] + 3])
     assert f.solve().positions[i, 1] == pytest.approx(net.positions[i, 1] + 3, abs=1e-6)
     f.add_constraints(f.positions[i, 0] <= net.positions[i, 0] - 2)
     sol = f.solve("osqp")
@@ -177,7 +177,7 @@ def test_constraint_hook_and_add_constraints(exact):
 
 def test_warm_start_gives_the_same_answer():
     system, net = _random(5, noise=NOISE)
-    f = formulate(system, net.anchors, net.positions[net.anchors])
+    f = formulate(system.anchored(net.anchors, net.positions[net.anchors]))
     for solver in ("osqp", "scs", "clarabel"):
         first = f.solve(solver)
         again = f.solve(solver, warm_start=True)
@@ -187,17 +187,17 @@ def test_warm_start_gives_the_same_answer():
 def test_soft_anchors_approach_hard_anchors():
     system, net = _random(10, noise=NOISE)
     a, pa = net.anchors, net.positions[net.anchors]
-    hard = solve_cvxpy(system, a, pa)
+    hard = solve_cvxpy(system.anchored(a, pa))
     gaps = []
     for sigma in (1.0, 1e-2, 1e-4):
-        f = formulate(system, a, pa, soft_anchors=sigma)
+        f = formulate(system.anchored(a, pa), soft_anchors=sigma)
         assert f.soft_anchors.size == a.sum() and f.hard_anchors.size == 0
         gaps.append(np.abs(f.solve().positions - hard.positions).max())
     assert gaps[0] > 10 * gaps[1] > 100 * gaps[2]  # the gap shrinks like sigma^2
     assert gaps[2] < 1e-6 * np.abs(hard.positions).max()
     # one anchor soft (dict form), the rest hard
     anc = np.flatnonzero(a)
-    f = formulate(system, a, pa, soft_anchors={int(anc[0]): 0.5})
+    f = formulate(system.anchored(a, pa), soft_anchors={int(anc[0]): 0.5})
     assert f.soft_anchors.tolist() == [anc[0]] and f.hard_anchors.size == anc.size - 1
     sol = f.solve()
     assert_allclose(sol.positions[anc[1:]], net.positions[anc[1:]], atol=0)
@@ -223,9 +223,9 @@ def test_weights_give_weighted_least_squares():
     sigma = np.random.default_rng(8).uniform(0.1, 3.0, system.n_constraints)
     want = _weighted_ls(system, net, 1 / sigma**2)
     for solver in SOLVERS:
-        got = solve_cvxpy(system, a, pa, solver=solver, weights=1 / sigma**2).positions[net.free]
+        got = solve_cvxpy(system.anchored(a, pa), solver=solver, weights=1 / sigma**2).positions[net.free]
         assert np.abs(got - want).max() <= 1e-6 * np.abs(want).max()
-    unweighted = solve_closed_form(system, a, pa).positions[net.free]
+    unweighted = solve_closed_form(system.anchored(a, pa)).positions[net.free]
     assert np.abs(unweighted - want).max() > 1e-4  # weights do change the answer
 
 
@@ -250,9 +250,9 @@ def test_wu_section_3_4_whitening_exponent_slip():
     phi = h.T @ (h / s_rows[:, None])
     theta = -h.T @ ((b @ net.positions[anc].ravel()) / s_rows)
     paper_estimate = la.solve(phi, theta).reshape(-1, 3)
-    ours = solve_cvxpy(system, a, pa, weights=1 / sigma2).positions[free]
+    ours = solve_cvxpy(system.anchored(a, pa), weights=1 / sigma2).positions[free]
     assert np.abs(ours - paper_estimate).max() <= 1e-6 * np.abs(paper_estimate).max()
-    printed = solve_cvxpy(system, a, pa, weights=sigma2).positions[free]  # Sigma^(1/2) whitening
+    printed = solve_cvxpy(system.anchored(a, pa), weights=sigma2).positions[free]  # Sigma^(1/2) whitening
     assert np.abs(printed - paper_estimate).max() > 1e-3
 
 
@@ -263,51 +263,51 @@ def test_not_localizable_is_reported_not_solved():
     anchors = np.r_[net.anchors, False]
     pa = net.positions[net.anchors]
     with pytest.raises(NotLocalizableError, match="lonely") as exc:
-        formulate(grown, anchors, pa)
+        formulate(grown.anchored(anchors, pa))
     assert exc.value.nodes == ["lonely"]
     # pinned by known coordinates: solvable on request
-    f = formulate(grown, anchors, pa, known={net.n: (1.0, 2.0, 3.0)}, check_localizable=False)
+    f = formulate(grown.anchored(anchors, pa), known={net.n: (1.0, 2.0, 3.0)}, check_localizable=False)
     sol = f.solve()
     assert_allclose(sol.positions[net.n], [1.0, 2.0, 3.0], atol=1e-7)
     assert_allclose(sol.positions[:net.n], net.positions, atol=1e-6 * 100)
     with pytest.raises(InputError, match="huber_threshold"):
-        formulate(grown, anchors, pa, loss="huber", check_localizable=False)
+        formulate(grown.anchored(anchors, pa), loss="huber", check_localizable=False)
 
 
 # ---------------------------------------------------------------- errors
 def test_errors(exact):
     system, net, a, pa = exact
     with pytest.raises(InputError, match=r"solver: expected one of \['clarabel', 'osqp', 'scs'\], got 'gurobi'"):
-        solve_cvxpy(system, a, pa, solver="gurobi")
+        solve_cvxpy(system.anchored(a, pa), solver="gurobi")
     with pytest.raises(InputError, match=r"loss: expected one of \['huber', 'l1', 'squares'\]"):
-        formulate(system, a, pa, loss="cauchy")
+        formulate(system.anchored(a, pa), loss="cauchy")
     i, j = int(net.free[0]), int(net.free[1])
     with pytest.raises(InputError, match=r"osqp.*only quadratic programs.*\['clarabel', 'scs'\]"):
-        solve_cvxpy(system, a, pa, solver="osqp", range_limits=[(i, j, 5.0)])
+        solve_cvxpy(system.anchored(a, pa), solver="osqp", range_limits=[(i, j, 5.0)])
     with pytest.raises(InputError, match="solver option 'eps_abs': expected a finite number, got nan"):
-        solve_cvxpy(system, a, pa, solver="osqp", solver_options={"eps_abs": float("nan")})
+        solve_cvxpy(system.anchored(a, pa), solver="osqp", solver_options={"eps_abs": float("nan")})
     with pytest.raises(InputError, match=r"anchor_positions: expected 6 rows"):
-        formulate(system, a, pa[:3])
+        formulate(system.anchored(a, pa[:3]))
     with pytest.raises(InputError, match=r"anchor_positions: expected shape \(\*, 3\)"):
-        formulate(system, a, pa[:, :2])
+        formulate(system.anchored(a, pa[:, :2]))
     with pytest.raises(InputError, match=f"weights: expected one weight per constraint \\({system.n_constraints}\\)"):
-        formulate(system, a, pa, weights=np.ones(3))
+        formulate(system.anchored(a, pa), weights=np.ones(3))
     with pytest.raises(InputError, match="weights: expected finite positive values, got 0.0 for constraint 2"):
-        formulate(system, a, pa, weights=np.r_[1.0, 1.0, 0.0, np.ones(system.n_constraints - 3)])
+        formulate(system.anchored(a, pa), weights=np.r_[1.0, 1.0, 0.0, np.ones(system.n_constraints - 3)])
     with pytest.raises(InputError, match=r"bounds lower: expected a scalar, shape \(3,\) or"):
-        formulate(system, a, pa, bounds=(np.zeros(2), np.inf))
+        formulate(system.anchored(a, pa), bounds=(np.zeros(2), np.inf))
     with pytest.raises(InputError, match="bounds: lower > upper at node 0, coordinate y"):
-        formulate(system, a, pa, bounds=([0, 5, 0], [1, 1, 1]))
+        formulate(system.anchored(a, pa), bounds=([0, 5, 0], [1, 1, 1]))
     with pytest.raises(InputError, match=r"range_limits\[0\]: expected two distinct nodes and r > 0"):
-        formulate(system, a, pa, range_limits=[(i, i, 1.0)])
+        formulate(system.anchored(a, pa), range_limits=[(i, i, 1.0)])
     with pytest.raises(InputError, match="soft_anchors: node 7 is not an anchor"):
-        formulate(system, a, pa, soft_anchors={7: 1.0} if not a[7] else {int(net.free[0]): 1.0})
+        formulate(system.anchored(a, pa), soft_anchors={7: 1.0} if not a[7] else {int(net.free[0]): 1.0})
     with pytest.raises(InputError, match="huber_threshold: expected a finite number > 0"):
-        formulate(system, a, pa, loss="huber", huber_threshold=-1.0)
+        formulate(system.anchored(a, pa), loss="huber", huber_threshold=-1.0)
     with pytest.raises(InputError, match="known: expected node indices"):
-        formulate(system, a, pa, known={net.n + 5: (1, 2, 3)})
+        formulate(system.anchored(a, pa), known={net.n + 5: (1, 2, 3)})
     with pytest.raises(TypeError, match="system: expected a ConstraintSystem"):
-        formulate(system.R, a, pa)
+        formulate(system.R.anchored(a, pa))
 
 
 def test_infeasible_and_inaccurate_become_errors(exact):
@@ -316,10 +316,10 @@ def test_infeasible_and_inaccurate_become_errors(exact):
     contradictory = dict(known={i: (None, None, 5.0)}, bounds=(-np.inf, [np.inf, np.inf, 4.0]))
     for solver in SOLVERS:
         with pytest.raises(SolverError, match=f"{solver}: .*infeasible"):
-            solve_cvxpy(system, a, pa, solver=solver, **contradictory)
+            solve_cvxpy(system.anchored(a, pa), solver=solver, **contradictory)
     with pytest.raises(SolverError, match="scs: optimal_inaccurate: .*accept_inaccurate=True"):
-        solve_cvxpy(system, a, pa, solver="scs", solver_options={"max_iters": 2})
-    sol = solve_cvxpy(system, a, pa, solver="scs", accept_inaccurate=True, solver_options={"max_iters": 2})
+        solve_cvxpy(system.anchored(a, pa), solver="scs", solver_options={"max_iters": 2})
+    sol = solve_cvxpy(system.anchored(a, pa), solver="scs", accept_inaccurate=True, solver_options={"max_iters": 2})
     assert sol.status == "inaccurate" and sol.iterations == 2
     with pytest.raises(ConvergenceError, match="osqp: iteration or time limit reached"):
-        solve_cvxpy(system, a, pa, solver="osqp", solver_options={"max_iter": 2, "polishing": False})
+        solve_cvxpy(system.anchored(a, pa), solver="osqp", solver_options={"max_iter": 2, "polishing": False})

@@ -38,8 +38,8 @@ def test_partitioned_admm_reproduces_admm(name, n_parts):
     if not (PROBLEMS / name).exists():
         pytest.skip(f"{name} not bundled yet")
     system, net = _load(name)
-    ref = solve_admm(system, net.anchors, net.positions, tolerance=1e-9)
-    sol = solve_partitioned(system, net.anchors, net.positions, n_parts=n_parts, tolerance=1e-9)
+    ref = solve_admm(system.anchored(net.anchors, net.positions), tolerance=1e-9)
+    sol = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=n_parts, tolerance=1e-9)
     assert sol.status == "optimal" and sol.iterations == ref.iterations
     scale = np.abs(ref.positions).max()
     np.testing.assert_allclose(sol.positions, ref.positions, rtol=0, atol=1e-12 * scale)
@@ -53,7 +53,7 @@ def test_partitioned_gradient_is_the_gradient_law():
     x = np.zeros((part.free.size, 3))
     for _ in range(60):
         x = x - step * (part.K_ff @ x + part.K_fa @ pa)
-    sol = solve_partitioned(system, net.anchors, net.positions, method="gradient", n_parts=3, max_rounds=60)
+    sol = solve_partitioned(system.anchored(net.anchors, net.positions), method="gradient", n_parts=3, max_rounds=60)
     assert sol.status == "max_iterations" and sol.info["step"] == pytest.approx(step)
     np.testing.assert_allclose(sol.positions[part.free], x, rtol=1e-12, atol=1e-12)
 
@@ -77,14 +77,12 @@ def test_partition_is_balanced_with_few_cuts(metis, monkeypatch):
 
 def test_restart_after_rank_failure_reaches_same_answer(tmp_path):
     system, net = _load("chen2022_fig2.json")
-    clean = solve_partitioned(system, net.anchors, net.positions, n_parts=2, tolerance=1e-9)
+    clean = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9)
     with pytest.raises(RankFailure, match="partition 1 failed at round 157"):
-        solve_partitioned(system, net.anchors, net.positions, n_parts=2, tolerance=1e-9,
-                          checkpoint_dir=tmp_path, checkpoint_every=50, fail_at=(1, 157))
+        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50, fail_at=(1, 157))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rank0_gen0.npz", "rank0_gen1.npz",
                                                           "rank1_gen0.npz", "rank1_gen1.npz"]
-    resumed = solve_partitioned(system, net.anchors, net.positions, n_parts=2, tolerance=1e-9,
-                                checkpoint_dir=tmp_path, checkpoint_every=50, resume=True)
+    resumed = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50, resume=True)
     assert resumed.info["resumed_from"] == 150
     assert resumed.iterations == clean.iterations
     np.testing.assert_array_equal(resumed.positions, clean.positions)
@@ -93,13 +91,13 @@ def test_restart_after_rank_failure_reaches_same_answer(tmp_path):
 def test_bad_engine_settings(tmp_path):
     system, net = _load("fang2020_fig4.json")
     with pytest.raises(InputError, match="method: expected one of"):
-        solve_partitioned(system, net.anchors, net.positions, method="sgd")
+        solve_partitioned(system.anchored(net.anchors, net.positions), method="sgd")
     with pytest.raises(InputError, match="n_parts: expected 1..3"):
-        solve_partitioned(system, net.anchors, net.positions, n_parts=9)
+        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=9)
     with pytest.raises(InputError, match="labels: expected one partition"):
-        solve_partitioned(system, net.anchors, net.positions, n_parts=2, labels=np.zeros(3, int))
+        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, labels=np.zeros(3, int))
     with pytest.raises(InputError, match="resume: needs checkpoint_dir"):
-        solve_partitioned(system, net.anchors, net.positions, resume=True)
+        solve_partitioned(system.anchored(net.anchors, net.positions), resume=True)
 
 
 def _mpi_missing() -> str | None:
@@ -123,7 +121,7 @@ def _mpiexec(args, n=2):
 def test_mpiexec_two_ranks_match_in_process_and_resume(tmp_path):
     name = PROBLEMS / "chen2022_fig2.json"
     system, net = _load(name.name)
-    local = solve_partitioned(system, net.anchors, net.positions, n_parts=2, tolerance=1e-9)
+    local = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9)
     out = tmp_path / "mpi.npz"
     run = _mpiexec([str(name), "--tolerance", "1e-9", "--out", str(out)])
     assert run.returncode == 0, run.stderr[-2000:]

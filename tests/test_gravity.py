@@ -34,7 +34,7 @@ def directed_network(n_free, *, n_anchors=3, extra=2, seed=None, positions=None)
 
 
 def solve(net, batches):
-    return solve_closed_form(ConstraintSystem(batches, net.n), net.anchors, net.positions).positions
+    return solve_closed_form(ConstraintSystem(batches, net.n).anchored(net.anchors, net.positions)).positions
 
 
 # ---------------------------------------------------------------- section 4.2

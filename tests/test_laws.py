@@ -79,9 +79,8 @@ def _assert_within_gradient_bound(sol, ref, part, tol):
 @pytest.mark.parametrize("name", ["fang2020_fig4", "chen2022_fig2", "random30"])
 def test_gradient_descent_reaches_the_closed_form(name):
     net, system = _load(name)
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    sol = gradient_descent(system, net.anchors, net.positions, tolerance=1e-11, max_iterations=100_000,
-                           truth=net.positions)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    sol = gradient_descent(system.anchored(net.anchors, net.positions), tolerance=1e-11, max_iterations=100_000, truth=net.positions)
     assert sol.status == "optimal"
     _assert_within_gradient_bound(sol, ref, system.partition(net.anchors), 1e-11)
     np.testing.assert_allclose(sol.positions, ref.positions, atol=1e-6 * np.abs(ref.positions).max())
@@ -94,12 +93,11 @@ def test_gradient_descent_reaches_the_closed_form(name):
 def test_step_above_the_bound_is_refused_or_diverges_loudly():
     system, anchors, pos = _one_free(2.0)  # lambda_max = 4, bound 0.5
     with pytest.raises(InputError, match=r"at or above the stability bound 2 / lambda_max = 0\.5"):
-        gradient_descent(system, anchors, pos, step=0.6)
+        gradient_descent(system.anchored(anchors, pos), step=0.6)
     with pytest.warns(OptlocWarning, match="stability bound"), pytest.raises(ConvergenceError, match="diverged"):
-        gradient_descent(system, anchors, pos, step=0.6, force=True, initial=np.zeros((2, 3)))
+        gradient_descent(system.anchored(anchors, pos), step=0.6, force=True, initial=np.zeros((2, 3)))
     with pytest.warns(OptlocWarning):
-        sol = gradient_descent(system, anchors, pos, step=0.6, force=True, on_divergence="return",
-                               initial=np.zeros((2, 3)))
+        sol = gradient_descent(system.anchored(anchors, pos), step=0.6, force=True, on_divergence="return", initial=np.zeros((2, 3)))
     assert sol.status == "diverged"
 
 
@@ -107,16 +105,16 @@ def test_step_near_the_bound_warns():
     system, anchors, pos = _chain()
     b = spectral_bounds(system.partition(anchors).M_ff)
     with pytest.warns(IllConditionedWarning, match="barely contracts"):
-        gradient_descent(system, anchors, pos, step=1.995 / b.lam_max, max_iterations=50)
+        gradient_descent(system.anchored(anchors, pos), step=1.995 / b.lam_max, max_iterations=50)
 
 
 def test_unlocalizable_system_is_an_error():
     b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])  # node 3 is in no constraint
     system = ConstraintSystem([b], 4)
     with pytest.raises(NotLocalizableError, match="3"):
-        gradient_descent(system, [0, 2], np.zeros((4, 3)))
+        gradient_descent(system.anchored([0, 2], np.zeros((4, 3))))
     with pytest.raises(NotLocalizableError):
-        aperiodic_sampling(system, [0, 2], np.zeros((4, 3)), intervals=[0.1])
+        aperiodic_sampling(system.anchored([0, 2], np.zeros((4, 3))), intervals=[0.1])
 
 
 # ------------------------------------------------------------------ continuous law
@@ -127,8 +125,7 @@ def test_gradient_flow_tau_gives_ten_percent_on_the_slowest_mode():
     initial = net.positions.copy()
     initial[part.free] += v[:, 0].reshape(-1, 3) * 5.0  # error along the slowest eigenvector
     tau = 2.0
-    sol = gradient_flow(system, net.anchors, net.positions, tau=tau, t_final=tau, initial=initial,
-                        truth=net.positions)
+    sol = gradient_flow(system.anchored(net.anchors, net.positions), tau=tau, t_final=tau, initial=initial, truth=net.positions)
     e = sol.info["errors"]
     assert sol.info["gain"] == pytest.approx(np.log(10) / (tau * w[0]))
     assert e[-1] == pytest.approx(0.1 * e[0], rel=1e-6)  # chen2022 (34): exactly 10 % for this mode
@@ -138,8 +135,8 @@ def test_gradient_flow_tau_gives_ten_percent_on_the_slowest_mode():
 @pytest.mark.parametrize("method", ["RK45", "BDF"])
 def test_gradient_flow_reaches_the_closed_form(method):
     net, system = _load("fang2020_fig4")
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    sol = gradient_flow(system, net.anchors, net.positions, method=method, gain=1.0)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    sol = gradient_flow(system.anchored(net.anchors, net.positions), method=method, gain=1.0)
     assert sol.status == "optimal"
     _assert_within_gradient_bound(sol, ref, system.partition(net.anchors), 1e-8)
     assert len(sol.history) == len(sol.info["times"])
@@ -148,7 +145,7 @@ def test_gradient_flow_reaches_the_closed_form(method):
 def test_gradient_flow_rejects_gain_and_tau():
     system, anchors, pos = _chain()
     with pytest.raises(InputError, match="at most one"):
-        gradient_flow(system, anchors, pos, gain=1.0, tau=1.0)
+        gradient_flow(system.anchored(anchors, pos), gain=1.0, tau=1.0)
 
 
 # ------------------------------------------------------------------ schedule verification
@@ -187,10 +184,9 @@ def test_lemma5_counterexample():
     """
     system, anchors, pos = _one_free()
     with pytest.raises(InputError, match="although Lemma 5's conditions hold"):
-        aperiodic_sampling(system, anchors, pos, intervals=[2.9], delta0=1.9)
+        aperiodic_sampling(system.anchored(anchors, pos), intervals=[2.9], delta0=1.9)
     with pytest.warns(OptlocWarning, match="diverge"):
-        sol = aperiodic_sampling(system, anchors, pos, intervals=[2.9], delta0=1.9, force=True,
-                                 on_divergence="return", initial=np.zeros((2, 3)), max_iterations=100)
+        sol = aperiodic_sampling(system.anchored(anchors, pos), intervals=[2.9], delta0=1.9, force=True, on_divergence="return", initial=np.zeros((2, 3)), max_iterations=100)
     assert sol.info["lemma5"] == {"delta0": 1.9, "rho_delta0": pytest.approx(0.9), "norm_inf": pytest.approx(1.0),
                                   "holds": True}
     assert sol.info["rho_cycle"] == pytest.approx(1.9) and sol.status == "diverged"
@@ -204,8 +200,7 @@ def test_theorem6_counterexample():
     lam = 1.0 + 2 * c * c  # lambda_max = ||M_ff||_inf
     d0 = 1.9 / lam
     with pytest.raises(InputError, match="although Theorem 6's conditions hold") as exc:
-        partial_communication(system, [0, 3], np.zeros((4, 3)), intervals=[d0 + 0.98 / lam] * 2,
-                              links=[[(1, 2)], []], delta0=d0)
+        partial_communication(system.anchored([0, 3], np.zeros((4, 3))), intervals=[d0 + 0.98 / lam] * 2, links=[[(1, 2)], []], delta0=d0)
     assert "3.51" in str(exc.value)
 
 
@@ -219,17 +214,16 @@ def test_fig2_behaviour(fig2):
     steps (fewer than (37)); we get 366 s, 2382, 2633 and 1400.
     """
     net, system, initial = fig2
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     kw = dict(truth=net.positions, initial=initial, tolerance=1e-11, max_iterations=50_000)
-    flow = gradient_flow(system, net.anchors, net.positions, truth=net.positions, initial=initial,
-                         tolerance=1e-10)
+    flow = gradient_flow(system.anchored(net.anchors, net.positions), truth=net.positions, initial=initial, tolerance=1e-10)
     t = np.asarray(flow.info["times"])[_steps_to(flow, 1e-3)]
     assert 100 < t < 1000
     t_37 = pattern_from_instants([0.0, 0.2], 0.3)        # instants 3iT, (3i+2)T with T = 0.1
     t_43 = pattern_from_instants([0.0, 0.02], 0.03)      # T = 0.01
-    s37 = aperiodic_sampling(system, net.anchors, net.positions, intervals=t_37, **kw)
-    s44 = partial_communication(system, net.anchors, net.positions, intervals=t_37, links=FIG2_LINKS, **kw)
-    s43 = aperiodic_sampling(system, net.anchors, net.positions, intervals=t_43, gain=17.0, **kw)
+    s37 = aperiodic_sampling(system.anchored(net.anchors, net.positions), intervals=t_37, **kw)
+    s44 = partial_communication(system.anchored(net.anchors, net.positions), intervals=t_37, links=FIG2_LINKS, **kw)
+    s43 = aperiodic_sampling(system.anchored(net.anchors, net.positions), intervals=t_43, gain=17.0, **kw)
     for sol in (flow, s37, s44, s43):
         np.testing.assert_allclose(sol.positions, ref.positions, atol=1e-5)
     n37, n44, n43 = (_steps_to(s, 1e-3) for s in (s37, s44, s43))
@@ -244,10 +238,9 @@ def test_fig2_behaviour(fig2):
 def test_partial_schedule_must_be_2_jointly_localizable(fig2):
     net, system, _ = fig2
     with pytest.raises(InputError, match="not 2-jointly localizable"):
-        partial_communication(system, net.anchors, net.positions, intervals=[0.2, 0.1],
-                              links=[[(3, 4), (3, 6), (5, 6), (4, 5)], [(4, 6)]])
+        partial_communication(system.anchored(net.anchors, net.positions), intervals=[0.2, 0.1], links=[[(3, 4), (3, 6), (5, 6), (4, 5)], [(4, 6)]])
     with pytest.raises(InputError, match="pairs of node labels"):
-        partial_communication(system, net.anchors, net.positions, intervals=[0.2], links=[[(3, 99)]])
+        partial_communication(system.anchored(net.anchors, net.positions), intervals=[0.2], links=[[(3, 99)]])
 
 
 # ------------------------------------------------------------------ wu primal-dual
@@ -308,8 +301,7 @@ def test_primal_dual_converges_whenever_the_bound_holds(seed):
     eps = 0.5 / (abs(system.R).sum(axis=0).max() * abs(system.R).sum(axis=1).max())
     traj = []
     from optloc.distributed.primal_dual import primal_dual
-    sol = primal_dual(system, anchors, p3, epsilon=eps, max_iterations=40, tolerance=0.0,
-                      callback=lambda it, x, m: traj.append(x[:, 0] + 1j * x[:, 1]))
+    sol = primal_dual(system.anchored(anchors, p3), epsilon=eps, max_iterations=40, tolerance=0.0, callback=lambda it, x, m: traj.append(x[:, 0] + 1j * x[:, 1]))
     x, g = np.zeros(h.shape[0], complex), None
     ba = bmat @ p[:3]
     zeta = h @ x + ba
@@ -325,8 +317,7 @@ def test_primal_dual_default_step_reaches_the_closed_form():
     from optloc.distributed.primal_dual import primal_dual
 
     net, system = _load("fang2020_fig4")
-    sol = primal_dual(system, net.anchors, net.positions, tolerance=1e-12, max_iterations=50_000,
-                      truth=net.positions)
+    sol = primal_dual(system.anchored(net.anchors, net.positions), tolerance=1e-12, max_iterations=50_000, truth=net.positions)
     assert sol.status == "optimal"
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-8)
     assert 0 < sol.info["epsilon"] < 1 / sol.info["lambda_max"]
@@ -339,7 +330,7 @@ def test_primal_dual_step_above_the_bound():
 
     system, anchors, pos = _one_free(2.0)  # Phi = 4 I: the bound is 1/4
     with pytest.raises(InputError, match=r"at or above 1 / lambda_max\(Phi\) = 0\.25"):
-        primal_dual(system, anchors, pos, epsilon=0.3)
+        primal_dual(system.anchored(anchors, pos), epsilon=0.3)
 
 
 def test_max_consensus_rounds_and_components():

@@ -58,9 +58,9 @@ def test_bundled_problems_get_the_papers_verdict(name, rank):
 def test_verdict_agrees_with_closed_form(dense_net):
     s = _system(dense_net)
     for anchors in (dense_net.anchors, dense_net.anchor_indices[:3]):
-        rep = check_localizability(s, anchors, tests=["rank"])
+        rep = check_localizability(s.anchored(anchors), tests=["rank"])
         try:
-            solve_closed_form(s, anchors, dense_net.positions)
+            solve_closed_form(s.anchored(anchors, dense_net.positions))
             raised = False
         except NotLocalizableError:
             raised = True
@@ -74,13 +74,13 @@ def test_removing_anchors_flips_exactly_at_three(dense_net):
     # 8 .. 4 anchors: still spanning 3-D, localizable; 3 anchors: the affine motion
     # p -> p + v (n . (p - p_a)) fixes them and moves every node off their plane
     for k in range(8, 3, -1):
-        assert check_localizability(s, idx[:k], tests=["rank"]).localizable, k
-    rep = check_localizability(s, idx[:3], dense_net.positions, tests=["rank", "anchor_span"])
+        assert check_localizability(s.anchored(idx[:k]), tests=["rank"]).localizable, k
+    rep = check_localizability(s.anchored(idx[:3]), positions=dense_net.positions, tests=["rank", "anchor_span"])
     assert not rep.localizable
     assert rep.nullity == 3 and rep.rank == rep.expected_rank - 3
     assert rep.tests["anchor_span"].figures["affine_dimension"] == 2
     # the null vector of K_ff is the signed distance to the anchors' plane
-    ns = rf_nullspace(s, idx[:3])
+    ns = rf_nullspace(s.anchored(idx[:3]))
     (_, v), = ns.pieces
     p = dense_net.positions
     normal = np.cross(p[idx[1]] - p[idx[0]], p[idx[2]] - p[idx[0]])
@@ -91,11 +91,11 @@ def test_removing_anchors_flips_exactly_at_three(dense_net):
 
 def test_single_anchor_and_no_anchor(dense_net):
     s = _system(dense_net)
-    rep = check_localizability(s, dense_net.anchor_indices[:1], tests=["rank"])
+    rep = check_localizability(s.anchored(dense_net.anchor_indices[:1]), tests=["rank"])
     # every linear map about the anchor: K_ff null space = span{x, y, z}, nullity 9
     assert not rep.localizable and rep.nullity == 9
     assert len(rep.unlocalizable_nodes) == dense_net.n - 1
-    rep0 = check_localizability(s, [], tests=["rank"])
+    rep0 = check_localizability(s.anchored([]), tests=["rank"])
     assert rep0.nullity == 12 and len(rep0.unlocalizable_nodes) == dense_net.n
 
 
@@ -109,11 +109,11 @@ def test_coplanar_anchors_leave_off_plane_nodes_unlocalizable():
 
     net = Network(pos, random_geometric_edges(pos, 14, 10), anchors=range(4), sensors="relative_position", seed=1)
     s = _system(net)
-    rep = check_localizability(s, net.anchors, net.positions, tests=["rank", "anchor_span"])
+    rep = check_localizability(s.anchored(net.anchors), positions=net.positions, tests=["rank", "anchor_span"])
     assert not rep.localizable and rep.nullity == 3
     assert sorted(rep.unlocalizable_nodes) == list(range(10, 40))  # exactly the off-plane nodes
     assert rep.tests["anchor_span"].passed is False
-    sol = localize_partial(s, net.anchors, net.positions)
+    sol = localize_partial(s.anchored(net.anchors, net.positions))
     assert_allclose(sol.positions[4:10], pos[4:10], atol=1e-7)  # in-plane nodes located exactly
     assert np.isnan(sol.positions[10:]).all() and sol.status == "partial"
 
@@ -126,7 +126,7 @@ def test_colinear_anchors():
     from optloc.generators import random_geometric_edges
 
     net = Network(pos, random_geometric_edges(pos, 14, 10), anchors=range(4), sensors="relative_position", seed=2)
-    rep = check_localizability(_system(net), net.anchors, tests=["rank"])
+    rep = check_localizability(_system(net).anchored(net.anchors), tests=["rank"])
     # linear maps fixing the x axis: K_ff null space = span{y, z}
     assert rep.nullity == 6 and sorted(rep.unlocalizable_nodes) == list(range(6, 36))
 
@@ -140,8 +140,7 @@ def test_free_node_without_constraints_and_cut_off_component(dense_net):
                              [n + 1, n + 3, n + 5]], weights=[[1.0, -2, 1]] * 4, source="cut-off")
     big = ConstraintSystem(s.batches + [extra], n + 6, labels=list(range(n)) + ["iso", "c1", "c2", "c3", "c4", "c5"])
     for dense_limit in (10**6, 0):  # dense eigendecomposition and the pinned sparse path agree
-        rep = check_localizability(big, np.r_[dense_net.anchors, np.zeros(6, bool)], tests=["rank"],
-                                   dense_limit=dense_limit)
+        rep = check_localizability(big.anchored(np.r_[dense_net.anchors, np.zeros(6, bool)]), tests=["rank"], dense_limit=dense_limit)
         assert not rep.localizable
         assert rep.unlocalizable_nodes == ["iso", "c1", "c2", "c3", "c4", "c5"]
         assert rep.freedom["iso"] == 3
@@ -159,7 +158,7 @@ def test_removing_an_edge_flips_exactly_when_a_constraint_is_lost():
     for drop, bad in expect.items():
         net = Network(pos, [e for e in edges if e != drop], anchors=lab[:4], labels=lab, directed=True,
                       sensors={"f1": "relative_position", "f2": "relative_position"}, seed=1)
-        rep = check_localizability(_system(net), net.anchors, tests=["rank"])
+        rep = check_localizability(_system(net).anchored(net.anchors), tests=["rank"])
         assert rep.unlocalizable_nodes == bad, drop
 
 
@@ -167,12 +166,12 @@ def test_removing_an_edge_flips_exactly_when_a_constraint_is_lost():
 def test_sparse_path_matches_dense_on_a_sparse_network():
     net = random_network(300, n_anchors=8, degree=10, min_degree=6, seed=0)
     s = _system(net)
-    dense = rf_nullspace(s, net.anchors, dense_limit=10**6)
-    pinned = rf_nullspace(s, net.anchors, dense_limit=0)
+    dense = rf_nullspace(s.anchored(net.anchors), dense_limit=10**6)
+    pinned = rf_nullspace(s.anchored(net.anchors), dense_limit=0)
     assert dense.nullity == pinned.nullity > 0
     assert (dense.freedom() == pinned.freedom()).all()
     assert pinned.method == "pinned" and pinned.stats["pinned"] > 0
-    sol = localize_partial(s, net.anchors, net.positions, nullspace=pinned)
+    sol = localize_partial(s.anchored(net.anchors, net.positions), nullspace=pinned)
     ok = np.isfinite(sol.positions).all(axis=1)
     assert ok[net.free].sum() == (pinned.freedom() == 0).sum()
     assert_allclose(sol.positions[ok], net.positions[ok], atol=1e-6 * 100)
@@ -181,14 +180,14 @@ def test_sparse_path_matches_dense_on_a_sparse_network():
 def test_block_system_freedom_counts_coordinates():
     # gravity-like z-only constraint: node 2's z fixed, its x, y free -> freedom 2
     b = ConstraintBatch([[0, 1, 2]], blocks=[[[[0, 0, 1.0]], [[0, 0, 1.0]], [[0, 0, -2.0]]]], source="z")
-    rep = check_localizability(ConstraintSystem([b], 3), [0, 1], tests=["rank"])
+    rep = check_localizability(ConstraintSystem([b], 3).anchored([0, 1]), tests=["rank"])
     assert rep.freedom == {2: 2} and rep.rank == 1 and rep.nullity == 2
 
 
 # --------------------------------------------------------------- report and input
 def test_report_text_and_json(dense_net):
     s = _system(dense_net)
-    rep = check_localizability(s, dense_net.anchor_indices[:3], dense_net.positions, network=dense_net)
+    rep = check_localizability(s.anchored(dense_net.anchor_indices[:3]), positions=dense_net.positions, network=dense_net)
     text = str(rep)
     assert text.startswith("not localizable by these constraints: rank R_f")
     assert "degree(s) of freedom" in text and "anchor_span: no" in text
@@ -202,17 +201,17 @@ def test_report_text_and_json(dense_net):
 def test_bad_input_is_named():
     s = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2, 1]])], 3)
     with pytest.raises(InputError, match="tests: expected names among"):
-        check_localizability(s, [0], tests=["rank", "bogus"])
+        check_localizability(s.anchored([0]), tests=["rank", "bogus"])
     with pytest.raises(InputError, match="tolerance"):
-        check_localizability(s, [0], tolerance=2.0)
+        check_localizability(s.anchored([0]), tolerance=2.0)
     with pytest.raises(InputError, match="anchors: expected a mask of length 3"):
-        check_localizability(s, np.ones(4, bool))
+        check_localizability(s.anchored(np.ones(4, bool)))
     with pytest.raises(InputError, match="positions: expected shape"):
-        check_localizability(s, [0], np.zeros((2, 3)))
+        check_localizability(s.anchored([0]), positions=np.zeros((2, 3)))
     with pytest.raises(InputError, match="anchor_positions: expected 1 rows"):
-        localize_partial(s, [0], np.zeros((2, 3)))
+        localize_partial(s.anchored([0], np.zeros((2, 3))))
     with pytest.raises(InputError, match="solve: the anchor positions are needed"):
-        check_localizability(s, [0], solve=True)
+        check_localizability(s.anchored([0]), solve=True)
 
 
 def test_problem_file_errors_propagate(tmp_path):
@@ -231,5 +230,5 @@ def test_fig4_with_a_constraint_removed_is_not_localizable():
     # dropping f3's constraint (the only one on f3) leaves exactly f3 free
     batches = [b.select(np.flatnonzero((b.nodes != net.index("f3")).all(axis=1))) for b in s.batches]
     batches = [b for b in batches if b.m]  # (an empty batch does not validate: base.py reshape(0, -1))
-    rep = check_localizability(ConstraintSystem(batches, net.n, labels=net.labels), net.anchors, tests=["rank"])
+    rep = check_localizability(ConstraintSystem(batches, net.n, labels=net.labels).anchored(net.anchors), tests=["rank"])
     assert rep.unlocalizable_nodes == ["f3"] and rep.nullity == 3

@@ -47,7 +47,7 @@ def test_fig4_graph_is_not_generically_localizable():
     assert "generically not localizable by these constraints" in str(rep)
     # the concrete realization (constraints given directly) is localizable
     _, _, s = build_system(prob)
-    assert check_localizability(s, net.anchors, tests=["rank"]).localizable
+    assert check_localizability(s.anchored(net.anchors), tests=["rank"]).localizable
     # read undirected, every free node would also measure the free nodes that measure it (f1: five
     # neighbours, two constraints): a richer measurement graph, and generically localizable
     und = generic_localizability(g.to_undirected(), sensors, ["a1", "a2", "a3", "a4"], seed=0)
@@ -80,12 +80,12 @@ def test_distributed_agrees_with_centralized_on_bundled_problems(name):
     prob = load_problem(PROBLEMS / f"{name}.json")
     _, _, s = build_system(prob)
     net = prob.network
-    d = distributed_check(s, net.anchors, seed=0)
+    d = distributed_check(s.anchored(net.anchors), seed=0)
     assert d.converged and d.localizable and all(d.decisions.values())
     # three anchors (fewer than chen2022's problem needs is fine: drop to the first three anchors)
     anchors = net.anchor_indices[:3] if net.anchors.sum() > 3 else net.anchor_indices[:1]
-    central = check_localizability(s, anchors, tests=["rank"])
-    d3 = distributed_check(s, anchors, seed=1)
+    central = check_localizability(s.anchored(anchors), tests=["rank"])
+    d3 = distributed_check(s.anchored(anchors), seed=1)
     assert d3.converged and d3.unlocalizable_nodes == central.unlocalizable_nodes
     assert d3.nullity == central.nullity and d3.exchanges > d3.iterations
 
@@ -96,17 +96,17 @@ def test_unconverged_distributed_check_gives_no_verdict():
     net = random_network(300, n_anchors=8, degree=10, min_degree=8, seed=1)
     s = ConstraintSystem(displacement_constraints(simulate(net, seed=1)).batches, net.n)
     with pytest.warns(OptlocWarning, match="did not converge"):
-        d = distributed_check(s, net.anchors, seed=0, max_iterations=3)
+        d = distributed_check(s.anchored(net.anchors), seed=0, max_iterations=3)
     assert not d.converged and not d.localizable
 
 
 def test_distributed_finds_an_isolated_node_and_counts_messages():
     b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2, 1], [1.0, -2, 1]])
-    d = distributed_check(ConstraintSystem([b], 5), [0, 3], seed=0, block_size=1)
+    d = distributed_check(ConstraintSystem([b], 5).anchored([0, 3]), seed=0, block_size=1)
     assert d.decisions == {1: True, 2: True, 4: False} and d.nullity == 3
     assert d.reductions >= 3 and d.exchanges >= 1
     with pytest.raises(InputError, match="positive integers"):
-        distributed_check(ConstraintSystem([b], 5), [0, 3], degree=0)
+        distributed_check(ConstraintSystem([b], 5).anchored([0, 3]), degree=0)
 
 
 # --------------------------------------------------------------- assumptions
@@ -150,5 +150,5 @@ def test_chen2022_problem1_z_aware_nodes():
                     anchors=net.anchors, labels=net.labels, seed=0)  # nobody knows Z
     r = chen2022_problem1(blind, s)
     assert not r.passed and r.figures["without_z_node"] == 3 and len(r.nodes) == 6
-    rep = check_localizability(s, net.anchors, network=net)
+    rep = check_localizability(s.anchored(net.anchors), network=net)
     assert "chen2022_problem1" in rep.assumptions and rep.assumptions["degree_conditions"].figures["required"] == 3

@@ -8,7 +8,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from optloc import ConstraintBatch, ConstraintSystem, build_system, load_problem
-from optloc.constraints.anchors import ORDERED_TRIPLES, anchor_triangles, angle_rows, angle_weights, rigidity_matrix
+from optloc.localizability.rigidity import ORDERED_TRIPLES, anchor_triangles, angle_rows, angle_weights, rigidity_matrix
 from optloc.constraints.tetrahedral import tetrahedral_blocks
 from optloc.localizability import (
     K_A,
@@ -81,11 +81,11 @@ def _fig4_system():
 
 def test_fig4_with_anchor_triangles_is_infinitesimally_rigid():
     net, s = _fig4_system()
-    t = rigidity_test(s, net.anchors, net.positions, edges=np.r_[net.edges, K4])
+    t = rigidity_test(s.anchored(net.anchors), positions=net.positions, edges=np.r_[net.edges, K4])
     assert t.passed and t.figures["rank"] == 3 * 7 - 7 == 14
     assert "Theorem 2 predicts localizable" in t.note
     # without anchor edges (the file lists only the constraints' edges) no angle rows exist
-    t0 = rigidity_test(s, net.anchors, net.positions, edges=net.edges)
+    t0 = rigidity_test(s.anchored(net.anchors), positions=net.positions, edges=net.edges)
     assert not t0.passed and t0.figures["anchor_triangles"] == 0
 
 
@@ -97,7 +97,7 @@ def test_fig4_plus_a5_is_localizable_but_not_infinitesimally_rigid():
     pos = np.vstack([net.positions, [10.0, 10, 10]])
     anchors = np.r_[net.anchors, True]
     edges = np.r_[net.edges, K4, [(0, a5), (1, a5)]]
-    rep = check_localizability(s5, anchors, pos, tests=["rank", "rigidity"], triangles=anchor_triangles(edges, anchors))
+    rep = check_localizability(s5.anchored(anchors), positions=pos, tests=["rank", "rigidity"], triangles=anchor_triangles(edges, anchors))
     assert rep.localizable and rep.rank == rep.expected_rank == 9
     rig = rep.tests["rigidity"]
     assert rig.passed is False
@@ -109,7 +109,7 @@ def test_three_anchors_rigidity_fails_with_the_verdict():
     net, s = _fig4_system()
     anchors = np.array([False, True, True, True, False, False, False])  # a2, a3, a4 (all at z = 0)
     tri = anchor_triangles(K4, np.flatnonzero(anchors))
-    rep = check_localizability(s, anchors, net.positions, tests=["rank", "rigidity", "anchor_span"], triangles=tri)
+    rep = check_localizability(s.anchored(anchors), positions=net.positions, tests=["rank", "rigidity", "anchor_span"], triangles=tri)
     assert not rep.localizable
     assert rep.tests["rigidity"].passed is False and rep.tests["anchor_span"].figures["affine_dimension"] == 2
 
@@ -132,10 +132,10 @@ def test_chen2022_rank_3n_minus_6_and_K_A():
     rng = np.random.default_rng(4)
     p = rng.uniform(0, 10, (7, 3))
     s = _tetra_system(p, _chain(p))
-    t = tetrahedral_test(s, [0, 1], p)
+    t = tetrahedral_test(s.anchored([0, 1]), positions=p)
     assert t.passed and t.figures["rank"] == 3 * 7 - 6 and t.figures["K_A_residual"] < 1e-12
     assert t.figures["corrected_predicts_localizable"]
-    assert check_localizability(s, [0, 1], p, tests=["rank"]).localizable  # Proposition 1, n_a = 2
+    assert check_localizability(s.anchored([0, 1]), positions=p, tests=["rank"]).localizable  # Proposition 1, n_a = 2
     assert_allclose(s.R @ K_A(p), 0, atol=1e-10)  # Lemma 2: span K_A in Null(R_A)
 
 
@@ -147,9 +147,9 @@ def test_chen2022_theorem2_slip_anchors_at_one_height():
     p[1, 2] = p[0, 2]
     p[4, 2] = p[0, 2]  # a free node at the anchors' height is not moved by that scaling
     s = _tetra_system(p, _chain(p))
-    t = tetrahedral_test(s, [0, 1], p)
+    t = tetrahedral_test(s.anchored([0, 1]), positions=p)
     assert t.passed and t.figures["paper_predicts_localizable"] and not t.figures["corrected_predicts_localizable"]
-    rep = check_localizability(s, [0, 1], p, tests=["rank"])
+    rep = check_localizability(s.anchored([0, 1]), positions=p, tests=["rank"])
     assert not rep.localizable and rep.nullity == 1
     assert rep.unlocalizable_nodes == [2, 3, 5, 6] and set(rep.freedom.values()) == {1}
 
@@ -159,7 +159,7 @@ def test_chen2022_anchors_on_one_vertical_line():
     p = rng.uniform(0, 10, (7, 3))
     p[1, :2] = p[0, :2]
     s = _tetra_system(p, _chain(p))
-    rep = check_localizability(s, [0, 1], p, tests=["rank", "tetrahedral"])
+    rep = check_localizability(s.anchored([0, 1]), positions=p, tests=["rank", "tetrahedral"])
     assert rep.tests["tetrahedral"].passed and not rep.localizable
     assert rep.nullity == 2  # similarity of the xy plane about the anchors' vertical line
 
@@ -196,7 +196,7 @@ def test_wu_ns2_and_h_flip_together(x_in, ok):
     p = rng.uniform(0, 10, (6, 3))
     in_nbrs = {3: [0, 1], 4: [3, 0], 2: list(x_in), 5: [3, 2]}
     s = _gravity(p, in_nbrs)
-    rep = check_localizability(s, [0, 1], p, tests=["rank", "gravity"])
+    rep = check_localizability(s.anchored([0, 1]), positions=p, tests=["rank", "gravity"])
     assert rep.tests["wu_ns1"].passed
     assert rep.tests["wu_ns2"].passed is ok and rep.tests["wu_H"].passed is ok
     assert rep.localizable is ok
@@ -210,7 +210,7 @@ def test_wu_one_anchor_fails_ns1_and_ns2():
     rng = np.random.default_rng(10)
     p = rng.uniform(0, 10, (4, 3))
     s = _gravity(p, {2: [0, 1], 3: [1, 2]})
-    rep = check_localizability(s, [1], p, tests=["rank", "gravity"])
+    rep = check_localizability(s.anchored([1]), positions=p, tests=["rank", "gravity"])
     assert not rep.tests["wu_ns1"].passed and not rep.tests["wu_ns2"].passed and not rep.localizable
 
 
@@ -223,4 +223,4 @@ def test_two_reachability_on_undirected_graphs_and_gravity_graph():
     s = _gravity(np.random.default_rng(1).uniform(0, 1, (4, 3)), {2: [0, 1], 3: [1, 2]})
     assert sorted(gravity_graph(s).edges) == [(0, 2), (1, 2), (1, 3), (2, 3)]
     assert ns2_test(gravity_graph(s), [0, 1]).passed
-    assert h_test(s, [0, 1]).passed
+    assert h_test(s.anchored([0, 1])).passed

@@ -93,6 +93,6 @@ def test_coordinate_blocks_are_solved_separately():
     w[0, 0, 0], w[0, 1, 0] = [d[2], 0, -d[0]], [-d[2], 0, d[0]]  # (p_j - p_i) x-z cross term = 0
     tied = ConstraintSystem(list(loc.system.batches) + [ConstraintBatch([[i, j]], blocks=w, source="user")], net.n)
     assert [g.tolist() for g in coordinate_blocks(tied.partition(net.anchors).M_ff)] == [[0, 1, 2]]
-    sol = solve_closed_form(tied, net.anchors, pa)
+    sol = solve_closed_form(tied.anchored(net.anchors, pa))
     assert "coordinate_blocks" not in sol.info
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-8)

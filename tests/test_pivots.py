@@ -21,14 +21,14 @@ def _system(n_free, degree, min_degree, seed, sensors="mixed"):
 
 
 def _agree(system, anchors, method=None, *, skip_borderline=False):
-    dense = rf_nullspace(system, anchors, dense_limit=10**6)
+    dense = rf_nullspace(system.anchored(anchors), dense_limit=10**6)
     if skip_borderline:
         # an eigenvalue within a factor 10 of the threshold makes the count tolerance-dependent
         # (the checker warns); such draws say nothing about the method
         a = system.partition(anchors).K_ff.toarray()
         w = np.linalg.eigvalsh(a) / np.abs(a).sum(axis=0).max()
         assume(not ((w > RANK_RTOL / 10) & (w < RANK_RTOL * 10)).any())
-    sparse = rf_nullspace(system, anchors, dense_limit=0)
+    sparse = rf_nullspace(system.anchored(anchors), dense_limit=0)
     if method is not None:  # borderline directions fall back to iterative pinning, which is slower
         assert sparse.stats["null_method"] == method
     assert sparse.nullity == dense.nullity
@@ -64,13 +64,13 @@ def test_rayleigh_test_rejects_a_small_pivot_that_is_not_null():
 @pytest.mark.filterwarnings("ignore::optloc.IllConditionedWarning")  # this draw is borderline by the factor-100 rule
 def test_partial_closed_form_locates_the_rest_exactly():
     net, system = _system(400, 8, 4, 11)
-    dense = rf_nullspace(system, net.anchors, dense_limit=10**6)
+    dense = rf_nullspace(system.anchored(net.anchors), dense_limit=10**6)
     assert dense.nullity > 0
     with pytest.raises(NotLocalizableError) as err:
-        solve_closed_form(system, net.anchors, net.positions)
+        solve_closed_form(system.anchored(net.anchors, net.positions))
     bad = np.flatnonzero(dense.freedom() > 0)
     assert sorted(err.value.nodes) == sorted(net.labels[net.free[b]] for b in bad)
-    sol = solve_closed_form(system, net.anchors, net.positions, partial=True)
+    sol = solve_closed_form(system.anchored(net.anchors, net.positions), partial=True)
     ok = np.isfinite(sol.positions[net.free]).all(axis=1)
     assert (~ok).sum() == bad.size and sol.status == "partial"
     np.testing.assert_allclose(sol.positions[net.free[ok]], net.positions[net.free[ok]], atol=1e-6 * 100)
@@ -101,18 +101,18 @@ def test_ill_conditioned_but_nonsingular_is_solved_with_a_warning():
     ratio = np.linalg.eigvalsh(k)[0] / np.abs(k).sum(axis=0).max()
     assert RANK_RTOL < ratio < 100 * RANK_RTOL
     with pytest.warns(IllConditionedWarning, match="ill-conditioned"):
-        sol = solve_closed_form(system, [0, 2], pos)
+        sol = solve_closed_form(system.anchored([0, 2], pos))
     np.testing.assert_allclose(sol.positions, pos, atol=1e-4)
     assert sol.unlocalizable == []
     # the earlier threshold, 1e-10, called this direction null and refused node 3
     with pytest.raises(NotLocalizableError) as err, pytest.warns(IllConditionedWarning):
-        solve_closed_form(system, [0, 2], pos, rtol=1e-10)
+        solve_closed_form(system.anchored([0, 2], pos), rtol=1e-10)
     assert err.value.nodes == [3]
     # without the weak row node 3 is not localizable at any threshold
     from optloc.constraints import ConstraintBatch
     only = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 4)
     with pytest.raises(NotLocalizableError) as err:
-        solve_closed_form(only, [0, 2], pos)
+        solve_closed_form(only.anchored([0, 2], pos))
     assert err.value.nodes == [3]
 
 

@@ -16,7 +16,7 @@ def solve(net, mode="nullspace", noise=None, seed=0):
     meas = simulate(net, noise, seed=seed)
     res = displacement_constraints(meas, mode=mode)
     system = ConstraintSystem(res.batches, net.n, labels=net.labels)
-    return system, solve_closed_form(system, net.anchors, net.positions[net.anchors])
+    return system, solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
 
 
 def free_nullspace_nodes(system, net):
@@ -75,7 +75,7 @@ def test_constraints_invariant_under_similarity_and_affine():
     moved_net = net.transformed(2.0 * q, [5.0, -3.0, 1.0])
     sys2 = ConstraintSystem(displacement_constraints(simulate(moved_net, seed=0)).batches, net.n)
     assert_allclose(abs(sys2.K.toarray()), abs(system.K.toarray()), atol=1e-8)
-    sol = solve_closed_form(sys2, moved_net.anchors, moved_net.positions[moved_net.anchors])
+    sol = solve_closed_form(sys2.anchored(moved_net.anchors, moved_net.positions[moved_net.anchors]))
     assert_allclose(sol.positions, moved_net.positions, atol=1e-8 * np.ptp(moved_net.positions))
 
 
@@ -86,7 +86,7 @@ def test_coplanar_anchors_leave_network_unlocalizable():
     meas = simulate(net, seed=0)
     system = ConstraintSystem(displacement_constraints(meas).batches, net.n)
     with pytest.raises(NotLocalizableError) as exc:
-        solve_closed_form(system, anchors, net.positions[anchors])
+        solve_closed_form(system.anchored(anchors, net.positions[anchors]))
     assert exc.value.nullity >= 3
 
 
@@ -98,7 +98,7 @@ def test_isolated_free_node_named():
     anchors = np.append(net.anchors, False)
     pos = np.vstack([net.positions, [[1e3, 1e3, 1e3]]])
     with pytest.raises(NotLocalizableError, match="lonely") as exc:
-        solve_closed_form(system, anchors, pos[anchors])
+        solve_closed_form(system.anchored(anchors, pos[anchors]))
     assert exc.value.nodes == ["lonely"]
 
 
@@ -128,7 +128,7 @@ def test_partial_solve_locates_the_rest():
     system = ConstraintSystem(displacement_constraints(meas).batches, net.n + 1, labels=net.labels + ["lonely"])
     anchors = np.append(net.anchors, False)
     pos = np.vstack([net.positions, [[1e3, 1e3, 1e3]]])
-    sol = solve_closed_form(system, anchors, pos[anchors], partial=True)
+    sol = solve_closed_form(system.anchored(anchors, pos[anchors]), partial=True)
     assert sol.status == "partial" and sol.unlocalizable == ["lonely"]
     assert np.isnan(sol.positions[-1]).all()
     assert_allclose(sol.positions[:-1], net.positions, atol=1e-8 * np.ptp(net.positions))

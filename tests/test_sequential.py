@@ -25,9 +25,8 @@ def dense_anchors():
 def test_agrees_with_the_closed_form_without_noise(dense_anchors, mode, rule):
     net = dense_anchors.network
     _, _, system = build_system(dense_anchors, mode=mode)
-    ref = solve_closed_form(system, net.anchors, net.positions[net.anchors])
-    sol = sequential_localization(system, net.anchors, net.positions[net.anchors], rule=rule,
-                                  truth=net.positions)
+    ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
+    sol = sequential_localization(system.anchored(net.anchors, net.positions[net.anchors]), rule=rule, truth=net.positions)
     assert sol.status == "optimal" and sol.unlocalizable == []
     np.testing.assert_allclose(sol.positions, ref.positions, atol=1e-6)
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-6)
@@ -41,8 +40,8 @@ def test_agrees_with_the_closed_form_without_noise(dense_anchors, mode, rule):
 def test_elimination_reaches_more_than_single_constraints(dense_anchors):
     net = dense_anchors.network
     _, _, system = build_system(dense_anchors)  # compact null-space constraints
-    single = sequential_localization(system, net.anchors, net.positions, rule="single")
-    elim = sequential_localization(system, net.anchors, net.positions, rule="eliminate")
+    single = sequential_localization(system.anchored(net.anchors, net.positions), rule="single")
+    elim = sequential_localization(system.anchored(net.anchors, net.positions), rule="eliminate")
     assert single.info["n_localized"] < elim.info["n_localized"] == net.n - 20
     assert set(elim.unlocalizable) <= set(single.unlocalizable)
     assert single.status == "partial" and "never reached" in single.stop_reason
@@ -62,20 +61,20 @@ def test_equations_of_algorithm_4():
         ConstraintBatch([[0, 7, 1, 2, 3]], weights=[[-7.0, 4.0, 1.0, 1.0, 1.0]], owner=[0]),
     ], 8)
     assert np.abs(system.residuals(pos)).max() < 1e-12
-    sol = sequential_localization(system, [0, 1, 2, 3], pos[:4], rule="single")
+    sol = sequential_localization(system.anchored([0, 1, 2, 3], pos[:4]), rule="single")
     got = {lab: how for lab, _, how in sol.info["order"]}
     assert got == {4: "(47)", 5: "(62)", 6: "(64)", 7: "(48)"}
     np.testing.assert_allclose(sol.positions, pos, atol=1e-12)
     # a zero weight on the node itself (mu_ji = 0 in (48)) pins nothing: Algorithm 4 line 11
     zero = ConstraintSystem([ConstraintBatch([[0, 7, 1, 2]], weights=[[-1.0, 0.0, 0.5, 0.5]], owner=[0])], 8)
-    assert 7 in sequential_localization(zero, [0, 1, 2, 3], pos[:4], rule="single").unlocalizable
+    assert 7 in sequential_localization(zero.anchored([0, 1, 2, 3], pos[:4]), rule="single").unlocalizable
 
 
 def test_chain_is_localized_in_order():
     """Theorem 3-style chain: each node needs the one before it."""
     b = ConstraintBatch([[0, 1, 2], [1, 2, 3], [2, 3, 4]], weights=[[1.0, -2.0, 1.0]] * 3)
     truth = np.arange(5.0)[:, None] * np.array([1.0, 2.0, 3.0])
-    sol = sequential_localization(ConstraintSystem([b], 5), [0, 1], truth[:2], truth=truth)
+    sol = sequential_localization(ConstraintSystem([b], 5).anchored([0, 1], truth[:2]), truth=truth)
     assert [(lab, r) for lab, r, _ in sol.info["order"]] == [(2, 1), (3, 2), (4, 3)]
     np.testing.assert_allclose(sol.positions, truth, atol=1e-12)
     assert len(sol.info["errors"]) == 3 and sol.info["errors"][-1] < 1e-12
@@ -86,7 +85,7 @@ def test_nodes_never_reached_are_reported():
     b1 = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     b2 = ConstraintBatch([[0, 3, 4]], weights=[[1.0, -2.0, 1.0]])
     truth = np.array([[0.0, 0, 0], [1, 1, 1], [2, 2, 2], [5, 0, 0], [10, 0, 0]])
-    sol = sequential_localization(ConstraintSystem([b1, b2], 5), [0, 1], truth[:2])
+    sol = sequential_localization(ConstraintSystem([b1, b2], 5).anchored([0, 1], truth[:2]))
     assert sol.status == "partial" and sol.unlocalizable == [3, 4]
     assert np.isnan(sol.positions[[3, 4]]).all() and np.allclose(sol.positions[2], [2, 2, 2])
 
@@ -96,11 +95,11 @@ def test_tetrahedral_network_fig2():
     problem = load_problem(PROBLEMS / "chen2022_fig2.json")
     _, _, system = build_system(problem)
     net = problem.network
-    sol = sequential_localization(system, net.anchors, net.positions)
+    sol = sequential_localization(system.anchored(net.anchors, net.positions))
     assert [(lab, r) for lab, r, _ in sol.info["order"]] == [(3, 1), (4, 1), (6, 1), (5, 2)]
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-9)
     # one tetrahedron at a time (the literal rule) never has three localized vertices here
-    single = sequential_localization(system, net.anchors, net.positions, rule="single")
+    single = sequential_localization(system.anchored(net.anchors, net.positions), rule="single")
     assert single.unlocalizable == [3, 4, 5, 6]
 
 
@@ -110,7 +109,7 @@ def test_noisy_measurements_give_finite_estimates():
                                                                          "angle": 0.001, "ratio": 0.001}, seed=3)
     _, _, system = build_system(problem)
     net = problem.network
-    sol = sequential_localization(system, net.anchors, net.positions, truth=net.positions)
+    sol = sequential_localization(system.anchored(net.anchors, net.positions), truth=net.positions)
     located = np.isfinite(sol.positions).all(axis=1)
     assert located[sol.free].sum() == sol.info["n_localized"] > 0
     assert np.median(sol.errors(net.positions)[located[sol.free]]) < 5.0  # on a cube of side 100
@@ -120,8 +119,8 @@ def test_bad_arguments():
     b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     system = ConstraintSystem([b], 3)
     with pytest.raises(InputError, match="rule: expected one of"):
-        sequential_localization(system, [0, 2], np.zeros((2, 3)), rule="greedy")
+        sequential_localization(system.anchored([0, 2], np.zeros((2, 3))), rule="greedy")
     with pytest.raises(InputError, match="tol"):
-        sequential_localization(system, [0, 2], np.zeros((2, 3)), tol=2.0)
+        sequential_localization(system.anchored([0, 2], np.zeros((2, 3))), tol=2.0)
     with pytest.raises(InputError, match="expected 2 rows"):
-        sequential_localization(system, [0, 2], np.zeros((1, 3)))
+        sequential_localization(system.anchored([0, 2], np.zeros((1, 3))))

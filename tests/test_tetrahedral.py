@@ -134,7 +134,7 @@ def test_rank_condition_is_not_enough(case):
     m_ff = system.partition(net.anchors).M_ff.toarray()
     assert np.linalg.eigvalsh(m_ff)[0] < 1e-10 * np.abs(m_ff).max()
     with pytest.raises(NotLocalizableError, match="cannot be located"):
-        solve_closed_form(system, net.anchors, p)
+        solve_closed_form(system.anchored(net.anchors, p))
 
 
 def chain_network(length, seed):
@@ -151,7 +151,7 @@ def chain_network(length, seed):
 def test_theorem3_chains_recovered_exactly(length, seed):
     net = chain_network(length, seed)
     batch = tetrahedral_constraints(simulate(net, seed=seed))
-    sol = solve_closed_form(ConstraintSystem([batch], net.n), net.anchors, net.positions)
+    sol = solve_closed_form(ConstraintSystem([batch], net.n).anchored(net.anchors, net.positions))
     scale = np.abs(net.positions).max()
     # chains amplify round-off: the worst of 300 random chains was 3e-8 of the scale
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-6 * scale)

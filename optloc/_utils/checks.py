@@ -8,7 +8,8 @@ import numpy as np
 
 from ..exceptions import InputError
 
-__all__ = ["as_float_array", "check_finite", "anchor_block", "check_rotations", "as_seed_rng", "choice"]
+__all__ = ["as_float_array", "check_finite", "anchor_mask", "anchor_block", "check_rotations", "as_seed_rng",
+           "choice", "positive", "matrix_norm1"]
 
 
 def as_float_array(value, name: str, shape: tuple | None = None) -> np.ndarray:
@@ -35,6 +36,24 @@ def check_finite(arr: np.ndarray, name: str, labels=None, allow_nan_rows: bool =
         row = int(np.argwhere(bad)[0][0])
         who = labels[row] if labels is not None and arr.ndim >= 1 else row
         raise InputError(f"{name}: non-finite value (NaN or inf) at node {who!r}")
+
+
+def anchor_mask(anchors, n: int) -> np.ndarray:
+    """Boolean mask of length ``n`` from a mask or anchor indices (checked)."""
+    a = np.asarray(anchors)
+    if a.dtype == bool:
+        if a.shape != (n,):
+            raise InputError(f"anchors: expected a mask of length {n}, got shape {a.shape}")
+        return a.copy()
+    if a.size and not np.issubdtype(a.dtype, np.integer):
+        if not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
+            raise InputError(f"anchors: expected a boolean mask or integer indices, got {a.dtype} values")
+    m = np.zeros(n, bool)
+    idx = a.astype(np.int64).ravel()
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise InputError(f"anchors: index out of range 0..{n - 1}")
+    m[idx] = True
+    return m
 
 
 def anchor_block(n: int, anchors: np.ndarray, anchor_positions, labels) -> np.ndarray:
@@ -82,3 +101,21 @@ def choice(value: str, name: str, allowed) -> str:
     if value not in allowed:
         raise InputError(f"{name}: expected one of {sorted(allowed)}, got {value!r}")
     return value
+
+
+def positive(value, name: str) -> float:
+    """``value`` as a float, checked finite and positive."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a positive number, got {value!r:.80}") from None
+    if not np.isfinite(v) or v <= 0:
+        raise InputError(f"{name}: expected a positive number, got {value!r}")
+    return v
+
+
+def matrix_norm1(a) -> float:
+    """``||a||_1`` (largest absolute column sum) of a sparse or dense matrix; 0 for an empty one."""
+    if a.shape[0] == 0 or a.shape[1] == 0:
+        return 0.0
+    return float(abs(a).sum(axis=0).max())

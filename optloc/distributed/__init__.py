@@ -12,7 +12,7 @@ fang2020 Algorithm 4), and partitioned execution of ADMM or the gradient law
 in-process or on MPI (:func:`solve_partitioned`).
 """
 
-from .accelerated import Chebyshev, SpectralEstimate, solve_chebyshev, spectral_bounds
+from .accelerated import Chebyshev, SpectralEstimate, neighbour_spectral_bounds, solve_chebyshev
 from .admm import ADMM, solve_admm
 from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable, prepare
 from .engine import RankFailure, partition_nodes, solve_partitioned
@@ -26,7 +26,7 @@ __all__ = [
     "Chebyshev",
     "solve_chebyshev",
     "SpectralEstimate",
-    "spectral_bounds",
+    "neighbour_spectral_bounds",
     "gradient_flow",
     "gradient_descent",
     "aperiodic_sampling",

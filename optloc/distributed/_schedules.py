@@ -22,7 +22,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .._utils.checks import as_float_array, check_finite
+from .._utils.checks import as_float_array, check_finite, matrix_norm1
 from ..exceptions import DivergenceWarning, IllConditionedWarning, InputError, NotLocalizableError
 
 __all__ = ["SpectralBounds", "spectral_bounds", "checked_bounds", "LocalGradient", "cycle_contraction",
@@ -215,13 +215,13 @@ def checked_bounds(system, part, anchor_positions, bounds: SpectralBounds | None
     from ..solvers.closed_form import solve_closed_form  # the reference singularity test
 
     a = part.K_ff if part.K_ff is not None else part.M_ff  # M_ff = K_ff (x) I_3: same spectrum, 1/3 the order
-    scale = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    scale = matrix_norm1(a)
     try:
         out = spectral_bounds(a)
     except RuntimeError:  # a singular factorization on the Lanczos path
         out = None
     if out is None or out.lam_min <= rtol * scale:
-        solve_closed_form(system, part.anchors, anchor_positions)  # raises, naming the nodes
+        solve_closed_form(system.anchored(part.anchors, anchor_positions))  # raises, naming the nodes
         raise NotLocalizableError(f"M_ff is numerically singular (lambda_min <= {rtol:g} * ||M_ff||_1)")
     return out
 

@@ -8,7 +8,7 @@ have ``kappa`` of 1e5-1e7 (benchmarks/RESULTS.md).  Chebyshev semi-iteration
 ``M_ff d`` per step, node by node, and contracts by
 ``(sqrt(kappa) - 1) / (sqrt(kappa) + 1)``; heavy ball (Polyak 1964) has the
 same asymptotic rate.  Both need an interval ``[a, b]`` containing the
-spectrum, found neighbour-only by :func:`spectral_bounds`:
+spectrum, found neighbour-only by :func:`neighbour_spectral_bounds`:
 
 * ``b_G``: the Gershgorin bound ``max_i sum_j |M_ff[i, j]|`` (each node its
   rows, then one max-reduction); a guaranteed upper bound.
@@ -44,11 +44,11 @@ from ..exceptions import InputError
 from ..system import ConstraintSystem
 from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable
 
-__all__ = ["SpectralEstimate", "spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev"]
+__all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev"]
 
 
 class SpectralEstimate(NamedTuple):
-    """Spectral interval of ``M_ff`` from :func:`spectral_bounds`."""
+    """Spectral interval of ``M_ff`` from :func:`neighbour_spectral_bounds`."""
 
     lower: float        #: ``a`` used by the iterations
     upper: float        #: ``b`` used by the iterations
@@ -110,7 +110,7 @@ def modified_chebyshev(mu: np.ndarray, *, rtol: float = 1e-13) -> tuple[np.ndarr
     return np.array(alpha), np.array(beta)
 
 
-def spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: int = 8, max_steps: int = 8,
+def neighbour_spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: int = 8, max_steps: int = 8,
                     stable: float = 0.05, margin_low: float = 0.0, margin_high: float = 0.0,
                     seed=0, edges=None) -> SpectralEstimate:
     """Neighbour-only spectral interval of ``M_ff`` (see module docstring).
@@ -138,15 +138,15 @@ def spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: int = 8, ma
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
-    >>> est = spectral_bounds(ConstraintSystem([b], 4), [0, 3], min_steps=4)
+    >>> est = neighbour_spectral_bounds(ConstraintSystem([b], 4).anchored([0, 3]), min_steps=4)
     >>> round(est.theta_min, 6), round(est.theta_max, 6)   # K_ff = [[5, -4], [-4, 5]]
     (1.0, 9.0)
     """
     part = system.partition(anchors)
-    structure = NeighbourStructure(system, part.anchors, edges=edges)
+    structure = NeighbourStructure(system.anchored(part.anchors), edges=edges)
     op, gersh = _operator(system, part)
     if not part.free.size or gersh <= 0:
-        raise InputError("spectral_bounds: M_ff is empty or zero; nothing to estimate")
+        raise InputError("neighbour_spectral_bounds: M_ff is empty or zero; nothing to estimate")
     per, red = structure.product_cost(), structure.reduction_cost()
     v = as_seed_rng(seed).standard_normal((part.free.size, 3))
     v /= np.linalg.norm(v)
@@ -192,7 +192,7 @@ class Chebyshev(IterativeMethod):
         self.op, gersh = _operator(system, self.part)
         self.c = -(self.part.K_fa @ self.pa if system.is_scalar else (self.part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
         if bounds is None:
-            est = spectral_bounds(system, self.part.anchors, seed=seed)
+            est = neighbour_spectral_bounds(system.anchored(self.part.anchors), seed=seed)
             self.estimate_cost = est.cost
             # a Ritz value outside (0, b_G) means the moments lost accuracy: take the
             # resolution of an s-step polynomial instead; adaptation corrects either
@@ -267,7 +267,7 @@ def solve_chebyshev(system: ConstraintSystem, anchors, anchor_positions, *, boun
     bounds : (float, float), optional
         Spectral interval ``(a, b)`` of ``M_ff``.  Default: ``b`` the
         Gershgorin bound, ``a`` the smallest Ritz value of 8 neighbour-only
-        moment steps (:func:`spectral_bounds`), then lowered adaptively.
+        moment steps (:func:`neighbour_spectral_bounds`), then lowered adaptively.
     adaptive : bool
         Restart in cycles of ``max(cycle_min, sqrt(b / a))`` steps; at the end
         of each, one reduction of ``||r||`` compares the decay with the bound
@@ -307,14 +307,13 @@ def solve_chebyshev(system: ConstraintSystem, anchors, anchor_positions, *, boun
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
-    >>> sol = solve_chebyshev(ConstraintSystem([b], 4), [0, 3], [[0, 0, 0], [3, 6, 9]])
+    >>> sol = solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 3], [[0, 0, 0], [3, 6, 9]]))
     >>> sol.status, np.round(sol.positions[1:3], 8).tolist()
     ('optimal', [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
     """
     if check:
-        check_localizable(system, anchors, anchor_positions)
-    method = Chebyshev(system, anchors, anchor_positions, bounds=bounds, adaptive=adaptive, seed=seed,
-                       tolerance=tolerance, max_iterations=max_iterations, **options)
+        check_localizable(system.anchored(anchors, anchor_positions))
+    method = Chebyshev(system.anchored(anchors, anchor_positions), bounds=bounds, adaptive=adaptive, seed=seed, tolerance=tolerance, max_iterations=max_iterations, **options)
     sol = method.solve(initial)
     sol.info["bounds"] = (method.a, method.b)
     return sol

@@ -244,14 +244,13 @@ def solve_admm(system: ConstraintSystem, anchors, anchor_positions, *, rho: floa
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
-    >>> sol = solve_admm(ConstraintSystem([b], 3), [0, 2], [[0, 0, 0], [2, 4, 6]])
+    >>> sol = solve_admm(ConstraintSystem([b], 3).anchored([0, 2], [[0, 0, 0], [2, 4, 6]]))
     >>> sol.status, np.round(sol.positions[1], 6).tolist(), sol.info["rounds_per_step"]
     ('optimal', [1.0, 2.0, 3.0], 2)
     """
     if check:
-        check_localizable(system, anchors, anchor_positions)
-    method = ADMM(system, anchors, anchor_positions, rho=rho, adaptive=adaptive, tolerance=tolerance,
-                  max_iterations=max_iterations, **options)
+        check_localizable(system.anchored(anchors, anchor_positions))
+    method = ADMM(system.anchored(anchors, anchor_positions), rho=rho, adaptive=adaptive, tolerance=tolerance, max_iterations=max_iterations, **options)
     sol = method.solve(initial)
     sol.info["rho"] = method.rho
     return sol

@@ -111,7 +111,7 @@ def check_localizable(system: ConstraintSystem, anchors, anchor_positions) -> So
 
     Returns the closed-form solution (a reference for tests; methods do not use it).
     """
-    return solve_closed_form(system, anchors, anchor_positions)
+    return solve_closed_form(system.anchored(anchors, anchor_positions))
 
 
 class NeighbourStructure:
@@ -129,7 +129,7 @@ class NeighbourStructure:
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[1, 2, 3]], weights=[[1., -2, 1]], owner=[0])  # 0 measured 1, 2, 3
-    >>> s = NeighbourStructure(ConstraintSystem([b], 4), [0, 3])
+    >>> s = NeighbourStructure(ConstraintSystem([b], 4).anchored([0, 3]))
     >>> s.neighbours(0).tolist(), s.local.tolist()   # 1 and 2 are not neighbours: relay via 0
     ([1, 2, 3], [False])
     >>> s.product_cost()   # 1, 2 -> 0, then 0 -> 1, 2
@@ -276,7 +276,7 @@ class IterativeMethod(ABC):
                  tolerance: float = 1e-10, divergence_factor: float = 1e8, history_every: int = 0,
                  truth=None, edges=None, on_divergence: str = "raise", callback=None) -> None:
         self.system = system
-        self.part, self.pa = prepare(system, anchors, anchor_positions)
+        self.part, self.pa = prepare(system.anchored(anchors, anchor_positions))
         if int(max_iterations) < 1:
             raise InputError(f"max_iterations: expected at least 1, got {max_iterations}")
         if not tolerance >= 0:
@@ -289,7 +289,7 @@ class IterativeMethod(ABC):
         self.divergence_factor, self.history_every = float(divergence_factor), int(history_every)
         self.on_divergence = choice(on_divergence, "on_divergence", ("raise", "return"))
         self.truth = None if truth is None else as_float_array(truth, "truth", (system.n, 3))[self.part.free]
-        self.structure = NeighbourStructure(system, self.part.anchors, edges=edges)
+        self.structure = NeighbourStructure(system.anchored(self.part.anchors), edges=edges)
         self.callback = callback
         self.info: dict = {}
         self.messages = self.rounds = 0

@@ -36,17 +36,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from .._utils.checks import choice
-from ..exceptions import InputError, SolverError
+from ..exceptions import InputError, RankFailure, SolverError
 from ..solvers.result import OPTIMAL, Solution
 from ..system import ConstraintSystem
 from .admm import _Batch, default_rho
 from .base import prepare
 
 __all__ = ["partition_nodes", "Part", "solve_partitioned", "RankFailure"]
-
-
-class RankFailure(SolverError):
-    """A (simulated) partition failure during an in-process run."""
 
 
 def _coupling(system: ConstraintSystem, free_mask: np.ndarray) -> sp.csr_matrix:
@@ -317,14 +313,14 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3], [2, 3, 4]], weights=[[1., -2, 1]] * 3)
-    >>> sol = solve_partitioned(ConstraintSystem([b], 5), [0, 4], [[0, 0, 0], [4, 8, 12]], n_parts=2)
+    >>> sol = solve_partitioned(ConstraintSystem([b], 5).anchored([0, 4], [[0, 0, 0], [4, 8, 12]]), n_parts=2)
     >>> sol.status, np.round(sol.positions[2], 6).tolist()
     ('optimal', [2.0, 4.0, 6.0])
     """
     t0 = time.perf_counter()
     method = choice(method, "method", ("admm", "gradient"))
     engine = choice(engine, "engine", ("inprocess", "mpi"))
-    part, pa = prepare(system, anchors, anchor_positions)
+    part, pa = prepare(system.anchored(anchors, anchor_positions))
     transport = None
     if engine == "mpi":
         from ._transport_mpi import MPITransport
@@ -458,11 +454,7 @@ def main(argv=None) -> int:
     prob = load_problem(args.file)
     _, _, system = build_system(prob)
     net = prob.network
-    sol = solve_partitioned(system, net.anchors, net.positions[net.anchors], method=args.method,
-                            engine=args.engine, n_parts=args.n_parts, tolerance=args.tolerance,
-                            max_rounds=args.max_rounds, checkpoint_dir=args.checkpoint_dir,
-                            checkpoint_every=args.checkpoint_every, resume=args.resume,
-                            fail_at=None if args.fail_at is None else tuple(args.fail_at))
+    sol = solve_partitioned(system.anchored(net.anchors, net.positions[net.anchors]), method=args.method, engine=args.engine, n_parts=args.n_parts, tolerance=args.tolerance, max_rounds=args.max_rounds, checkpoint_dir=args.checkpoint_dir, checkpoint_every=args.checkpoint_every, resume=args.resume, fail_at=None if args.fail_at is None else tuple(args.fail_at))
     rank = 0
     if args.engine == "mpi":
         from ._transport_mpi import comm_world

@@ -37,7 +37,7 @@ from scipy.integrate import solve_ivp
 from .._utils.checks import as_float_array, choice
 from ..exceptions import InputError, SolverError
 from ..solvers.result import OPTIMAL, Solution
-from ._partial import partial_communication
+from .partial import partial_communication
 from ._schedules import (LocalGradient, SpectralBounds, check_schedule, check_step, checked_bounds,
                          cycle_contraction, full_positions, initial_free, intervals_array, lemma5_conditions,
                          positive)
@@ -130,11 +130,11 @@ def gradient_descent(system, anchors, anchor_positions, *, step="optimal", gain:
     >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
     >>> s = ConstraintSystem([b], 4)
-    >>> sol = gradient_descent(s, [0, 3], [[0, 0, 0], [3, 3, 3]], tolerance=1e-12)
+    >>> sol = gradient_descent(s.anchored([0, 3], [[0, 0, 0], [3, 3, 3]]), tolerance=1e-12)
     >>> sol.positions[1].round(8).tolist(), sol.status
     ([1.0, 1.0, 1.0], 'optimal')
     """
-    part, pa = prepare(system, anchors, anchor_positions)
+    part, pa = prepare(system.anchored(anchors, anchor_positions))
     gain = positive(gain, "gain")
     b = checked_bounds(system, part, pa, bounds)
     h = 2.0 / (gain * (b.lam_min + b.lam_max)) if isinstance(step, str) and choice(step, "step", ("optimal",)) \
@@ -194,11 +194,11 @@ def aperiodic_sampling(system, anchors, anchor_positions, *, intervals, gain: fl
     >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
     >>> s = ConstraintSystem([b], 4)
-    >>> sol = aperiodic_sampling(s, [0, 3], [[0, 0, 0], [3, 3, 3]], intervals=[0.2, 0.1], tolerance=1e-12)
+    >>> sol = aperiodic_sampling(s.anchored([0, 3], [[0, 0, 0], [3, 3, 3]]), intervals=[0.2, 0.1], tolerance=1e-12)
     >>> sol.positions[2].round(8).tolist(), sol.info["lemma5"]["holds"]
     ([2.0, 2.0, 2.0], True)
     """
-    part, pa = prepare(system, anchors, anchor_positions)
+    part, pa = prepare(system.anchored(anchors, anchor_positions))
     gain = positive(gain, "gain")
     d = intervals_array(intervals)
     b = checked_bounds(system, part, pa, bounds)
@@ -264,12 +264,12 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
     >>> from optloc.constraints import ConstraintBatch
     >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
-    >>> sol = gradient_flow(ConstraintSystem([b], 4), [0, 3], [[0, 0, 0], [3, 3, 3]], tau=1.0)
+    >>> sol = gradient_flow(ConstraintSystem([b], 4).anchored([0, 3], [[0, 0, 0], [3, 3, 3]]), tau=1.0)
     >>> sol.positions[1].round(6).tolist(), sol.status
     ([1.0, 1.0, 1.0], 'optimal')
     """
     t0 = time.perf_counter()
-    part, pa = prepare(system, anchors, anchor_positions)
+    part, pa = prepare(system.anchored(anchors, anchor_positions))
     choice(method, "method", IVP_METHODS)
     b = checked_bounds(system, part, pa, bounds)
     if gain is not None and tau is not None:
@@ -302,7 +302,7 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
     if not out.success and not hit:
         raise SolverError(f"gradient_flow: solve_ivp failed: {out.message}")
     hist = [full_positions(system.n, part, pa, y.reshape(nf, 3)) for y in ys]
-    structure = NeighbourStructure(system, part.anchors, edges=edges)
+    structure = NeighbourStructure(system.anchored(part.anchors), edges=edges)
     info = {"gain": k, "tau": tau, "t_final": tf, "times": times, "nfev": int(out.nfev),
             "messages": float("inf"), "rounds": float("inf"),
             "messages_per_evaluation": structure.product_cost().messages,

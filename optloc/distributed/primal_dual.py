@@ -114,7 +114,7 @@ def step_bound_by_consensus(system, anchors, *, structure: NeighbourStructure | 
     Returns ``(bound per free node, Cost, figures)``.
     """
     part = system.partition(anchors)
-    s = structure if structure is not None else NeighbourStructure(system, part.anchors)
+    s = structure if structure is not None else NeighbourStructure(system.anchored(part.anchors))
     fc = (3 * part.free[:, None] + np.arange(3)).ravel()
     h = abs(system.R.tocsc()[:, fc]).tocsr()
     row_owner = _row_owner(system, s)
@@ -190,15 +190,15 @@ def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = No
     >>> z = np.array([[[0, 0, 1.0]], [[0, 0, -1.0]]])
     >>> xy = ConstraintBatch([[1, 0]], blocks=[w], source="gravity_xy", owner=[1])
     >>> zz = ConstraintBatch([[1, 0]], blocks=[z], source="gravity_z", owner=[1])
-    >>> sol = primal_dual(ConstraintSystem([xy, zz], 2), [0], [[1.0, 2.0, 3.0]], tolerance=1e-12)
+    >>> sol = primal_dual(ConstraintSystem([xy, zz], 2).anchored([0], [[1.0, 2.0, 3.0]]), tolerance=1e-12)
     >>> sol.positions[1].round(8).tolist(), sol.info["consensus_rounds"]
     ([1.0, 2.0, 3.0], 1)
     """
-    part, pa = prepare(system, anchors, anchor_positions)
+    part, pa = prepare(system.anchored(anchors, anchor_positions))
     if not (0 < fraction <= 1):
         raise InputError(f"fraction: expected a value in (0, 1], got {fraction!r}")
     b = checked_bounds(system, part, pa, bounds)
-    structure = NeighbourStructure(system, part.anchors, edges=options.get("edges"))
+    structure = NeighbourStructure(system.anchored(part.anchors), edges=options.get("edges"))
     bound, cost, figures = step_bound_by_consensus(system, part.anchors, structure=structure)
     if epsilon is None:
         eps = fraction * bound

@@ -99,7 +99,7 @@ def sequential_localization(
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
     >>> system = ConstraintSystem([b], 4)
-    >>> sol = sequential_localization(system, [0, 1], [[0, 0, 0], [1, 1, 1]], rule="single")
+    >>> sol = sequential_localization(system.anchored([0, 1], [[0, 0, 0], [1, 1, 1]]), rule="single")
     >>> sol.positions[3].tolist(), sol.info["order"]
     ([3.0, 3.0, 3.0], [(2, 1, '(64)'), (3, 2, '(64)')])
     """

@@ -4,21 +4,22 @@ The verdict always follows ``R_f`` (``M_ff`` nonsingular, fang2020 Theorem 1,
 chen2022 Theorem 1), node by node (chen2022 Lemma 4); the papers' rank and
 graph conditions and their assumptions are reported beside it to explain it.
 
+Every check takes an :class:`~optloc.system.AnchoredSystem` first
+(``system.anchored(anchors, positions)``).
+
 Main entry points
 -----------------
-check_localizability(system, anchors, positions=None, *, ...)
+check_localizability(anchored, *, positions=None, ...)
     The full check, a :class:`LocalizabilityReport`.
-check_problem(problem_or_path, *, ...)
-    The same from a problem file (what ``optloc check`` runs).
-localize_partial(system, anchors, anchor_positions, *, ...)
-    Locate the localizable free nodes, list the others.
 generic_localizability(network_or_graph, sensors, anchors, *, realizations=5, seed=None)
     Graph-only verdict from random realizations.
-distributed_check(system, anchors, *, ...)
+distributed_check(anchored, *, ...)
     Each node decides its own localizability by neighbour-only orthogonal iteration.
+
+:func:`optloc.check_problem` runs the check from a problem file, and
+:func:`optloc.solvers.localize_partial` locates the localizable free nodes.
 """
 
-from .algebraic import NullSpace, psd_null, rf_nullspace
 from .assumptions import (
     all_assumptions,
     chen2022_problem1,
@@ -27,18 +28,15 @@ from .assumptions import (
     fang2020_assumption2,
     fang2020_assumption3,
 )
-from .distributed import DistributedCheck, distributed_check
+from .neighbour_check import DistributedCheck, distributed_check
 from .generic import GenericReport, generic_localizability
-from .problem import check_problem
 from .reachability import gravity_graph, h_test, ns1_test, ns2_test, two_reachable
 from .report import VERDICT_NO, VERDICT_YES, LocalizabilityReport, TestResult
-from .theorems import K_A, anchor_span_test, rigidity_test, tetrahedral_test
-from .verdicts import DEFAULT_TESTS, TESTS, check_localizability, localize_partial
+from .theorems import anchor_span_test, rigidity_test, tetrahedral_test
+from .verdicts import DEFAULT_TESTS, TESTS, check_localizability
 
 __all__ = [
     "check_localizability",
-    "check_problem",
-    "localize_partial",
     "generic_localizability",
     "GenericReport",
     "distributed_check",
@@ -49,13 +47,9 @@ __all__ = [
     "VERDICT_NO",
     "TESTS",
     "DEFAULT_TESTS",
-    "rf_nullspace",
-    "psd_null",
-    "NullSpace",
     "rigidity_test",
     "tetrahedral_test",
     "anchor_span_test",
-    "K_A",
     "two_reachable",
     "gravity_graph",
     "ns1_test",

@@ -142,7 +142,7 @@ def generic_localizability(network_or_graph, sensors=None, anchors=None, *, real
         meas = simulate(net, seed=rng)
         batches = displacement_constraints(meas, mode=mode).batches if len(meas) else []
         system = ConstraintSystem(batches, n, labels=labels)
-        reports.append(check_localizability(system, net.anchors, pos, tests=("rank",), network=net))
+        reports.append(check_localizability(system.anchored(net.anchors), positions=pos, tests=("rank",), network=net))
     verdicts = [r.localizable for r in reports]
     major = sum(verdicts) * 2 >= len(verdicts)
     sets = [set(r.unlocalizable_nodes) for r in reports]

@@ -21,8 +21,9 @@ from __future__ import annotations
 import networkx as nx
 import numpy as np
 
-from ..system import ConstraintSystem
-from .algebraic import psd_null
+from ..linalg.nullspace import psd_null
+from ..linalg.tolerances import RANK_RTOL
+from ..system import AnchoredSystem, ConstraintSystem
 from .report import TestResult
 
 __all__ = ["two_reachable", "gravity_graph", "ns1_test", "ns2_test", "h_test", "GRAVITY_XY", "GRAVITY_Z"]
@@ -92,14 +93,17 @@ def ns2_test(graph: nx.Graph, anchors, labels=None) -> TestResult:
                       REF + " (NS-2)", "" if not bad else "free nodes not 2-reachable from the anchors", lab)
 
 
-def h_test(system: ConstraintSystem, anchors, *, rtol: float | None = None) -> TestResult:
-    """``H`` (xy) and ``H^z`` of full column rank over the free nodes."""
+def h_test(anchored: AnchoredSystem, *, rank_tolerance: float = RANK_RTOL) -> TestResult:
+    """``H`` (xy) and ``H^z`` of full column rank over the free nodes.
+
+    References
+    ----------
+    wu-gravity-relative-position Theorem 1, Remark 2.
+    """
     name = "wu_H"
-    part = system.partition(anchors)
-    free = part.free
+    system, free = anchored.system, anchored.free
     figs: dict = {}
     ok_all, seen = True, False
-    kw = {} if rtol is None else {"rtol": rtol}
     for src, axes, label in ((GRAVITY_XY, (0, 1), "H"), (GRAVITY_Z, (2,), "H_z")):
         bs = [b for b in system.batches if b.source.startswith(src)]
         if not bs:
@@ -109,7 +113,7 @@ def h_test(system: ConstraintSystem, anchors, *, rtol: float | None = None) -> T
         cols = (3 * free[:, None] + np.array(axes)[None, :]).ravel()
         h = r[:, cols]
         h = h[np.diff(h.tocsr().indptr) > 0]
-        v, _ = psd_null((h.T @ h).tocsc(), **kw)
+        v, _ = psd_null((h.T @ h).tocsc(), rank_tolerance=rank_tolerance)
         figs[f"{label}_rank"] = int(len(cols) - v.shape[1])
         figs[f"{label}_columns"] = int(len(cols))
         ok_all &= v.shape[1] == 0

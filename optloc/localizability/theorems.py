@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..constraints.anchors import anchor_triangles, rigidity_matrix
-from ..system import ConstraintSystem
-from .algebraic import psd_null
+from .rigidity import anchor_triangles, rigidity_matrix
+from ..linalg.nullspace import psd_null
+from ..linalg.tolerances import RANK_RTOL
+from ..system import AnchoredSystem, ConstraintSystem
 from .report import TestResult
 
 __all__ = ["rigidity_test", "tetrahedral_test", "anchor_span_test", "K_A", "TETRAHEDRAL", "SPAN_TOL"]
@@ -39,7 +40,7 @@ def _affine_dim(p: np.ndarray, tol: float = SPAN_TOL) -> int:
     return int((s > tol * max(s[0], 1e-300)).sum()) if s.size and s[0] > 0 else 0
 
 
-def anchor_span_test(system: ConstraintSystem, anchors, positions) -> TestResult:
+def anchor_span_test(anchored: AnchoredSystem) -> TestResult:
     """Affine span of the anchors (scalar displacement rows are affine-invariant).
 
     A displacement constraint ``sum_j mu_j p_j = 0`` with ``sum_j mu_j = 0``
@@ -52,11 +53,11 @@ def anchor_span_test(system: ConstraintSystem, anchors, positions) -> TestResult
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> s = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2, 1]])], 3)
-    >>> anchor_span_test(s, [0, 2], np.eye(3)).figures["affine_dimension"]
+    >>> anchor_span_test(s.anchored([0, 2], np.eye(3))).figures["affine_dimension"]
     1
     """
-    mask = _mask(anchors, system.n)
-    pa = np.asarray(positions, float)[mask]
+    system, mask = anchored.system, anchored.mask
+    pa = anchored.require_positions("anchor_span_test")
     dim = _affine_dim(pa)
     return TestResult(
         "anchor_span", dim == 3 if system.is_scalar else None,
@@ -67,16 +68,14 @@ def anchor_span_test(system: ConstraintSystem, anchors, positions) -> TestResult
                              "informational for non-scalar constraints"))
 
 
-def rigidity_test(system: ConstraintSystem, anchors, positions, *, triangles=None, edges=None,
-                  rtol: float | None = None) -> TestResult:
+def rigidity_test(anchored: AnchoredSystem, positions: np.ndarray, *, triangles: np.ndarray | None = None,
+                  edges: np.ndarray | None = None, rank_tolerance: float = RANK_RTOL) -> TestResult:
     """Infinitesimal angle-displacement rigidity ``rank R(p) = 3n - 7`` and Theorem 2.
 
     Parameters
     ----------
-    system : ConstraintSystem
-        Scalar (displacement) constraints.
-    anchors : array_like
-        Mask or indices.
+    anchored : AnchoredSystem
+        Scalar (displacement) constraints and the anchors.
     positions : array_like, shape (n, 3)
         The configuration ``p`` (all nodes).
     triangles : array_like, optional
@@ -84,8 +83,8 @@ def rigidity_test(system: ConstraintSystem, anchors, positions, *, triangles=Non
         anchor triples of ``edges``, or every anchor triple if no edges are given.
     edges : array_like, optional
         Measurement graph.
-    rtol : float, optional
-        Relative eigenvalue tolerance of the rank (default the verdict's).
+    rank_tolerance : float
+        Relative eigenvalue tolerance of the rank (the verdict's by default).
 
     References
     ----------
@@ -96,23 +95,23 @@ def rigidity_test(system: ConstraintSystem, anchors, positions, *, triangles=Non
     >>> from pathlib import Path
     >>> from optloc import load_problem, build_system
     >>> prob = load_problem(Path(__file__).parents[2] / "problems" / "fang2020_fig4.json")
-    >>> _, _, s = build_system(prob)
     >>> net = prob.network
-    >>> rigidity_test(s, net.anchors, net.positions).figures["rank"]  # every anchor triple
+    >>> anchored = build_system(prob).system.anchored(net.anchors)
+    >>> rigidity_test(anchored, net.positions).figures["rank"]  # every anchor triple
     14
     """
     name, ref = "angle_displacement_rigidity", "fang2020-mixed-measurements Lemma 2, Theorem 2"
+    system = anchored.system
     if not system.is_scalar:
         return TestResult(name, None, {}, ref, "applies to displacement (scalar) constraints only")
     p = np.asarray(positions, float)
     if p.shape != (system.n, 3) or not np.isfinite(p).all():
         return TestResult(name, None, {}, ref, "needs the positions of every node")
-    mask = _mask(anchors, system.n)
+    mask = anchored.mask
     if triangles is None:
         triangles = anchor_triangles(edges if edges is not None else [], mask, complete=edges is None)
     r = rigidity_matrix(system, p, triangles)
-    kw = {} if rtol is None else {"rtol": rtol}
-    v, complete = psd_null((r.T @ r).tocsc(), **kw)
+    v, complete = psd_null((r.T @ r).tocsc(), rank_tolerance=rank_tolerance)
     n = system.n
     nullity = v.shape[1]
     rigid = nullity == 7
@@ -148,26 +147,37 @@ def K_A(positions) -> np.ndarray:
     return k.reshape(3 * n, 6)
 
 
-def tetrahedral_test(system: ConstraintSystem, anchors, positions=None, *, rtol: float | None = None
-                     ) -> TestResult:
+def tetrahedral_test(anchored: AnchoredSystem, *, positions: np.ndarray | None = None,
+                     rank_tolerance: float = RANK_RTOL) -> TestResult:
     """chen2022 Theorem 2 / Proposition 1: ``rank R_A = 3n - 6``, ``span K_A`` in ``Null(R_A)``.
 
-    ``R_A`` stacks the constraints whose source starts with ``"tetrahedral"``.
+    ``R_A`` stacks the constraints whose source starts with ``"tetrahedral"``;
+    ``positions`` (a configuration, all nodes) adds the ``K_A`` residual and
+    the corrected prediction.
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> from optloc import load_problem, build_system
+    >>> prob = load_problem(Path(__file__).parents[2] / "problems" / "chen2022_fig2.json")
+    >>> anchored = build_system(prob).system.anchored(prob.network.anchors)
+    >>> tetrahedral_test(anchored).passed
+    True
 
     References
     ----------
     chen2022-angle-tetrahedra Lemma 2, eq. (26), Theorem 2, Proposition 1.
     """
     name, ref = "tetrahedral_rank", "chen2022-angle-tetrahedra Lemma 2, Theorem 2, Proposition 1"
+    system = anchored.system
     tet = [b for b in system.batches if b.source.startswith(TETRAHEDRAL)]
     if not tet:
         return TestResult(name, None, {}, ref, "no tetrahedral constraints")
     n = system.n
     ra = ConstraintSystem(tet, n, dedupe=False).R
-    kw = {} if rtol is None else {"rtol": rtol}
-    v, complete = psd_null((ra.T @ ra).tocsc(), **kw)
+    v, complete = psd_null((ra.T @ ra).tocsc(), rank_tolerance=rank_tolerance)
     nullity = v.shape[1]
-    mask = _mask(anchors, n)
+    mask = anchored.mask
     figs = {"rank": 3 * n - nullity, "expected_rank": 3 * n - 6, "nullity": nullity,
             "tetrahedra": int(sum(b.m for b in tet)), "anchors": int(mask.sum()), "complete": complete}
     full = nullity == 6
@@ -199,12 +209,3 @@ def tetrahedral_test(system: ConstraintSystem, anchors, positions=None, *, rtol:
 
 def _norm2(a) -> float:
     return float(np.sqrt(abs(a.multiply(a)).sum()))  # Frobenius norm of a sparse matrix
-
-
-def _mask(anchors, n: int) -> np.ndarray:
-    a = np.asarray(anchors)
-    if a.dtype == bool:
-        return a.copy()
-    m = np.zeros(n, bool)
-    m[a.astype(np.int64)] = True
-    return m

@@ -1,9 +1,10 @@
-"""Per-node verdicts, the full check, and partial localization.
+"""Per-node verdicts and the full check.
 
-The verdict always follows ``R_f`` (:func:`~optloc.localizability.algebraic.rf_nullspace`);
+The verdict always follows ``R_f`` (:func:`~optloc.linalg.nullspace.rf_nullspace`);
 the other tests explain it.  A free node is localizable iff ``Null(R_f)``
 vanishes on its coordinates (chen2022 Lemma 4), so the nodes it does not
-move are located exactly even when others cannot be.
+move are located exactly (:func:`~optloc.solvers.partial.localize_partial`)
+even when others cannot be.
 """
 
 from __future__ import annotations
@@ -11,20 +12,23 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.linalg as la
 
-from .._utils.checks import anchor_block, as_float_array
-from ..exceptions import IllConditionedWarning, InputError, SolverError
-from ..solvers.closed_form import NODE_TOL, RANK_RTOL
-from ..solvers.result import OPTIMAL, PARTIAL, Solution
-from ..system import ConstraintSystem
+from .._utils.checks import as_float_array
+from ..exceptions import IllConditionedWarning, InputError
+from ..linalg.nullspace import NullSpace, rf_nullspace
+from ..linalg.tolerances import BORDERLINE, DENSE_UNKNOWNS, NODE_TOL, RANK_RTOL
+from ..solvers.partial import solve_with_nullspace
+from ..system import AnchoredSystem
 from . import reachability, theorems
-from .algebraic import BORDERLINE, DENSE_UNKNOWNS, NullSpace, rf_nullspace
 from .report import VERDICT_NO, LocalizabilityReport, TestResult
 
-__all__ = ["check_localizability", "localize_partial", "TESTS", "DEFAULT_TESTS"]
+if TYPE_CHECKING:
+    from ..network import Network
+
+__all__ = ["check_localizability", "TESTS", "DEFAULT_TESTS"]
 
 #: Every test name :func:`check_localizability` knows ("rank" always runs).
 TESTS = ("rank", "anchor_span", "rigidity", "tetrahedral", "gravity", "assumptions")
@@ -32,15 +36,14 @@ DEFAULT_TESTS = ("rank", "anchor_span", "rigidity", "tetrahedral", "gravity", "a
 
 
 def check_localizability(
-    system: ConstraintSystem,
-    anchors,
-    positions=None,
+    anchored: AnchoredSystem,
     *,
-    tolerance: float | None = None,
-    node_tolerance: float | None = None,
+    positions: np.ndarray | None = None,
+    rank_tolerance: float = RANK_RTOL,
+    node_tolerance: float = NODE_TOL,
     tests: Sequence[str] = DEFAULT_TESTS,
-    network=None,
-    triangles=None,
+    network: Network | None = None,
+    triangles: np.ndarray | None = None,
     solve: bool = False,
     dense_limit: int = DENSE_UNKNOWNS,
 ) -> LocalizabilityReport:
@@ -48,22 +51,21 @@ def check_localizability(
 
     Parameters
     ----------
-    system : ConstraintSystem
-        The constraints (any kinds, mixed).
-    anchors : array_like
-        Boolean mask of length ``n`` or anchor indices.
+    anchored : AnchoredSystem
+        The constraints (any kinds, mixed) and the anchors; the anchor
+        positions, when known, serve the anchor-span test and ``solve``.
     positions : array_like, shape (n, 3), optional
         A configuration for the geometric tests (rigidity matrix, ``K_A``,
-        anchor span) and the anchor positions for ``solve``; NaN rows allowed
-        for free nodes.  Defaults to ``network.positions``.
-    tolerance : float, optional
-        Relative eigenvalue tolerance of the rank decisions (default
-        :data:`~optloc.solvers.closed_form.RANK_RTOL`): ``M_ff`` is singular
-        when an eigenvalue is ``<= tolerance * ||M_ff||_1``.
-    node_tolerance : float, optional
+        anchor span), and the anchor positions when ``anchored`` has none;
+        NaN rows allowed for free nodes.  Defaults to ``network.positions``.
+    rank_tolerance : float
+        Relative eigenvalue tolerance of the rank decisions
+        (:data:`~optloc.linalg.tolerances.RANK_RTOL`): ``M_ff`` is singular
+        when an eigenvalue is ``<= rank_tolerance * ||M_ff||_1``.
+    node_tolerance : float
         A node is unlocalizable when the orthonormal null basis of ``R_f`` has
-        norm above this on its coordinates (default
-        :data:`~optloc.solvers.closed_form.NODE_TOL`).
+        norm above this on its coordinates
+        (:data:`~optloc.linalg.tolerances.NODE_TOL`).
     tests : sequence of str
         Among :data:`TESTS`; tests that do not apply are reported as n/a.
     network : Network, optional
@@ -95,7 +97,7 @@ def check_localizability(
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
-    >>> rep = check_localizability(ConstraintSystem([b], 4), [0, 2], tests=["rank"])
+    >>> rep = check_localizability(ConstraintSystem([b], 4).anchored([0, 2]), tests=["rank"])
     >>> rep.localizable, rep.unlocalizable_nodes, rep.rank, rep.expected_rank
     (False, [3], 3, 6)
     >>> print(rep.verdict)
@@ -104,17 +106,19 @@ def check_localizability(
     for t in tests:
         if t not in TESTS:
             raise InputError(f"tests: expected names among {list(TESTS)}, got {t!r}")
-    rtol = RANK_RTOL if tolerance is None else float(tolerance)
-    ntol = NODE_TOL if node_tolerance is None else float(node_tolerance)
-    if not (0 < rtol < 1) or not (0 < ntol < 1):
-        raise InputError(f"tolerance, node_tolerance: expected values in (0, 1), got {rtol!r}, {ntol!r}")
-    mask = _mask(anchors, system.n)
-    labels = system.labels
+    if not isinstance(anchored, AnchoredSystem):
+        raise TypeError(f"anchored: expected an AnchoredSystem (ConstraintSystem.anchored(...)), "
+                        f"got {type(anchored).__name__}")
+    rtol, ntol = _tolerance(rank_tolerance, "rank_tolerance"), _tolerance(node_tolerance, "node_tolerance")
+    system, mask, labels = anchored.system, anchored.mask, anchored.labels
     if positions is None and network is not None:
         positions = network.positions
     pos = None if positions is None else as_float_array(positions, "positions", (system.n, 3))
+    if anchored.has_positions:  # the anchor positions of the system win over the configuration's
+        pos = anchored.full_positions() if pos is None else pos.copy()
+        pos[anchored.anchors] = anchored.anchor_positions
     t0 = time.perf_counter()
-    ns = rf_nullspace(system, mask, rtol=rtol, dense_limit=dense_limit)
+    ns = rf_nullspace(anchored, rank_tolerance=rtol, dense_limit=dense_limit)
     rank_time = time.perf_counter() - t0
     if ns.borderline:
         warnings.warn(f"rank decision of M_ff is borderline: an eigenvalue lies within a factor "
@@ -128,23 +132,23 @@ def check_localizability(
         localizable=ns.nullity == 0 and ns.complete, unlocalizable_nodes=lab_bad,
         freedom={labels[ns.free[b]]: int(freedom[b]) for b in bad}, rank=ns.rank,
         expected_rank=ns.expected_rank, nullity=ns.nullity, n_free=int(ns.free.size),
-        tolerance={"rank_rtol": rtol, "node_tol": ntol}, complete=ns.complete)
+        tolerance={"rank_tolerance": rtol, "node_tolerance": ntol}, complete=ns.complete)
     report.tests["rank"] = _rank_result(ns, lab_bad, rank_time)
     edges = None if network is None else network.edges
     if "anchor_span" in tests and pos is not None and np.isfinite(pos[mask]).all():
-        report.tests["anchor_span"] = theorems.anchor_span_test(system, mask, pos)
+        report.tests["anchor_span"] = theorems.anchor_span_test(anchored.with_positions(pos))
     if "rigidity" in tests:
-        report.tests["rigidity"] = (theorems.rigidity_test(system, mask, pos, triangles=triangles, edges=edges,
-                                                           rtol=rtol) if pos is not None else
+        report.tests["rigidity"] = (theorems.rigidity_test(anchored, pos, triangles=triangles, edges=edges,
+                                                           rank_tolerance=rtol) if pos is not None else
                                     TestResult("angle_displacement_rigidity", None, {}, "fang2020 Theorem 2",
                                                "needs the positions of every node"))
     if "tetrahedral" in tests:
-        report.tests["tetrahedral"] = theorems.tetrahedral_test(system, mask, pos, rtol=rtol)
+        report.tests["tetrahedral"] = theorems.tetrahedral_test(anchored, positions=pos, rank_tolerance=rtol)
     if "gravity" in tests and any(b.source.startswith("gravity") for b in system.batches):
         graph = network.graph if network is not None and network.directed else reachability.gravity_graph(system)
         report.tests["wu_ns1"] = reachability.ns1_test(mask)
         report.tests["wu_ns2"] = reachability.ns2_test(graph, mask, labels)
-        report.tests["wu_H"] = reachability.h_test(system, mask, rtol=rtol)
+        report.tests["wu_H"] = reachability.h_test(anchored, rank_tolerance=rtol)
     if "assumptions" in tests and network is not None:
         from .assumptions import all_assumptions
 
@@ -152,98 +156,8 @@ def check_localizability(
     if solve:
         if pos is None or not np.isfinite(pos[mask]).all():
             raise InputError("solve: the anchor positions are needed (positions or network)")
-        report.solution = _solve(system, ns, pos[mask], freedom)
+        report.solution = solve_with_nullspace(system, ns, pos[mask], freedom)
     return report
-
-
-def localize_partial(system: ConstraintSystem, anchors, anchor_positions, *, tolerance: float | None = None,
-                     node_tolerance: float | None = None, nullspace: NullSpace | None = None) -> Solution:
-    """Locate every localizable free node; the others are NaN and listed in ``unlocalizable``.
-
-    Unlike ``solve_closed_form(..., partial=True)``, which sets aside only the
-    components no constraint ties to an anchor, this also handles numerically
-    singular remainders (coplanar anchors, nodes with too few constraints):
-    one unknown per null direction is pinned, the rest is solved with the
-    factorization of the verdict, and the nodes the null space does not move
-    come out exact.
-
-    Parameters
-    ----------
-    system : ConstraintSystem
-    anchors : array_like
-        Mask or indices.
-    anchor_positions : array_like
-        ``(n_a, 3)`` in increasing anchor order, or ``(n, 3)``.
-    tolerance, node_tolerance : float, optional
-        As in :func:`check_localizability`.
-    nullspace : NullSpace, optional
-        A result of :func:`~optloc.localizability.algebraic.rf_nullspace` to reuse.
-
-    Returns
-    -------
-    Solution
-        Status ``"partial"`` when some free nodes could not be located.
-
-    Examples
-    --------
-    >>> from optloc.constraints import ConstraintBatch
-    >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
-    >>> sol = localize_partial(ConstraintSystem([b], 4), [0, 2], [[0, 0, 0], [2, 4, 6]])
-    >>> sol.positions[1].tolist(), sol.unlocalizable, sol.status
-    ([1.0, 2.0, 3.0], [3], 'partial')
-    """
-    mask = _mask(anchors, system.n)
-    pa = anchor_block(system.n, np.flatnonzero(mask), anchor_positions, system.labels)
-    ns = nullspace or rf_nullspace(system, mask, rtol=RANK_RTOL if tolerance is None else tolerance)
-    return _solve(system, ns, pa, ns.freedom(NODE_TOL if node_tolerance is None else node_tolerance))
-
-
-def _solve(system, ns: NullSpace, pa: np.ndarray, freedom: np.ndarray) -> Solution:
-    t0 = time.perf_counter()
-    part = system.partition(np.flatnonzero(_mask_from(ns, system.n)))
-    scalar = ns.block == 1
-    b = -(part.K_fa @ pa) if scalar else -(part.M_fa @ pa.reshape(-1))
-    sch = ns.schur
-    x = np.full(b.shape, np.nan)
-    if ns.free.size:
-        if sch is None or (sch["S"].size and sch["factorization"] is None):
-            raise SolverError("no factorization available for the partial solve")
-        alive, s, p, f = sch["alive"], sch["S"], sch["P"], sch["factorization"]
-        a = (part.K_ff if scalar else part.M_ff).tocsc()[alive][:, alive]
-        bl = b[alive]
-        xa = np.zeros_like(bl)
-        if p.size and sch["Sc"] is not None:  # Schur complement on the pins, minimum-norm along the null directions
-            a_sp = a[s][:, p]
-            rhs = bl[p] - a_sp.T @ f.lu.solve(bl[s]) if s.size else bl[p]
-            xa[p] = la.pinvh((sch["Sc"] + sch["Sc"].T) / 2, atol=ns.rtol * max(ns.norm1, 1e-300)) @ rhs
-        if s.size:
-            r = bl[s] - a[s][:, p] @ xa[p]
-            xs = f.lu.solve(r)
-            xa[s] = xs + f.lu.solve(r - a[s][:, s] @ xs)  # one step of iterative refinement
-        x[alive] = xa
-        # the minimum-norm solution (orthogonal to the null space): a located node whose null
-        # components are below node_tol then moves by at most node_tol times the null coordinates
-        # of the truth, however the pins were chosen
-        x = np.nan_to_num(x)
-        for idx, q in ns.pieces:
-            x[idx] -= q @ (q.T @ x[idx])
-    positions = np.full((system.n, 3), np.nan)
-    positions[part.anchors] = pa
-    if ns.free.size:
-        positions[ns.free] = x.reshape(ns.free.size, 3)
-        positions[ns.free[freedom > 0]] = np.nan
-    res = float(np.linalg.norm(system.residuals(np.nan_to_num(positions)))) if system.n_rows else 0.0
-    unloc = [system.labels[i] for i in ns.free[freedom > 0]]
-    return Solution(positions=positions, free=ns.free, labels=system.labels, method="partial_closed_form",
-                    status=PARTIAL if unloc else OPTIMAL, residual_norm=res, solve_time=time.perf_counter() - t0,
-                    stop_reason="direct solve, null directions pinned", unlocalizable=unloc,
-                    info={"pinned": int(0 if sch is None else sch["P"].size), "lambda_min": ns.lambda_min})
-
-
-def _mask_from(ns: NullSpace, n: int) -> np.ndarray:
-    m = np.ones(n, bool)
-    m[ns.free] = False
-    return m
 
 
 def _rank_result(ns: NullSpace, bad_labels: list, seconds: float) -> TestResult:
@@ -255,14 +169,11 @@ def _rank_result(ns: NullSpace, bad_labels: list, seconds: float) -> TestResult:
                       "fang2020 Theorem 1; chen2022 Theorem 1, Lemma 4", note, bad_labels)
 
 
-def _mask(anchors, n: int) -> np.ndarray:
-    a = np.asarray(anchors)
-    if a.dtype == bool:
-        if a.shape != (n,):
-            raise InputError(f"anchors: expected a mask of length {n}, got shape {a.shape}")
-        return a.copy()
-    m = np.zeros(n, bool)
-    if a.size and (a.min() < 0 or a.max() >= n):
-        raise InputError(f"anchors: index out of range 0..{n - 1}")
-    m[a.astype(np.int64)] = True
-    return m
+def _tolerance(value: float, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a number in (0, 1), got {value!r:.80}") from None
+    if not 0 < v < 1:
+        raise InputError(f"{name}: expected a value in (0, 1), got {value!r}")
+    return v

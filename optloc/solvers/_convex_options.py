@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import cvxpy as cp
+from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 

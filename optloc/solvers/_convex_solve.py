@@ -5,7 +5,7 @@ from __future__ import annotations
 import numbers
 import warnings
 
-import cvxpy as cp
+from ._cvxpy import cp
 import numpy as np
 
 from ..exceptions import ConvergenceError, InputError, SolverError

@@ -11,7 +11,7 @@ one step of iterative refinement.
 A singular ``M_ff`` is never solved silently: free nodes that no constraint
 couples to an anchor are found structurally; the factorization's pivots and
 the smallest eigenvalue (Lanczos on its inverse) flag the rest, and then the
-exact null space (:func:`optloc.localizability.rf_nullspace`, the checker's
+exact null space (:func:`optloc.linalg.nullspace.rf_nullspace`, the checker's
 own test, so both give one verdict) names the free nodes it moves (chen2022
 Lemma 4): :class:`~optloc.exceptions.NotLocalizableError`, or with
 ``partial=True`` a solution of every other node.
@@ -21,42 +21,28 @@ from __future__ import annotations
 
 import time
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
-from .._utils.checks import anchor_block
+from .._utils.checks import matrix_norm1
 from ..exceptions import IllConditionedWarning, NotLocalizableError, SolverError
-from ..system import ConstraintSystem
-from ._singular import factor_spd, unanchored
+from ..linalg.factor import Factorization, factor_spd, unanchored
+from ..linalg.nullspace import rf_nullspace
+from ..linalg.tolerances import BORDERLINE, NODE_TOL, RANK_RTOL
+from ..system import AnchoredSystem
+from .partial import localize_partial
 from .result import OPTIMAL, PARTIAL, Solution
 
-__all__ = ["solve_closed_form", "coordinate_blocks", "RANK_RTOL", "NODE_TOL", "BORDERLINE"]
-
-#: ``M_ff`` counts as singular when ``lambda_min <= RANK_RTOL * ||M_ff||_1``.
-#: Exact null directions computed in double precision sit at 1e-19..1e-15 of
-#: the norm (rounding); large sparse networks have genuine soft modes from
-#: 1e-12 up (e.g. 1.4e-12 on a 1e5-node network of mean degree 10), which a
-#: threshold of 1e-10 would misread as null, moving every node.  1e-12 keeps
-#: three orders above rounding; solutions keep at least four digits, and an
-#: eigenvalue within a factor 100 of it (``cond >= 1e10``) gives an
-#: ``IllConditionedWarning``.
-RANK_RTOL = 1e-12
-#: An eigenvalue within this factor of the threshold, on either side, makes the
-#: result tolerance-dependent or few-digit: ``IllConditionedWarning``.
-BORDERLINE = 100.0
-#: A free node is unlocalizable when a unit null vector of ``M_ff`` has a
-#: component above this on one of its coordinates.
-NODE_TOL = 1e-6
+__all__ = ["solve_closed_form", "coordinate_blocks"]
 
 
 def solve_closed_form(
-    system: ConstraintSystem,
-    anchors,
-    anchor_positions,
+    anchored: AnchoredSystem,
     *,
-    rtol: float = RANK_RTOL,
+    rank_tolerance: float = RANK_RTOL,
     refine: bool = True,
     partial: bool = False,
 ) -> Solution:
@@ -64,15 +50,12 @@ def solve_closed_form(
 
     Parameters
     ----------
-    system : ConstraintSystem
-        Constraints of the network.
-    anchors : array_like
-        Boolean mask of length ``n`` or anchor indices.
-    anchor_positions : array_like
-        ``(n_a, 3)`` in the order of increasing anchor index, or ``(n, 3)``
-        (only anchor rows are read).
-    rtol : float
-        Relative eigenvalue tolerance of the singularity test.
+    anchored : AnchoredSystem
+        The constraints, the anchors and their positions
+        (:meth:`ConstraintSystem.anchored <optloc.system.ConstraintSystem.anchored>`).
+    rank_tolerance : float
+        Relative eigenvalue tolerance of the singularity test
+        (:data:`~optloc.linalg.tolerances.RANK_RTOL`).
     refine : bool
         One step of iterative refinement.
     partial : bool
@@ -89,18 +72,27 @@ def solve_closed_form(
     NotLocalizableError
         When ``M_ff`` is singular; ``.nodes`` lists the unlocalizable free nodes.
 
+    References
+    ----------
+    fang2020-mixed-measurements eq. (42); chen2022-angle-tetrahedra Theorem 1.
+
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
-    >>> sol = solve_closed_form(ConstraintSystem([b], 3), [0, 2], [[0, 0, 0], [2, 4, 6]])
+    >>> sol = solve_closed_form(ConstraintSystem([b], 3).anchored([0, 2], [[0, 0, 0], [2, 4, 6]]))
     >>> sol.positions[1].tolist()
     [1.0, 2.0, 3.0]
     """
     t0 = time.perf_counter()
-    part = system.partition(anchors)
+    if not isinstance(anchored, AnchoredSystem):
+        raise TypeError(f"anchored: expected an AnchoredSystem (ConstraintSystem.anchored(...)), "
+                        f"got {type(anchored).__name__}")
+    rtol = float(rank_tolerance)
+    system, part = anchored.system, anchored.partition
     free, anc = part.free, part.anchors
-    pa = anchor_block(system.n, anc, anchor_positions, system.labels)
+    pa = anchored.require_positions("solve_closed_form")
     if not anc.size:
         raise NotLocalizableError(
             "not localizable by these constraints: there are no anchors, so nothing fixes "
@@ -109,8 +101,7 @@ def solve_closed_form(
         a, rhs, block = part.K_ff, -(part.K_fa @ pa), 1
     else:
         a, rhs, block = part.M_ff, -(part.M_fa @ pa.reshape(-1)), 3
-    positions = np.full((system.n, 3), np.nan)
-    positions[anc] = pa
+    positions = anchored.full_positions()
     info = {"scalar": system.is_scalar, "n_free": int(free.size)}
     dead_nodes = np.zeros(free.size, bool)
     if free.size:
@@ -119,20 +110,21 @@ def solve_closed_form(
         if dead.any():
             bad = np.unique(np.repeat(np.arange(free.size), block)[dead])
             if not partial:  # name every unlocalizable node, not only the cut-off ones
-                return _singular(system, anc, pa, rtol, partial, t0)
+                return _singular(anchored, rtol, partial, t0)
             dead_nodes[bad] = True
             alive = ~np.repeat(dead_nodes, block)
             a, rhs = a[alive][:, alive], rhs[alive]
         keep = free[~dead_nodes]
         if keep.size:
-            x, extra = _solve_blocks(a.tocsc(), rhs, rtol, refine, block)
-            if x is None:
-                return _singular(system, anc, pa, rtol, partial, t0)
-            info.update(extra)
-            positions[keep] = x.reshape(keep.size, 3)
-            if extra["lambda_min"] <= BORDERLINE * rtol * extra["norm1"]:
+            solved = _solve_blocks(a.tocsc(), rhs, rtol, refine, block)
+            if solved.x is None:
+                return _singular(anchored, rtol, partial, t0)
+            info.update(solved.info)
+            positions[keep] = solved.x.reshape(keep.size, 3)
+            lam, norm = solved.info["lambda_min"], solved.info["norm1"]
+            if lam <= BORDERLINE * rtol * norm:
                 warnings.warn(f"M_ff is nonsingular but ill-conditioned (lambda_min / ||M_ff||_1 = "
-                              f"{extra['lambda_min'] / extra['norm1']:.1e}, within a factor {BORDERLINE:g} of "
+                              f"{lam / norm:.1e}, within a factor {BORDERLINE:g} of "
                               f"the threshold {rtol:g}): fewer than six digits of the estimates are certain",
                               IllConditionedWarning, stacklevel=2)
     res = float(np.linalg.norm(system.residuals(np.nan_to_num(positions)))) if system.n_rows else 0.0
@@ -148,6 +140,14 @@ def solve_closed_form(
         unlocalizable=[system.labels[i] for i in free[dead_nodes]],
         info=info,
     )
+
+
+class BlockSolve(NamedTuple):
+    """One factor-and-solve: ``x`` is None when the singularity indicators call for the exact test."""
+
+    x: np.ndarray | None
+    factorization: Factorization | None
+    info: dict
 
 
 def coordinate_blocks(a) -> list[np.ndarray]:
@@ -173,8 +173,8 @@ def coordinate_blocks(a) -> list[np.ndarray]:
     return [np.flatnonzero(label == g) for g in np.unique(label)]
 
 
-def _solve_blocks(a, rhs, rtol, refine, block):
-    """``_solve_spd`` on each coordinate block of ``M_ff`` (one block for ``K_ff``).
+def _solve_blocks(a, rhs, rtol, refine, block) -> BlockSolve:
+    """:func:`_solve_spd` on each coordinate block of ``M_ff`` (one block for ``K_ff``).
 
     The blocks are factored one after the other (less fill and memory than
     the whole matrix); each is tested against the whole matrix's norm, so the
@@ -183,32 +183,32 @@ def _solve_blocks(a, rhs, rtol, refine, block):
     groups = coordinate_blocks(a) if block == 3 else [np.arange(1)]
     if len(groups) == 1:
         return _solve_spd(a, rhs, rtol, refine)
-    norm1 = float(abs(a).sum(axis=0).max())
+    norm1 = matrix_norm1(a)
     nodes = a.shape[0] // 3
     x = np.empty_like(rhs)
     info = {"lambda_min": np.inf, "norm1": norm1, "fill_nnz": 0,
             "coordinate_blocks": [g.tolist() for g in groups]}
     for g in groups:
         idx = (3 * np.arange(nodes)[:, None] + g).ravel()
-        xg, part = _solve_spd(a[idx][:, idx].tocsc(), rhs[idx], rtol, refine, norm1)
-        if xg is None:
-            return None, part
-        x[idx] = xg
-        info["lambda_min"] = min(info["lambda_min"], part["lambda_min"])
-        info["fill_nnz"] += part["fill_nnz"]
-        info["ordering"] = part["ordering"]
+        part = _solve_spd(a[idx][:, idx].tocsc(), rhs[idx], rtol, refine, norm1)
+        if part.x is None:
+            return part
+        x[idx] = part.x
+        info["lambda_min"] = min(info["lambda_min"], part.info["lambda_min"])
+        info["fill_nnz"] += part.info["fill_nnz"]
+        info["ordering"] = part.info["ordering"]
     info["cond_estimate"] = norm1 / info["lambda_min"] if info["lambda_min"] > 0 else np.inf
-    return x, info
+    return BlockSolve(x, None, info)
 
 
-def _solve_spd(a, rhs, rtol, refine, scale=None):
-    """Factor and solve; ``None`` when the singularity indicators call for the exact test.
+def _solve_spd(a, rhs, rtol, refine, scale=None) -> BlockSolve:
+    """Factor and solve; ``x`` is None when the singularity indicators call for the exact test.
 
     ``scale`` replaces ``||a||_1`` in the eigenvalue test (a block of a larger matrix).
     """
     f = factor_spd(a)
-    if f.lu is None or f.min_pivot <= rtol or f.lambda_min <= rtol * (f.norm1 if scale is None else scale):
-        return None, f
+    if f.suspect(rtol, scale):
+        return BlockSolve(None, f, {})
     x = f.lu.solve(rhs)
     if refine:
         x = x + f.lu.solve(rhs - a @ x)
@@ -222,27 +222,25 @@ def _solve_spd(a, rhs, rtol, refine, scale=None):
         "fill_nnz": int(f.lu.L.nnz + f.lu.U.nnz),
         "ordering": "METIS_ND" if hasattr(f.lu, "_perm") else "MMD_AT_PLUS_A",
     }
-    return x, info
+    return BlockSolve(x, f, info)
 
 
-def _singular(system, anchors, pa, rtol, partial, t0) -> Solution:
+def _singular(anchored: AnchoredSystem, rtol: float, partial: bool, t0: float) -> Solution:
     """The exact verdict for a suspect ``M_ff``: raise, or locate what can be located."""
-    from ..localizability.algebraic import rf_nullspace
-    from ..localizability.verdicts import localize_partial
-
-    ns = rf_nullspace(system, anchors, rtol=rtol)
+    labels = anchored.labels
+    ns = rf_nullspace(anchored, rank_tolerance=rtol)
     if ns.borderline:
-        warnings.warn("the rank decision of M_ff is borderline (an eigenvalue within a factor 100 of "
-                      f"{rtol:g} * ||M_ff||_1): which nodes are listed as unlocalizable depends on the "
+        warnings.warn(f"the rank decision of M_ff is borderline (an eigenvalue within a factor {BORDERLINE:g} "
+                      f"of {rtol:g} * ||M_ff||_1): which nodes are listed as unlocalizable depends on the "
                       "tolerance", IllConditionedWarning, stacklevel=3)
     freedom = ns.freedom(NODE_TOL)
     bad = np.flatnonzero(freedom > 0)
     if ns.nullity and not partial:
-        lab = [system.labels[i] for i in ns.free]
+        lab = [labels[i] for i in ns.free]
         why = (f"M_ff has a null space of dimension {ns.nullity}" if ns.complete else
                f"M_ff has a null space of dimension at least {ns.nullity}")
         raise NotLocalizableError(_message(lab, bad, why), nodes=[lab[b] for b in bad], nullity=ns.nullity)
-    sol = localize_partial(system, anchors, pa, nullspace=ns)
+    sol = localize_partial(anchored, nullspace=ns)
     sol.method, sol.solve_time = "closed_form", time.perf_counter() - t0
     sol.info.update(nullity=ns.nullity, null_method=ns.stats.get("null_method", ns.method))
     return sol

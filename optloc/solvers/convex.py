@@ -38,7 +38,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 
-import cvxpy as cp
+from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 
@@ -46,7 +46,7 @@ from .._utils.checks import anchor_block, choice
 from ..exceptions import InputError, NotLocalizableError
 from ..system import ConstraintSystem
 from . import _convex_options as opt
-from ._convex_formulation import SOLVER_FORMS, Formulation
+from .formulation import SOLVER_FORMS, Formulation
 from ._convex_solve import DEFAULT_SOLVER_OPTIONS, SOLVERS
 from .closed_form import solve_closed_form
 from .result import Solution
@@ -150,7 +150,7 @@ def formulate(
     --------
     >>> from optloc import ConstraintBatch, ConstraintSystem
     >>> s = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 3)
-    >>> f = formulate(s, [0, 2], [[0, 0, 0], [2, 4, 6]])
+    >>> f = formulate(s.anchored([0, 2], [[0, 0, 0], [2, 4, 6]]))
     >>> f.positions.shape, f.problem.is_dcp()
     ((3, 3), True)
     >>> f.solve("clarabel").positions[1].round(8).tolist()
@@ -207,7 +207,7 @@ def solve_cvxpy(system: ConstraintSystem, anchors, anchor_positions, *, solver: 
     --------
     >>> from optloc import ConstraintBatch, ConstraintSystem
     >>> s = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 3)
-    >>> sol = solve_cvxpy(s, [0, 2], [[0, 0, 0], [2, 4, 6]], solver="osqp")
+    >>> sol = solve_cvxpy(s.anchored([0, 2], [[0, 0, 0], [2, 4, 6]]), solver="osqp")
     >>> sol.method, sol.positions[1].round(6).tolist()
     ('cvxpy:osqp', [1.0, 2.0, 3.0])
 
@@ -216,7 +216,7 @@ def solve_cvxpy(system: ConstraintSystem, anchors, anchor_positions, *, solver: 
     fang2020-mixed-measurements eq. (35).
     """
     choice(solver, "solver", SOLVERS)
-    f = formulate(system, anchors, anchor_positions, **options)
+    f = formulate(system.anchored(anchors, anchor_positions), **options)
     return f.solve(solver, warm_start=warm_start, accept_inaccurate=accept_inaccurate, verbose=verbose,
                    **(solver_options or {}))
 
@@ -233,7 +233,7 @@ def _anchor_rows(anchor_positions, system: ConstraintSystem, anc: np.ndarray) ->
 def _reference(system, anc, pa, strict: bool) -> Solution | None:
     """Closed-form least squares: the localizability test (and the Huber scale)."""
     try:
-        return solve_closed_form(system, anc, pa[anc])
+        return solve_closed_form(system.anchored(anc, pa[anc]))
     except NotLocalizableError:
         if strict:
             raise

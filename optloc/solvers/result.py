@@ -6,11 +6,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Solution", "STATUSES", "OPTIMAL", "PARTIAL"]
+__all__ = ["Solution", "STATUSES", "NOT_CONVERGED", "OPTIMAL", "PARTIAL", "MAX_ITERATIONS", "DIVERGED",
+           "INACCURATE"]
 
+#: Every free node located (to the method's tolerance).
 OPTIMAL = "optimal"
+#: Some free nodes cannot be located; they are NaN and listed in ``Solution.unlocalizable``.
 PARTIAL = "partial"
-STATUSES = (OPTIMAL, PARTIAL, "max_iterations", "diverged", "inaccurate")
+#: An iterative method ran out of iterations before its stopping test held.
+MAX_ITERATIONS = "max_iterations"
+#: An iterative method diverged (returned only with ``on_divergence="return"``).
+DIVERGED = "diverged"
+#: A numerical solver reported an inaccurate answer (CVXPY ``optimal_inaccurate``).
+INACCURATE = "inaccurate"
+STATUSES = (OPTIMAL, PARTIAL, MAX_ITERATIONS, DIVERGED, INACCURATE)
+#: Statuses that mean "stopped without a converged answer": no estimate is shown as one.
+NOT_CONVERGED = (MAX_ITERATIONS, DIVERGED, INACCURATE)
 
 
 @dataclass

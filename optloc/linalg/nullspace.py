@@ -5,24 +5,24 @@ Theorem 1: the free nodes are localizable by the constraints iff ``M_ff =
 R_f^T R_f`` is nonsingular; chen2022 Lemma 4: a single free node is
 localizable iff ``Null(R_f)`` vanishes on its three coordinates.
 
-Tolerances (relative, documented once here and used everywhere):
+Tolerances (relative; values in :mod:`optloc.linalg.tolerances`):
 
-* ``M_ff`` has a null direction when an eigenvalue is ``<= rtol * ||M_ff||_1``
-  (default :data:`~optloc.solvers.closed_form.RANK_RTOL`, the closed form's,
+* ``M_ff`` has a null direction when an eigenvalue is ``<= rank_tolerance * ||M_ff||_1``
+  (default :data:`~optloc.linalg.tolerances.RANK_RTOL`, the closed form's,
   so both give the same verdict).  Scalar systems test ``K_ff``
   (``M_ff = K_ff (x) I_3``: three null directions of ``R_f`` per null vector).
 * A free node is unlocalizable when the orthonormal null basis has norm
-  ``> node_tol`` on its coordinates (default
-  :data:`~optloc.solvers.closed_form.NODE_TOL`); its freedom is the rank of
-  that ``3 x k`` block (singular values above ``node_tol``).
+  ``> node_tolerance`` on its coordinates (default
+  :data:`~optloc.linalg.tolerances.NODE_TOL`); its freedom is the rank of
+  that ``3 x k`` block (singular values above ``node_tolerance``).
 
 Method.  Up to ``dense_limit`` unknowns: the SVD of the dense ``R_f``
-(:func:`~optloc._utils.nullspace.gram_nullspace`; the eigendecomposition of
+(:func:`~optloc.linalg.dense.gram_nullspace`; the eigendecomposition of
 ``M_ff`` when ``R_f`` is too large to hold).  Above, nothing dense of
 size n x n: unknowns no constraint ties to an anchor are set aside exactly
-(:func:`~optloc.solvers._singular.unanchored`, null spaces per component);
+(:func:`~optloc.linalg.factor.unanchored`, null spaces per component);
 the rest ``A`` goes first to the one-factorization search of
-:mod:`optloc.localizability._pivots` (pivot candidates, exact local groups,
+:mod:`optloc.linalg._pivots` (pivot candidates, exact local groups,
 a tail probe, refinement through the pins, a Rayleigh-Ritz step).  When that
 cannot decide, the fallback: ``A`` is factored (SuperLU, no pivoting) and every unknown whose
 pivot is tiny relative to its diagonal is *pinned* (removed) and the rest
@@ -44,24 +44,16 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from .._utils.nullspace import gram_nullspace, psd_nullspace
-from ..solvers._singular import Factorization, factor_spd, unanchored
+from .._utils.checks import matrix_norm1
+from ..system import AnchoredSystem, ConstraintSystem
 from ._pivots import pivot_nullspace, refine_and_orthonormalize
-from ..solvers.closed_form import BORDERLINE, NODE_TOL, RANK_RTOL
-from ..system import ConstraintSystem
+from .dense import gram_nullspace, psd_nullspace
+from .factor import Factorization, factor_spd, unanchored
+from .tolerances import (BORDERLINE, DENSE_RF_ENTRIES, DENSE_UNKNOWNS, NODE_TOL, NULL_ACCURACY, PIN_TOL,
+                         RANK_RTOL)
 
-__all__ = ["NullSpace", "rf_nullspace", "psd_null", "PIN_TOL", "DENSE_UNKNOWNS"]
+__all__ = ["NullSpace", "rf_nullspace", "psd_null"]
 
-#: Unknowns whose pivot is below this fraction of their diagonal entry are
-#: pinned before refactoring (generous: over-pinning is exact, only costlier).
-PIN_TOL = 1e-6
-#: Up to this many unknowns the null space comes from a dense
-#: eigendecomposition (robust, and faster than pinning at this size).
-DENSE_UNKNOWNS = 500
-#: Null vectors from the shifted factorization farther than this from the
-#: null space (residual over the spectral gap) are recomputed exactly; well
-#: below NODE_TOL so the per-node verdicts do not depend on the shift.
-NULL_ACCURACY = 1e-9
 #: Refactorizations before giving up (the null space is then flagged incomplete).
 MAX_ROUNDS = 8
 
@@ -86,7 +78,7 @@ class NullSpace:
         directions pinned), an estimate of the smallest non-null eigenvalue.
     norm1 : float
         ``||A||_1``.
-    rtol : float
+    rank_tolerance : float
         The relative eigenvalue tolerance used.
     method : str
         ``"dense"`` or ``"pinned"``.
@@ -102,7 +94,7 @@ class NullSpace:
     complete: bool
     lambda_min: float | None
     norm1: float
-    rtol: float
+    rank_tolerance: float
     method: str
     stats: dict = field(default_factory=dict)
     schur: dict | None = None
@@ -110,7 +102,7 @@ class NullSpace:
     @property
     def borderline(self) -> bool:
         """An eigenvalue within a factor :data:`BORDERLINE` of the threshold, on either side."""
-        thr = self.rtol * self.norm1
+        thr = self.rank_tolerance * self.norm1
         lo = self.stats.get("null_eigenvalue_max", 0.0) > thr / BORDERLINE
         hi = self.lambda_min is not None and 0 < self.lambda_min <= BORDERLINE * thr
         return bool(lo or hi)
@@ -130,18 +122,18 @@ class NullSpace:
         """``rank R_f = 3 n_f - nullity``."""
         return self.expected_rank - self.nullity
 
-    def freedom(self, node_tol: float = NODE_TOL) -> np.ndarray:
+    def freedom(self, node_tolerance: float = NODE_TOL) -> np.ndarray:
         """Per free node, the dimension of the null space's projection on its coordinates.
 
         The rank of the node's ``3 x nullity`` block of the orthonormal basis,
-        counting singular values above ``node_tol`` (accumulated over pieces).
+        counting singular values above ``node_tolerance`` (accumulated over pieces).
         """
         nf = self.free.size
         if self.block == 1:  # M = K (x) I_3: a moved node moves in all three coordinates
             w2 = np.zeros(nf)
             for idx, v in self.pieces:
                 np.add.at(w2, idx, (v**2).sum(axis=1))
-            return np.where(w2 > node_tol**2, 3, 0).astype(np.int64)
+            return np.where(w2 > node_tolerance**2, 3, 0).astype(np.int64)
         gram = np.zeros((nf, 3, 3))
         for idx, v in self.pieces:
             nodes, inv = np.unique(idx // 3, return_inverse=True)
@@ -149,22 +141,21 @@ class NullSpace:
             w[inv, idx % 3] = v
             gram[nodes] += w @ w.transpose(0, 2, 1)
         out = np.zeros(nf, np.int64)
-        moved = np.flatnonzero(np.trace(gram, axis1=1, axis2=2) > node_tol**2)
+        moved = np.flatnonzero(np.trace(gram, axis1=1, axis2=2) > node_tolerance**2)
         if moved.size:
-            out[moved] = (np.linalg.eigvalsh(gram[moved]) > node_tol**2).sum(axis=1)
+            out[moved] = (np.linalg.eigvalsh(gram[moved]) > node_tolerance**2).sum(axis=1)
         return out
 
 
-def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
+def rf_nullspace(anchored: AnchoredSystem, *, rank_tolerance: float = RANK_RTOL,
                  dense_limit: int = DENSE_UNKNOWNS, pin_tol: float = PIN_TOL) -> NullSpace:
     """Null space of ``R_f`` (the localizability verdict of Theorem 1).
 
     Parameters
     ----------
-    system : ConstraintSystem
-    anchors : array_like
-        Boolean mask or anchor indices.
-    rtol : float
+    anchored : AnchoredSystem
+        The system and its anchors (positions are not needed).
+    rank_tolerance : float
         Relative eigenvalue tolerance (see the module docstring).
     dense_limit : int
         Largest order of the tested matrix handled densely.
@@ -184,17 +175,17 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
-    >>> ns = rf_nullspace(ConstraintSystem([b], 4), [0, 2])
+    >>> ns = rf_nullspace(ConstraintSystem([b], 4).anchored([0, 2]))
     >>> ns.rank, ns.expected_rank, ns.freedom().tolist()
     (3, 6, [0, 3])
     """
     t0 = time.perf_counter()
-    part = system.partition(anchors)
+    system, part, rtol = anchored.system, anchored.partition, float(rank_tolerance)
     scalar = system.is_scalar
     a = (part.K_ff if scalar else part.M_ff).tocsc()
     fa = part.K_fa if scalar else part.M_fa
     n_unk = a.shape[0]
-    norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    norm1 = matrix_norm1(a)
     stats: dict = {"unknowns": n_unk}
     if n_unk <= dense_limit:
         rf = _rf_dense(system, part, scalar)
@@ -225,8 +216,6 @@ def rf_nullspace(system: ConstraintSystem, anchors, *, rtol: float = RANK_RTOL,
                      None if f is None else f.lambda_min, norm1, rtol, method, stats, schur)
 
 
-#: Largest dense ``R_f`` (entries) the dense path decomposes by SVD instead of ``eigh(M_ff)``.
-DENSE_RF_ENTRIES = 5 * 10**7
 
 
 def _rf_dense(system: ConstraintSystem, part, scalar: bool) -> np.ndarray | None:
@@ -242,12 +231,14 @@ def _rf_dense(system: ConstraintSystem, part, scalar: bool) -> np.ndarray | None
     return rf.toarray()  # rows x unknowns, at most DENSE_RF_ENTRIES (the dense path: <= dense_limit unknowns)
 
 
-def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENSE_UNKNOWNS,
+def psd_null(a: sp.spmatrix, *, rank_tolerance: float = RANK_RTOL, dense_limit: int = DENSE_UNKNOWNS,
              pin_tol: float = PIN_TOL) -> tuple[np.ndarray, bool]:
     """Orthonormal null basis of a PSD sparse matrix: ``(vectors, complete)``.
 
     Dense up to ``dense_limit``, else by pinning and the Schur complement as
-    in :func:`rf_nullspace`; eigenvalues ``<= rtol * ||a||_1`` count as zero.
+    in :func:`rf_nullspace`; eigenvalues ``<= rank_tolerance * ||a||_1`` count
+    as zero.  Any sparse positive semidefinite matrix (a Gauss-Newton matrix,
+    a Fisher information), not only ``M_ff``.
 
     Examples
     --------
@@ -255,9 +246,9 @@ def psd_null(a: sp.spmatrix, rtol: float = RANK_RTOL, *, dense_limit: int = DENS
     >>> v.shape, ok
     ((2, 1), True)
     """
-    a = a.tocsc()
+    a, rtol = a.tocsc(), float(rank_tolerance)
     n = a.shape[0]
-    norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    norm1 = matrix_norm1(a)
     if n <= dense_limit or norm1 == 0:
         _, v, ok = psd_nullspace(a, rtol)
         return v, ok
@@ -294,7 +285,7 @@ def _dead_pieces(a, dead: np.ndarray, rtol: float, norm1: float) -> list:
     for c in range(ncomp):
         members = order[bounds[c]:bounds[c + 1]]
         blk = sub[members][:, members]
-        scale = float(abs(blk).sum(axis=0).max()) if blk.nnz else 0.0
+        scale = matrix_norm1(blk)
         if scale == 0:  # unknowns no constraint touches
             pieces.append((dead[members], np.eye(members.size)))
             continue
@@ -326,7 +317,7 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
         vectors += [(keep[r], v) for r, v in piv["vectors"]]
         keep = np.setdiff1d(keep, pins[-1])
         f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
-        if f is not None and not _suspect(f, rtol, norm1):
+        if f is not None and not f.suspect(rtol, norm1):
             break
         if not piv["pins"].size and f is not None and f.lambda_min <= rtol * norm1:
             # no small pivot left, but Lanczos sees a null direction: take its vectors, pinned
@@ -339,7 +330,7 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
             vectors += [(keep, v[:, c] / np.linalg.norm(v[:, c])) for c in range(v.shape[1])]
             keep = np.setdiff1d(keep, pins[-1])
             f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
-            if f is not None and not _suspect(f, rtol, norm1):
+            if f is not None and not f.suspect(rtol, norm1):
                 break
         elif not piv["pins"].size:
             return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
@@ -357,7 +348,7 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
         # singularity indicators (else a borderline direction: iterative pinning decides)
         keep = np.union1d(keep, found["dropped_pins"])
         f = _factor(sub[keep][:, keep], rtol, norm1)
-        if _suspect(f, rtol, norm1):
+        if f.suspect(rtol, norm1):
             return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
         # the refinement and the tail probe held the dropped pins fixed, which can suppress
         # the far tail of a null vector along the direction a dropped pin belonged to: redo
@@ -380,7 +371,7 @@ def _pin_until_regular(a, alive, rtol, norm1, pin_tol):
     for rounds in range(1, MAX_ROUNDS + 1):
         keep = np.setdiff1d(np.arange(alive.size), p)
         f = _factor(sub[keep][:, keep], rtol, norm1) if keep.size else None
-        if f is None or not _suspect(f, rtol, norm1):
+        if f is None or not f.suspect(rtol, norm1):
             ok = True
             break
         if rounds == MAX_ROUNDS:
@@ -419,10 +410,6 @@ def _factor(m, rtol, norm1) -> Factorization:
     if f.lu is None:  # an exactly zero pivot: a shift far below the tolerance keeps it visible
         f = factor_spd(m + (1e-3 * rtol * norm1) * sp.identity(m.shape[0], format="csc"))
     return f
-
-
-def _suspect(f: Factorization, rtol: float, norm1: float) -> bool:
-    return f.lu is None or f.min_pivot <= rtol or f.lambda_min <= rtol * norm1
 
 
 #: Entries of unit null vectors below this are dropped (exact null vectors of

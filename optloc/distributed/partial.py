@@ -129,7 +129,7 @@ def partial_communication(system, anchors, anchor_positions, *, intervals, links
     >>> sol.positions[1].round(8).tolist(), sol.info["rho_cycle"] < 1
     ([1.0, 1.0, 1.0], True)
     """
-    part, pa = prepare(system, anchors, anchor_positions)
+    part, pa = prepare(system.anchored(anchors, anchor_positions))
     gain = positive(gain, "gain")
     d = intervals_array(intervals)
     b = checked_bounds(system, part, pa, bounds)

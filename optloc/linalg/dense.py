@@ -7,14 +7,14 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["psd_nullspace", "gram_nullspace", "DENSE_LIMIT"]
+from .._utils.checks import matrix_norm1
+from .tolerances import DENSE_LIMIT
+
+__all__ = ["psd_nullspace", "gram_nullspace"]
 
 #: Largest number of null vectors sought by the sparse path.
 MAX_NULL_VECTORS = 256
 
-#: Up to this order the null space comes from a dense eigendecomposition
-#: (exact and robust); above it from shift-invert Lanczos on the sparse matrix.
-DENSE_LIMIT = 3000
 
 
 def psd_nullspace(a: sp.spmatrix, rtol: float, *, max_k: int = MAX_NULL_VECTORS
@@ -28,7 +28,7 @@ def psd_nullspace(a: sp.spmatrix, rtol: float, *, max_k: int = MAX_NULL_VECTORS
     found (then ``complete`` is False: the null space may be larger).
     """
     n = a.shape[0]
-    scale = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    scale = matrix_norm1(a)
     thr = rtol * scale
     if n == 0:
         return np.zeros(0), np.zeros((0, 0)), True

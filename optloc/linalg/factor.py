@@ -22,13 +22,15 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
+from .._utils.checks import matrix_norm1
+from .tolerances import BACKWARD_TOL, ND_MIN
+
 __all__ = ["unanchored", "factor_spd", "splu_spd", "Factorization", "lambda_min"]
 
 #: Ordering of the sparse factorization (see benchmarks/RESULTS.md): METIS
 #: nested dissection above :data:`ND_MIN` unknowns, SuperLU's minimum degree
 #: on ``A^T + A`` below it (and when pymetis is missing).
 ORDERING = "METIS_ND"
-ND_MIN = 2000
 
 
 class _Permuted:
@@ -117,9 +119,6 @@ def unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
     return (a.diagonal() <= 0) | ~anchored[comp]
 
 
-#: Normwise backward error of one solve above which a factorization is not trusted
-#: (a stable one gives a small multiple of the machine epsilon).
-BACKWARD_TOL = 1e-10
 
 
 @dataclass
@@ -150,9 +149,14 @@ class Factorization:
     norm1: float
     pivots: np.ndarray | None = None
 
-    def suspect(self, rtol: float) -> bool:
-        """True when either indicator says ``a`` may be singular within ``rtol``."""
-        return self.lu is None or self.min_pivot <= rtol or self.lambda_min <= rtol * self.norm1
+    def suspect(self, rtol: float, scale: float | None = None) -> bool:
+        """True when either indicator says ``a`` may be singular within ``rtol``.
+
+        The eigenvalue test is relative to ``scale`` (default ``||a||_1``; a
+        sub-matrix passes its parent's norm).
+        """
+        norm = self.norm1 if scale is None else scale
+        return self.lu is None or self.min_pivot <= rtol or self.lambda_min <= rtol * norm
 
 
 def factor_spd(a: sp.spmatrix) -> Factorization:
@@ -170,7 +174,7 @@ def factor_spd(a: sp.spmatrix) -> Factorization:
     """
     a = a.tocsc()
     diag = a.diagonal()
-    norm1 = float(abs(a).sum(axis=0).max()) if a.nnz else 0.0
+    norm1 = matrix_norm1(a)
     try:
         lu = splu_spd(a)
     except RuntimeError:
@@ -197,7 +201,7 @@ def lambda_min(a: sp.csc_matrix, lu, norm1: float | None = None) -> float:
     x0 = lu.solve(v0)
     if not np.isfinite(x0).all():
         return 0.0
-    norm_a = float(abs(a).sum(axis=0).max()) if norm1 is None else norm1
+    norm_a = matrix_norm1(a) if norm1 is None else norm1
     nx, nv = np.linalg.norm(x0), np.linalg.norm(v0)
     eta = np.linalg.norm(a @ x0 - v0) / (norm_a * nx + nv)
     if eta > BACKWARD_TOL:

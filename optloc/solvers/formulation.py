@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-import cvxpy as cp
+from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 
@@ -93,7 +93,7 @@ class Formulation:
         >>> from optloc import ConstraintBatch, ConstraintSystem
         >>> from optloc.solvers.convex import formulate
         >>> s = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 3)
-        >>> f = formulate(s, [0, 2], [[0, 0, 0], [2, 4, 6]], check_localizable=False)
+        >>> f = formulate(s.anchored([0, 2], [[0, 0, 0], [2, 4, 6]]), check_localizable=False)
         >>> f.add_constraints(f.positions[1, 2] <= 2.5).solve().positions[1].round(6).tolist()
         [1.0, 2.0, 2.5]
         """

@@ -31,7 +31,9 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
-from ..solvers._singular import splu_spd
+from .._utils.checks import matrix_norm1
+from .factor import splu_spd
+from .tolerances import LOCAL_GROUP_LIMIT
 
 __all__ = ["pivot_nullspace", "refine_and_orthonormalize", "CANDIDATE_TOL", "SHIFT", "LOCAL_LIMIT"]
 
@@ -44,8 +46,6 @@ LOCAL_LIMIT = 400
 #: Entries below this fraction of a vector's largest are dropped from its support.
 SUPPORT_TOL = 1e-14
 _CHUNK = 128
-#: Largest union support of a group of local vectors decided by a dense eigendecomposition.
-LOCAL_GROUP_LIMIT = 1000
 #: Largest tail (per unknown) the exact refinement may add to the local null vectors; a
 #: tenth of NODE_TOL, so no node verdict depends on leaving the tails out.
 TAIL_TOL = 1e-7
@@ -169,7 +169,7 @@ def refine_and_orthonormalize(a: sp.spmatrix, out: dict, solve, keep: np.ndarray
     a = a.tocsc()
     pins = out["pins"]
     vecs = out["vectors"]
-    norm1 = float(abs(a).sum(axis=0).max())
+    norm1 = matrix_norm1(a)
     pieces, local = _local_pieces(a, vecs, n, threshold, norm1)
     if pieces and keep.size:
         real, noise = _tail_probe(a, pieces, solve, keep, n, norm1)

@@ -108,7 +108,7 @@ def distributed_check(system: ConstraintSystem, anchors, *, block_size: int = 16
     --------
     >>> from optloc.constraints import ConstraintBatch
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
-    >>> d = distributed_check(ConstraintSystem([b], 4), [0, 2], seed=0)
+    >>> d = distributed_check(ConstraintSystem([b], 4).anchored([0, 2]), seed=0)
     >>> d.decisions
     {1: True, 3: False}
     """
