@@ -22,7 +22,8 @@ import numpy as np
 import scipy
 
 from optloc import ConstraintSystem, displacement_constraints, random_network, simulate
-from optloc.localizability import localize_partial, rf_nullspace
+from optloc.linalg import rf_nullspace
+from optloc.solvers import localize_partial
 
 
 def run(n_free: int, degree: float, min_degree: int, seed: int, compare_dense: int) -> dict:

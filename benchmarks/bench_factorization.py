@@ -171,7 +171,8 @@ def build_problem(n_f, rng, min_degree=6, anchor_k=10, block=True):
 # --------------------------------------------------------------------------
 def _splu_nd(K, B):
     """optloc's choice: METIS nested dissection (pymetis), then SuperLU in symmetric mode."""
-    from optloc.solvers._singular import ND_MIN, splu_spd
+    from optloc.linalg import splu_spd
+    from optloc.linalg.tolerances import ND_MIN
 
     t0 = time.perf_counter()
     lu = splu_spd(K) if K.shape[0] >= ND_MIN else None

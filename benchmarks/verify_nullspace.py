@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-import optloc._utils.nullspace as dense_nullspace
+import optloc.linalg.dense as dense_nullspace
 from optloc import ConstraintSystem, displacement_constraints, random_network, simulate
-from optloc.localizability import rf_nullspace
-from optloc.solvers.closed_form import RANK_RTOL
+from optloc.linalg import rf_nullspace
+from optloc.linalg.tolerances import RANK_RTOL
 
 DEGREES = [(7, 4), (9, 5), (12, 8), (10, 6), (8, 4)]
 

@@ -31,7 +31,7 @@ import warnings
 
 import numpy as np
 
-from ._cli_methods import METHODS, NOT_CONVERGED, check_options, is_root, run_method
+from ._cli_methods import CLI_METHODS, METHOD_CHOICES, NOT_CONVERGED, check_options, is_root, run_method
 from .exceptions import NotLocalizableError, OptlocError, SolverError
 from .io import load_problem
 
@@ -58,7 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--partial", action="store_true",
                    help="locate the localizable free nodes and list the others (exit 1 if any); "
                         "closed_form and sequential")
-    s.add_argument("--method", choices=METHODS, default="closed_form", help="default: closed_form")
+    s.add_argument("--method", choices=METHOD_CHOICES, default="closed_form", metavar="METHOD",
+                   help=f"one of {', '.join(CLI_METHODS)} (default: closed_form)")
     g = s.add_argument_group("cvxpy")
     g.add_argument("--solver", choices=["clarabel", "osqp", "scs"], help="default: clarabel")
     g.add_argument("--loss", choices=["squares", "huber", "l1"], help="default: squares")
@@ -82,9 +83,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _check(args) -> int:
-    from .localizability import check_problem
+    from .linalg.tolerances import NODE_TOL, RANK_RTOL
+    from .pipeline import check_problem
 
-    report = check_problem(args.file, mode=args.mode, tolerance=args.tolerance, node_tolerance=args.node_tolerance)
+    report = check_problem(args.file, displacement={"mode": args.mode},
+                           rank_tolerance=RANK_RTOL if args.tolerance is None else args.tolerance,
+                           node_tolerance=NODE_TOL if args.node_tolerance is None else args.node_tolerance)
     print(json.dumps(report.to_dict()) if args.json else report)
     return 0 if report.localizable else 1
 
@@ -123,9 +127,10 @@ def _solve_partial(args, problem) -> int:
     from .localizability import check_localizability
     from .pipeline import build_system
 
-    _, _, system = build_system(problem, mode=args.mode)
+    system = build_system(problem, displacement={"mode": args.mode}).system
     net = problem.network
-    report = check_localizability(system.anchored(net.anchors), positions=net.positions, tests=["rank"], network=net, solve=True)
+    report = check_localizability(system.anchored(net.anchors), positions=net.positions, tests=["rank"],
+                                  network=net, solve=True)
     _report(args, problem, system, report.solution,
             {"rank": int(report.rank), "expected_rank": int(report.expected_rank)}, report.verdict)
     return 0 if report.localizable else 1
@@ -216,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     >>> from pathlib import Path
     >>> fig4 = Path(__file__).parents[1] / "problems" / "fang2020_fig4.json"
     >>> main(["solve", str(fig4), "--method", "sequential"])  # doctest: +ELLIPSIS
-    fang2020 Fig. 4: 7 nodes (4 anchors), 3 constraints, sequential/eliminate in ... s, 3 iterations
+    fang2020 Fig. 4: 7 nodes (4 anchors), 3 constraints, sequential:eliminate in ... s, 3 iterations
           node            x            y            z       error
             f1           10           20 ...
             f2           10           40 ...

@@ -5,6 +5,16 @@ local-to-global rotation ``Q_i`` of fang2020-mixed-measurements eq. (15),
 ``e_ij = Q_i e_ij^i``.  Measurements are stored per kind as flat arrays so
 builders can work on whole batches; the simulator is the only code here that
 reads true positions.
+
+Record ids.  Every record has a global id: row ``r`` of table ``kind`` has id
+``offsets[kind] + r``, where ``offsets`` runs over :attr:`Measurements.tables`
+in order (``offsets[first kind] = 0``, each next kind starts after the
+previous table's last row).  That is exactly the position of the record in
+:meth:`Measurements.to_records`, and :meth:`Measurements.from_records` builds
+the tables in the order of the records it is given (kinds in order of first
+appearance, rows in record order), so a saved and reloaded set of
+measurements has the same ids.  Constraint builders store these ids as the
+provenance of each constraint (:class:`~optloc.constraints.base.ConstraintBatch`).
 """
 
 from __future__ import annotations
@@ -42,7 +52,10 @@ class MeasurementTable:
     angles and ratios, the pair ``(j, k)`` (``(m, 2)``); for ray-plane angles
     ``(ray, k, m)`` (``(m, 3)``); for gravity nothing (``(m, 0)``).  ``value``
     is ``(m, 3)`` for vectors and gravity, ``(m,)`` otherwise; ``sigma`` is per
-    record (NaN: not given).
+    record (NaN: not given).  ``source_index`` is the position of each record
+    in the ``records`` list it was loaded from (:meth:`Measurements.from_records`),
+    -1 for records that were not loaded (simulated, built by hand); None
+    given means all -1.
     """
 
     kind: str
@@ -50,8 +63,16 @@ class MeasurementTable:
     to: np.ndarray
     value: np.ndarray
     sigma: np.ndarray
+    source_index: np.ndarray | None = None
     _order: np.ndarray | None = field(default=None, repr=False)
     _ptr: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        m = int(np.asarray(self.at).size)
+        self.source_index = (np.full(m, -1, np.int64) if self.source_index is None
+                             else np.asarray(self.source_index, np.int64).reshape(-1))
+        if self.source_index.shape != (m,):
+            raise MeasurementError(f"{self.kind}: source_index must have shape ({m},), got {self.source_index.shape}")
 
     def __len__(self) -> int:
         return int(self.at.size)
@@ -76,6 +97,9 @@ class Measurements:
     >>> meas = simulate(net, seed=0)
     >>> sorted(meas.kinds) == sorted(set(s for s in net.sensors if s))
     True
+    >>> ids = meas.record_ids("angle")  # global record ids (module docstring)
+    >>> meas.records_of(ids[:1]) == meas.to_records()[ids[0] : ids[0] + 1]
+    True
     """
 
     def __init__(self, network: Network, tables: Mapping[str, MeasurementTable]) -> None:
@@ -83,6 +107,8 @@ class Measurements:
         self.tables = {k: t for k, t in tables.items() if len(t)}
         for t in self.tables.values():
             _validate_table(network, t)
+        sizes = [len(t) for t in self.tables.values()]
+        self._starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         self._cache: dict = {}
 
     @property
@@ -93,33 +119,189 @@ class Measurements:
     def __len__(self) -> int:
         return sum(len(t) for t in self.tables.values())
 
+    # ----------------------------------------------------------- record ids
+    @property
+    def n_records(self) -> int:
+        """Number of records (global ids are ``0 .. n_records - 1``)."""
+        return int(self._starts[-1])
+
+    @property
+    def offsets(self) -> dict:
+        """Kind -> global id of the kind's first record (module docstring).
+
+        Examples
+        --------
+        >>> from optloc.generators import random_network
+        >>> meas = simulate(random_network(20, sensors="distance", seed=0), seed=0)
+        >>> meas.offsets
+        {'distance': 0}
+        """
+        return {k: int(o) for k, o in zip(self.tables, self._starts[:-1].tolist())}
+
+    def record_ids(self, kind: str) -> np.ndarray:
+        """Global ids of the rows of table ``kind`` (empty if the kind is absent).
+
+        Examples
+        --------
+        >>> from optloc.generators import random_network
+        >>> meas = simulate(random_network(20, sensors="distance", seed=0), seed=0)
+        >>> bool((meas.record_ids("distance") == np.arange(len(meas))).all()), meas.record_ids("angle").size
+        (True, 0)
+        """
+        if kind not in self.tables:
+            return np.empty(0, np.int64)
+        return self.offsets[kind] + np.arange(len(self.tables[kind]), dtype=np.int64)
+
+    def locate(self, ids) -> tuple[np.ndarray, np.ndarray]:
+        """Kinds and table rows of global record ids.
+
+        Parameters
+        ----------
+        ids : array_like of int
+
+        Returns
+        -------
+        kinds : numpy.ndarray of str
+            Kind of each id.
+        rows : numpy.ndarray of int
+            Row of each id in ``tables[kind]``.
+
+        Raises
+        ------
+        MeasurementError
+            For an id outside ``0 .. n_records - 1``.
+
+        Examples
+        --------
+        >>> from optloc.generators import random_network
+        >>> meas = simulate(random_network(20, sensors="distance", seed=0), seed=0)
+        >>> kinds, rows = meas.locate([3])
+        >>> kinds.tolist(), rows.tolist()
+        (['distance'], [3])
+        """
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= self.n_records):
+            bad = ids[(ids < 0) | (ids >= self.n_records)][0]
+            raise MeasurementError(f"record id {int(bad)} out of range 0..{self.n_records - 1}")
+        which = np.searchsorted(self._starts, ids, side="right") - 1
+        names = np.array(list(self.tables), dtype=object)
+        return (names[which] if ids.size else np.empty(0, object)), ids - self._starts[which]
+
+    def records_of(self, ids) -> list[dict]:
+        """File-style records (as :meth:`to_records` writes them) of global record ids.
+
+        ``records_of(ids)[q] == to_records()[ids[q]]``.
+
+        Examples
+        --------
+        >>> from optloc.network import Network
+        >>> net = Network([[0, 0, 0], [3, 0, 0], [0, 4, 0]], [("a", "b"), ("b", "c"), ("a", "c")],
+        ...               anchors=["a"], sensors="distance", labels=["a", "b", "c"], seed=0)
+        >>> meas = simulate(net)
+        >>> [(r["at"], r["to"], round(r["value"], 9)) for r in meas.records_of([3, 0])]
+        [('b', 'c', 5.0), ('a', 'b', 3.0)]
+        """
+        kinds, rows = self.locate(ids)
+        return [self._record(k, self.tables[k], r) for k, r in zip(kinds.tolist(), rows.tolist())]
+
+    def source_indices(self, ids=None) -> np.ndarray:
+        """Position in the loaded ``records`` list of each record id (-1: not loaded from records).
+
+        Parameters
+        ----------
+        ids : array_like of int, optional
+            Global record ids (default: all, in id order).
+
+        Examples
+        --------
+        >>> from optloc.network import Network
+        >>> net = Network([[0, 0, 0], [3, 0, 0], [0, 4, 0]], [(0, 1), (1, 2), (0, 2)], anchors=[0],
+        ...               sensors=["angle", "distance", None], seed=0)
+        >>> recs = simulate(net).to_records()
+        >>> [r["kind"] for r in recs]
+        ['distance', 'distance', 'angle']
+        >>> again = Measurements.from_records(net, [recs[0], recs[2], recs[1]])
+        >>> again.kinds, again.source_indices().tolist()
+        (['distance', 'angle'], [0, 2, 1])
+        """
+        src = np.concatenate([t.source_index for t in self.tables.values()]) if self.tables \
+            else np.empty(0, np.int64)
+        return src if ids is None else src[np.asarray(ids, dtype=np.int64)]
+
+    def with_values(self, ids, values) -> Measurements:
+        """A copy with the values of the records ``ids`` replaced (ids, sigmas, structure unchanged).
+
+        The same as editing the records of :meth:`to_records` and reloading
+        them, without the round trip; the new values are validated like
+        loaded ones (bearings and gravity are renormalized).
+
+        Parameters
+        ----------
+        ids : array_like of int
+            Global record ids.
+        values : sequence
+            One value per id (a float, or 3 numbers for vectors and gravity).
+
+        Examples
+        --------
+        >>> from optloc.generators import random_network
+        >>> meas = simulate(random_network(20, sensors="distance", seed=0), seed=0)
+        >>> float(meas.with_values([2], [9.0]).tables["distance"].value[2])
+        9.0
+        """
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        kinds, rows = self.locate(ids)
+        tables = {k: MeasurementTable(k, t.at, t.to, t.value.copy(), t.sigma, t.source_index)
+                  for k, t in self.tables.items()}
+        for k, r, v in zip(kinds.tolist(), rows.tolist(), values):
+            tables[k].value[r] = v
+        return Measurements(self.network, tables)
+
     # -------------------------------------------------------------- lookups
     def local(self, i: int) -> dict:
         """What node ``i`` measured, as small dictionaries (cached).
 
         Keys: ``"vectors"`` (``j -> (3,)`` for relative positions or bearings),
         ``"kind"``, ``"distance"`` (``j -> d``), ``"angle"`` and ``"ratio"``
-        (``(j, k) -> value`` with ``j < k``; ratio is ``d_ij / d_ik``).
+        (``(j, k) -> value`` with ``j < k``; ratio is ``d_ij / d_ik``), and
+        ``"ids"``: the global record id of each of those values, in parallel
+        dictionaries with the same keys (``out["ids"]["distance"][j]``).
+
+        Examples
+        --------
+        >>> from optloc.network import Network
+        >>> net = Network([[0, 0, 0], [3, 0, 0], [0, 4, 0]], [(0, 1), (1, 2), (0, 2)], anchors=[0],
+        ...               sensors="distance", seed=0)
+        >>> loc = simulate(net).local(0)
+        >>> {j: round(d, 9) for j, d in loc["distance"].items()}, loc["ids"]["distance"]
+        ({1: 3.0, 2: 4.0}, {1: 0, 2: 1})
         """
         if i in self._cache:
             return self._cache[i]
-        out: dict = {"vectors": {}, "distance": {}, "angle": {}, "ratio": {}, "kind": None}
+        ids: dict = {"vectors": {}, "distance": {}, "angle": {}, "ratio": {}}
+        out: dict = {"vectors": {}, "distance": {}, "angle": {}, "ratio": {}, "kind": None, "ids": ids}
         n = self.network.n
-        for kind, t in self.tables.items():
+        for (kind, t), off in zip(self.tables.items(), self._starts.tolist()):
             rows = t.rows_at(i, n)
             if not rows.size:
                 continue
+            rid = (rows + off).tolist()
             if kind in VECTOR_KINDS:
                 out["kind"] = kind
-                out["vectors"].update(zip(t.to[rows].tolist(), t.value[rows]))
+                to = t.to[rows].tolist()
+                out["vectors"].update(zip(to, t.value[rows]))
+                ids["vectors"].update(zip(to, rid))
             elif kind == "distance":
-                out["distance"].update(zip(t.to[rows].tolist(), t.value[rows].tolist()))
+                to = t.to[rows].tolist()
+                out["distance"].update(zip(to, t.value[rows].tolist()))
+                ids["distance"].update(zip(to, rid))
             elif kind in PAIR_KINDS:
-                d = out[kind]
-                for (j, k), v in zip(t.to[rows].tolist(), t.value[rows].tolist()):
+                d, di = out[kind], ids[kind]
+                for (j, k), v, r in zip(t.to[rows].tolist(), t.value[rows].tolist(), rid):
                     if j > k:
                         j, k, v = k, j, (1.0 / v if kind == "ratio" else v)
                     d[(j, k)] = v
+                    di[(j, k)] = r
         self._cache[i] = out
         return out
 
@@ -127,6 +309,12 @@ class Measurements:
     @classmethod
     def from_records(cls, network: Network, records: Iterable[Mapping]) -> Measurements:
         """Build from file-style records (see the README for the format).
+
+        Tables are made in the order of the records (kinds in order of first
+        appearance), so the global record ids (module docstring) of
+        ``from_records(net, m.to_records())`` are those of ``m``; each
+        table's ``source_index`` keeps the position of its records in
+        ``records``.
 
         Raises
         ------
@@ -170,28 +358,39 @@ class Measurements:
             to = np.array([r[1] for r in rows], dtype=np.int64).reshape(len(rows), *_TO_SHAPE.get(kind, ()))
             value = np.array([r[2] for r in rows], dtype=float)
             sigma = np.array([r[3] for r in rows], dtype=float)
-            tables[kind] = MeasurementTable(kind, at, to, value, sigma)
+            src = np.array([r[4] for r in rows], dtype=np.int64)
+            tables[kind] = MeasurementTable(kind, at, to, value, sigma, src)
         return cls(network, tables)
 
     def to_records(self) -> list[dict]:
-        """File-style records (labels, not indices)."""
+        """File-style records (labels, not indices); record ``q`` of the list has global id ``q``.
+
+        Examples
+        --------
+        >>> from optloc.generators import random_network
+        >>> net = random_network(20, seed=0)
+        >>> meas = simulate(net, seed=0)
+        >>> again = Measurements.from_records(net, meas.to_records())
+        >>> again.offsets == meas.offsets, again.to_records() == meas.to_records()
+        (True, True)
+        """
+        return [self._record(kind, t, r) for kind, t in self.tables.items() for r in range(len(t))]
+
+    def _record(self, kind: str, t: MeasurementTable, r: int) -> dict:
+        """Row ``r`` of table ``t`` as a file-style record."""
         lab = self.network.labels
-        out = []
-        for kind, t in self.tables.items():
-            for r in range(len(t)):
-                rec = {"kind": kind, "at": lab[t.at[r]]}
-                if kind in PAIR_KINDS:
-                    rec["between"] = [lab[t.to[r, 0]], lab[t.to[r, 1]]]
-                elif kind == "ray_plane_angle":
-                    rec["ray"], rec["plane"] = lab[t.to[r, 0]], [lab[t.to[r, 1]], lab[t.to[r, 2]]]
-                elif kind != "gravity":
-                    rec["to"] = lab[t.to[r]]
-                v = t.value[r]
-                rec["value"] = v.tolist() if np.ndim(v) else float(v)
-                if np.isfinite(t.sigma[r]):
-                    rec["sigma"] = float(t.sigma[r])
-                out.append(rec)
-        return out
+        rec = {"kind": kind, "at": lab[t.at[r]]}
+        if kind in PAIR_KINDS:
+            rec["between"] = [lab[t.to[r, 0]], lab[t.to[r, 1]]]
+        elif kind == "ray_plane_angle":
+            rec["ray"], rec["plane"] = lab[t.to[r, 0]], [lab[t.to[r, 1]], lab[t.to[r, 2]]]
+        elif kind != "gravity":
+            rec["to"] = lab[t.to[r]]
+        v = t.value[r]
+        rec["value"] = v.tolist() if np.ndim(v) else float(v)
+        if np.isfinite(t.sigma[r]):
+            rec["sigma"] = float(t.sigma[r])
+        return rec
 
 
 _RECORD_FIELDS = {
@@ -268,8 +467,10 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
         bad = np.flatnonzero(norms <= 0)
         if bad.size:
             fail(int(bad[0]), "zero gravity vector" if t.kind == "gravity" else "zero vector (collocated nodes?)")
-        if t.kind == "bearing":
-            t.value = t.value / norms[:, None]
+        if t.kind == "bearing":  # rows already of unit length (to rounding) are kept, so reloading is exact
+            off = np.abs(norms - 1.0) > 4 * np.finfo(float).eps
+            if off.any():
+                t.value = np.where(off[:, None], t.value / norms[:, None], t.value)
     elif t.kind in ("distance", "ratio"):
         bad = np.flatnonzero(t.value <= 0)
         if bad.size:

@@ -91,6 +91,16 @@ class Localization:
         """The constraint system that was solved."""
         return self.assembly.system
 
+    @property
+    def measurements(self) -> Measurements | None:
+        """The measurements the constraints were built from."""
+        return self.assembly.measurements
+
+    @property
+    def displacement(self) -> DisplacementResult | None:
+        """The displacement builder's result."""
+        return self.assembly.displacement
+
 
 def build_system(problem: Problem, *, kinds: Sequence[str] | None = None, displacement: Mapping | None = None,
                  tetrahedral: Mapping | None = None, gravity: Mapping | None = None) -> Assembly:

@@ -4,17 +4,16 @@ from __future__ import annotations
 
 import json
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 
 import optloc._cli_methods as cli_methods
 from optloc.cli import main
 from optloc.exceptions import ConvergenceError, DivergenceWarning, OptlocError
 from optloc.io import load_problem
 
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 SOLVE_KEYS = {"estimates", "rmse", "unlocalizable_nodes", "method", "status", "iterations", "n_constraints",
               "residual_norm", "solve_time", "stop_reason"}
 
@@ -106,7 +105,7 @@ def test_method_locates_every_free_node(capsys, name, method, extra, atol):
 def test_method_names_and_counts_reach_the_document(capsys):
     _, doc, _ = run_json(capsys, "solve", PROBLEMS / "wu_gravity_20.json", "--method", "admm",
                          "--engine", "inprocess")
-    assert doc["method"] == "admm/inprocess"
+    assert doc["method"] == "admm:inprocess"
     _, doc, _ = run_json(capsys, "solve", PROBLEMS / "fang2020_fig4.json", "--method", "gradient")
     assert doc["method"] == "gradient" and doc["messages"] > 0 and doc["rounds"] >= doc["iterations"]
     _, doc, _ = run_json(capsys, "solve", PROBLEMS / "fang2020_fig4.json", "--method", "sequential")

@@ -6,7 +6,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 from numpy.testing import assert_allclose
 
-from optloc import (ConstraintBatch, ConstraintSystem, InputError, NotLocalizableError, Problem, SolverError,
+from optloc import (AnchoredSystem, ConstraintBatch, ConstraintSystem, InputError, NotLocalizableError, Problem, SolverError,
                     build_system, displacement_constraints, load_problem, random_network, simulate,
                     solve_closed_form)
 from optloc.exceptions import ConvergenceError
@@ -22,7 +22,7 @@ AGREE = 1e-6  # relative agreement with the closed form (max abs difference / ma
 def _bundled():
     for path in sorted(PROBLEMS.glob("*.json")):
         problem = load_problem(path)
-        _, _, system = build_system(problem)
+        system = build_system(problem).system
         yield pytest.param(system, problem.network, id=path.stem)
 
 
@@ -306,8 +306,10 @@ def test_errors(exact):
         formulate(system.anchored(a, pa), loss="huber", huber_threshold=-1.0)
     with pytest.raises(InputError, match="known: expected node indices"):
         formulate(system.anchored(a, pa), known={net.n + 5: (1, 2, 3)})
+    with pytest.raises(TypeError, match="anchored: expected an AnchoredSystem"):
+        formulate(system)
     with pytest.raises(TypeError, match="system: expected a ConstraintSystem"):
-        formulate(system.R.anchored(a, pa))
+        AnchoredSystem(system.R, a, pa)
 
 
 def test_infeasible_and_inaccurate_become_errors(exact):

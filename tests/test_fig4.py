@@ -1,13 +1,11 @@
 """fang2020-mixed-measurements Fig. 4 and eq. (43)."""
 
-from pathlib import Path
 
 import numpy as np
+from known_answers import PROBLEMS
 from numpy.testing import assert_allclose
 
 from optloc import load_problem, localize
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 # Derived by hand from the three printed constraints (see problems/make_problems.py):
 # free-part weights c1 = [-2/3, 0, 0], c2 = [5/2, -3/2, 0], c3 = [-7/8, 1, -1/2].

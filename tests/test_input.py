@@ -3,17 +3,27 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 
-from optloc import (CollocatedNodesError, ConstraintBatch, ConstraintError, InputError, MeasurementError,
-                    Measurements, Network, ProblemFileError, load_problem, save_problem, from_networkx,
-                    to_networkx, localize)
+from optloc import (
+    CollocatedNodesError,
+    ConstraintBatch,
+    ConstraintError,
+    InputError,
+    MeasurementError,
+    Measurements,
+    Network,
+    ProblemFileError,
+    from_networkx,
+    load_problem,
+    localize,
+    save_problem,
+    to_networkx,
+)
 from optloc.io import problem_from_dict, problem_to_dict
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 
 def base_doc():
@@ -174,9 +184,9 @@ def test_empty_batch_is_valid():
 
 @pytest.mark.parametrize("solver", ["closed_form", "gradient"])
 def test_anchor_positions_one_row_per_anchor(solver):
+    from optloc import ConstraintSystem
     from optloc.constraints import ConstraintBatch
     from optloc.distributed import gradient_descent
-    from optloc import ConstraintSystem
     from optloc.solvers import solve_closed_form
 
     system = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 3)

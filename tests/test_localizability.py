@@ -1,10 +1,10 @@
 """Localizability verdicts: bundled problems, anchors and edges removed, degenerate anchors, per-node reports."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 from numpy.testing import assert_allclose
 
 from optloc import (
@@ -14,15 +14,16 @@ from optloc import (
     Network,
     NotLocalizableError,
     build_system,
+    check_problem,
     displacement_constraints,
     load_problem,
     random_network,
     simulate,
     solve_closed_form,
 )
-from optloc.localizability import check_localizability, check_problem, localize_partial, rf_nullspace
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
+from optloc.linalg import rf_nullspace
+from optloc.localizability import check_localizability
+from optloc.solvers import localize_partial
 
 
 def _system(net, seed=1):
@@ -203,7 +204,7 @@ def test_bad_input_is_named():
     with pytest.raises(InputError, match="tests: expected names among"):
         check_localizability(s.anchored([0]), tests=["rank", "bogus"])
     with pytest.raises(InputError, match="tolerance"):
-        check_localizability(s.anchored([0]), tolerance=2.0)
+        check_localizability(s.anchored([0]), rank_tolerance=2.0)
     with pytest.raises(InputError, match="anchors: expected a mask of length 3"):
         check_localizability(s.anchored(np.ones(4, bool)))
     with pytest.raises(InputError, match="positions: expected shape"):
@@ -225,7 +226,7 @@ def test_problem_file_errors_propagate(tmp_path):
 
 def test_fig4_with_a_constraint_removed_is_not_localizable():
     prob = load_problem(PROBLEMS / "fang2020_fig4.json")
-    _, _, s = build_system(prob)
+    s = build_system(prob).system
     net = prob.network
     # dropping f3's constraint (the only one on f3) leaves exactly f3 free
     batches = [b.select(np.flatnonzero((b.nodes != net.index("f3")).all(axis=1))) for b in s.batches]

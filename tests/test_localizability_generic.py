@@ -1,16 +1,25 @@
 """Graph-only verdicts, the distributed check and the assumption checks."""
 
-from pathlib import Path
 
 import networkx as nx
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 
-from optloc import (ConstraintBatch, ConstraintSystem, InputError, OptlocWarning, build_system,
-                    displacement_constraints, load_problem, random_network, simulate)
+from optloc import (
+    ConstraintBatch,
+    ConstraintSystem,
+    InputError,
+    OptlocWarning,
+    build_system,
+    displacement_constraints,
+    load_problem,
+    random_network,
+    simulate,
+)
 from optloc.localizability import (
-    chen2022_problem1,
     check_localizability,
+    chen2022_problem1,
     degree_conditions,
     distributed_check,
     fang2020_assumption1,
@@ -19,8 +28,6 @@ from optloc.localizability import (
     generic_localizability,
 )
 from optloc.network import Network
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 
 # --------------------------------------------------------------- generic
@@ -46,7 +53,7 @@ def test_fig4_graph_is_not_generically_localizable():
     assert rep.unlocalizable_nodes == ["f1", "f2", "f3"] and rep.varying_nodes == []
     assert "generically not localizable by these constraints" in str(rep)
     # the concrete realization (constraints given directly) is localizable
-    _, _, s = build_system(prob)
+    s = build_system(prob).system
     assert check_localizability(s.anchored(net.anchors), tests=["rank"]).localizable
     # read undirected, every free node would also measure the free nodes that measure it (f1: five
     # neighbours, two constraints): a richer measurement graph, and generically localizable
@@ -78,7 +85,7 @@ def test_generic_bad_input():
 @pytest.mark.parametrize("name", ["fang2020_fig4", "fang2020_fig5", "random_mixed_100", "chen2022_fig2"])
 def test_distributed_agrees_with_centralized_on_bundled_problems(name):
     prob = load_problem(PROBLEMS / f"{name}.json")
-    _, _, s = build_system(prob)
+    s = build_system(prob).system
     net = prob.network
     d = distributed_check(s.anchored(net.anchors), seed=0)
     assert d.converged and d.localizable and all(d.decisions.values())
@@ -143,7 +150,7 @@ def test_assumption3_colinear_free_node():
 
 def test_chen2022_problem1_z_aware_nodes():
     prob = load_problem(PROBLEMS / "chen2022_fig2.json")
-    _, _, s = build_system(prob)
+    s = build_system(prob).system
     net = prob.network
     assert chen2022_problem1(net, s).passed
     blind = Network(net.positions, [(net.labels[i], net.labels[j]) for i, j in net.edges.tolist()],

@@ -1,17 +1,15 @@
 """The papers' rank conditions: fang2020 rigidity (rows (11), (12)), chen2022 R_A and K_A, wu NS-1/NS-2/H."""
 
-from pathlib import Path
 
 import networkx as nx
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 from numpy.testing import assert_allclose
 
 from optloc import ConstraintBatch, ConstraintSystem, build_system, load_problem
-from optloc.localizability.rigidity import ORDERED_TRIPLES, anchor_triangles, angle_rows, angle_weights, rigidity_matrix
 from optloc.constraints.tetrahedral import tetrahedral_blocks
 from optloc.localizability import (
-    K_A,
     check_localizability,
     ns2_test,
     rigidity_test,
@@ -19,8 +17,9 @@ from optloc.localizability import (
     two_reachable,
 )
 from optloc.localizability.reachability import gravity_graph, h_test
+from optloc.localizability.rigidity import ORDERED_TRIPLES, anchor_triangles, angle_rows, angle_weights, rigidity_matrix
+from optloc.localizability.theorems import K_A
 
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 K4 = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]  # a1..a4 mutual neighbours (Assumption 1)
 
 
@@ -60,7 +59,7 @@ def test_one_row_per_triangle_cannot_make_a_triangle_rigid():
 
 def test_lemma2_trivial_motions_and_affine_invariance_of_displacement_rows():
     prob = load_problem(PROBLEMS / "fang2020_fig4.json")
-    _, _, s = build_system(prob)
+    s = build_system(prob).system
     p = prob.network.positions
     r = rigidity_matrix(s, p, anchor_triangles(K4, range(4))).toarray()
     skew = np.array([[0, -1, 2], [1, 0, -3], [-2, 3, 0.0]])
@@ -75,7 +74,7 @@ def test_lemma2_trivial_motions_and_affine_invariance_of_displacement_rows():
 # --------------------------------------------------------------- Theorem 2 and Fig. 4 + a5
 def _fig4_system():
     prob = load_problem(PROBLEMS / "fang2020_fig4.json")
-    _, _, s = build_system(prob)
+    s = build_system(prob).system
     return prob.network, s
 
 

@@ -8,10 +8,10 @@ from hypothesis import strategies as st
 
 from optloc import (ConstraintSystem, IllConditionedWarning, NotLocalizableError, displacement_constraints,
                     random_network, simulate)
-from optloc.localizability import rf_nullspace
-from optloc.localizability._pivots import pivot_nullspace
+from optloc.linalg import rf_nullspace
+from optloc.linalg._pivots import pivot_nullspace
 from optloc.solvers import solve_closed_form
-from optloc.solvers.closed_form import RANK_RTOL
+from optloc.linalg.tolerances import RANK_RTOL
 
 
 def _system(n_free, degree, min_degree, seed, sensors="mixed"):
@@ -106,7 +106,7 @@ def test_ill_conditioned_but_nonsingular_is_solved_with_a_warning():
     assert sol.unlocalizable == []
     # the earlier threshold, 1e-10, called this direction null and refused node 3
     with pytest.raises(NotLocalizableError) as err, pytest.warns(IllConditionedWarning):
-        solve_closed_form(system.anchored([0, 2], pos), rtol=1e-10)
+        solve_closed_form(system.anchored([0, 2], pos), rank_tolerance=1e-10)
     assert err.value.nodes == [3]
     # without the weak row node 3 is not localizable at any threshold
     from optloc.constraints import ConstraintBatch

@@ -1,22 +1,29 @@
 """Angle-induced tetrahedral constraints (chen2022-angle-tetrahedra)."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from known_answers import PROBLEMS
 
-from optloc import (DegenerateNeighbourhoodError, InputError, MeasurementError, Measurements, Network,
-                    NotLocalizableError, ProblemFileError, load_problem, localize)
+from optloc import (
+    DegenerateNeighbourhoodError,
+    InputError,
+    MeasurementError,
+    Measurements,
+    Network,
+    NotLocalizableError,
+    ProblemFileError,
+    load_problem,
+    localize,
+)
 from optloc.constraints.tetrahedral import similar_tetrahedra, tetrahedral_blocks, tetrahedral_constraints
 from optloc.io import problem_from_dict
 from optloc.measurements import simulate
 from optloc.solvers.closed_form import solve_closed_form
 from optloc.system import ConstraintSystem
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 # ---------------------------------------------------------------- Example 1
 EX1_P = np.array([[3, 5, 8], [2.281, 5.678, 7.845], [2.199, 4.534, 7.580], [1.121, 11.170, -7.500]])

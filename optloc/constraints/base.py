@@ -5,6 +5,20 @@ A constraint touches ``k`` nodes with ``r x 3`` blocks ``W_j`` that sum to zero
 :class:`ConstraintBatch` so that assembly and evaluation are vectorized.
 Scalar-weight constraints (``W_j = w_j I_3``, every displacement constraint)
 store only the weights, which lets the system use ``M = K (x) I_3``.
+
+Provenance.  Each constraint of a batch may carry the global ids of the
+measurement records it was built from (see
+:meth:`optloc.measurements.Measurements.record_ids`) and, for a constraint
+given in a problem file, its position in that file's ``constraints`` list
+(``user_index``).  The records are stored CSR-style, ``records_ptr`` of
+shape ``(m + 1,)`` and ``records_idx`` (int64): constraint ``c`` was built
+from ``records_idx[records_ptr[c]:records_ptr[c + 1]]`` (increasing, no
+repeats).  Two flat arrays rather than a ``scipy.sparse`` matrix because a
+batch does not know how many records its measurements have (a matrix needs
+that width), because ``select`` and ``concatenate`` are then plain numpy
+gathers, and because the ids stay exact int64 (no float data array).
+:class:`~optloc.system.ConstraintSystem` stacks them into a sparse
+``(n_constraints, n_records)`` matrix once the width is known.
 """
 
 from __future__ import annotations
@@ -16,7 +30,8 @@ import numpy as np
 
 from ..exceptions import ConstraintError
 
-__all__ = ["ConstraintBatch", "LinearConstraint", "constraints_from_dicts", "ZERO_SUM_TOL"]
+__all__ = ["ConstraintBatch", "LinearConstraint", "constraints_from_dicts", "ZERO_SUM_TOL", "csr_rows",
+           "csr_take", "csr_concatenate"]
 
 #: Relative tolerance on ``|sum_j W_j|`` against ``max_j |W_j|``.
 ZERO_SUM_TOL = 1e-8
@@ -36,12 +51,18 @@ class LinearConstraint:
         Which builder made it and how (provenance).
     owner : int
         The node that built it (for distributed solvers); -1 if none.
+    records : tuple of int or None
+        Global ids of the measurement records it was built from (None: unknown).
+    user_index : int
+        Position in the problem file's ``constraints`` list; -1 for built ones.
     """
 
     nodes: tuple
     blocks: np.ndarray
     source: str = "user"
     owner: int = -1
+    records: tuple | None = None
+    user_index: int = -1
 
     def residual(self, positions: np.ndarray) -> np.ndarray:
         """``sum_j W_j p_j`` for ``positions`` of shape (n, 3)."""
@@ -63,6 +84,22 @@ class ConstraintBatch:
         Provenance, e.g. ``"relative_position/nullspace"``.
     owner : array_like of int, shape (m,), optional
         Node that built each constraint (-1: nobody, e.g. user-given).
+    records : tuple (records_ptr, records_idx) of numpy arrays, or list of m sequences of int, optional
+        Provenance: the global measurement-record ids each constraint was
+        built from (module docstring), either as a tuple of two CSR numpy
+        arrays (``ptr`` of shape ``(m + 1,)``, each row's ids increasing) or
+        a list of one id list per constraint (sorted and deduplicated here).  None (default): unknown,
+        e.g. a batch built by hand.
+    user_index : array_like of int, shape (m,), optional
+        Position of each constraint in the problem file's ``constraints``
+        list; -1 (default) for constraints built from measurements.
+
+    Attributes
+    ----------
+    records_ptr, records_idx : numpy.ndarray or None
+        The CSR provenance arrays (int64), None when unknown.
+    user_index : numpy.ndarray
+        ``(m,)`` int64.
 
     Examples
     --------
@@ -72,9 +109,13 @@ class ConstraintBatch:
     >>> p = np.array([[0.0, 0, 0], [1, 1, 1], [2, 2, 2]])
     >>> b.residuals(p).tolist()
     [[0.0, 0.0, 0.0]]
+    >>> b2 = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]], records=[[7, 3], [3]])
+    >>> b2.records_ptr.tolist(), b2.records_idx.tolist(), b2.records_of(0).tolist()
+    ([0, 2, 3], [3, 7, 3], [3, 7])
     """
 
-    def __init__(self, nodes, *, weights=None, blocks=None, source: str = "user", owner=None, check: bool = True):
+    def __init__(self, nodes, *, weights=None, blocks=None, source: str = "user", owner=None, check: bool = True,
+                 records=None, user_index=None):
         self.nodes = np.asarray(nodes, dtype=np.int64)
         if self.nodes.ndim != 2:
             raise ConstraintError(f"{source}: nodes must have shape (m, k), got {self.nodes.shape}")
@@ -93,6 +134,11 @@ class ConstraintBatch:
             raise ConstraintError(f"{source}: blocks must have shape ({m}, {k}, r, 3), got {self._blocks.shape}")
         self.source = source
         self.owner = np.full(m, -1, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64)
+        self.user_index = (np.full(m, -1, dtype=np.int64) if user_index is None
+                           else np.asarray(user_index, dtype=np.int64).reshape(-1))
+        if self.user_index.shape != (m,):
+            raise ConstraintError(f"{source}: user_index must have shape ({m},), got {self.user_index.shape}")
+        self.records_ptr, self.records_idx = _as_csr(records, m, source)
         if check:
             self.validate()
 
@@ -127,10 +173,30 @@ class ConstraintBatch:
     def __len__(self) -> int:
         return self.m
 
+    @property
+    def has_records(self) -> bool:
+        """True when the provenance (record ids) of the constraints is known."""
+        return self.records_ptr is not None
+
+    def records_of(self, c: int) -> np.ndarray:
+        """Global record ids constraint ``c`` was built from (empty when unknown).
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1]], weights=[[1.0, -1.0]], records=[[4, 2]])
+        >>> b.records_of(0).tolist()
+        [2, 4]
+        """
+        if self.records_ptr is None:
+            return np.empty(0, np.int64)
+        return self.records_idx[self.records_ptr[c] : self.records_ptr[c + 1]]
+
     def __iter__(self):
         blocks = self.blocks
         for c in range(self.m):
-            yield LinearConstraint(tuple(self.nodes[c].tolist()), blocks[c], self.source, int(self.owner[c]))
+            rec = None if self.records_ptr is None else tuple(self.records_of(c).tolist())
+            yield LinearConstraint(tuple(self.nodes[c].tolist()), blocks[c], self.source, int(self.owner[c]),
+                                   rec, int(self.user_index[c]))
 
     def __repr__(self) -> str:
         kind = "scalar" if self.is_scalar else f"r={self.r}"
@@ -166,6 +232,21 @@ class ConstraintBatch:
                 f"got a sum of {np.abs(total[bad[0]]).max():.3g}"
             )
 
+        if self.records_ptr is not None:
+            ptr, idx = self.records_ptr, self.records_idx
+            if ptr[0] != 0 or ptr[-1] != idx.size or (np.diff(ptr) < 0).any():
+                raise ConstraintError(f"{self.source}: records_ptr must start at 0, not decrease and end at "
+                                      f"len(records_idx) = {idx.size}")
+            if idx.size and idx.min() < 0:
+                raise ConstraintError(f"{self._where(_row_of(ptr, np.argmax(idx < 0)))}: negative record id")
+            same_row = np.ones(idx.size, bool)
+            starts = ptr[1:-1]
+            same_row[starts[starts < idx.size]] = False  # a row's first entry may be below the previous row's last
+            bad = np.flatnonzero(same_row[1:] & (np.diff(idx) <= 0))
+            if bad.size:
+                raise ConstraintError(f"{self._where(_row_of(ptr, bad[0] + 1))}: record ids must increase "
+                                      f"within a constraint")
+
     def _where(self, c: int) -> str:
         return f"constraint {int(c)} of {self.source!r} on nodes {self.nodes[c].tolist()}"
 
@@ -178,31 +259,56 @@ class ConstraintBatch:
         return np.einsum("mkrc,mkc->mr", self._blocks, p)
 
     def select(self, rows) -> ConstraintBatch:
-        """Sub-batch of the given constraint rows."""
+        """Sub-batch of the given constraint rows (indices or a boolean mask), provenance included.
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [2, -2]], records=[[5], [6, 8]])
+        >>> s = b.select([1])
+        >>> s.weights.tolist(), s.records_of(0).tolist()
+        ([[2.0, -2.0]], [6, 8])
+        """
         rows = np.asarray(rows)
+        if rows.dtype == bool:
+            rows = np.flatnonzero(rows)
+        rows = rows.astype(np.int64, copy=False).reshape(-1)
+        records = None if self.records_ptr is None else csr_take(self.records_ptr, self.records_idx, rows)
+        common = dict(source=self.source, owner=self.owner[rows], check=False, records=records,
+                      user_index=self.user_index[rows])
         if self.is_scalar:
-            return ConstraintBatch(self.nodes[rows], weights=self.weights[rows], source=self.source,
-                                   owner=self.owner[rows], check=False)
-        return ConstraintBatch(self.nodes[rows], blocks=self._blocks[rows], source=self.source,
-                               owner=self.owner[rows], check=False)
+            return ConstraintBatch(self.nodes[rows], weights=self.weights[rows], **common)
+        return ConstraintBatch(self.nodes[rows], blocks=self._blocks[rows], **common)
 
     @classmethod
     def concatenate(cls, batches: Sequence[ConstraintBatch]) -> list[ConstraintBatch]:
-        """Merge batches of equal shape and kind; returns the merged list."""
+        """Merge batches of equal shape and kind; returns the merged list.
+
+        Batches with known provenance are not merged with batches without
+        (their records stay known); the records and ``user_index`` follow
+        their constraints.
+
+        Examples
+        --------
+        >>> a = ConstraintBatch([[0, 1]], weights=[[1.0, -1]], records=[[0]])
+        >>> b = ConstraintBatch([[1, 2]], weights=[[1.0, -1]], records=[[1, 2]])
+        >>> (m,) = ConstraintBatch.concatenate([a, b])
+        >>> m.m, m.records_ptr.tolist(), m.records_idx.tolist()
+        (2, [0, 1, 3], [0, 1, 2])
+        """
         groups: dict = {}
         for b in batches:
             if b.m:
-                groups.setdefault((b.source, b.k, b.r, b.is_scalar), []).append(b)
+                groups.setdefault((b.source, b.k, b.r, b.is_scalar, b.has_records), []).append(b)
         out = []
-        for (source, _, _, scalar), bs in groups.items():
+        for (source, _, _, scalar, known), bs in groups.items():
             nodes = np.concatenate([b.nodes for b in bs])
-            owner = np.concatenate([b.owner for b in bs])
+            common = dict(source=source, owner=np.concatenate([b.owner for b in bs]), check=False,
+                          user_index=np.concatenate([b.user_index for b in bs]),
+                          records=csr_concatenate([(b.records_ptr, b.records_idx) for b in bs]) if known else None)
             if scalar:
-                out.append(cls(nodes, weights=np.concatenate([b.weights for b in bs]), source=source,
-                               owner=owner, check=False))
+                out.append(cls(nodes, weights=np.concatenate([b.weights for b in bs]), **common))
             else:
-                out.append(cls(nodes, blocks=np.concatenate([b._blocks for b in bs]), source=source,
-                               owner=owner, check=False))
+                out.append(cls(nodes, blocks=np.concatenate([b._blocks for b in bs]), **common))
         return out
 
 
@@ -210,7 +316,16 @@ def constraints_from_dicts(items: Sequence[Mapping], index, *, where: str = "con
     """Batches from file-style ``{"nodes": [...], "weights": [...]}`` entries.
 
     ``weights`` holds either one scalar per node (``sum_j w_j p_j = 0``) or one
-    ``r x 3`` block per node.  ``index`` maps a label to a node index.
+    ``r x 3`` block per node.  ``index`` maps a label to a node index.  Each
+    constraint's ``user_index`` is its position in ``items`` and its
+    provenance is known and empty (no measurement record built it).
+
+    Examples
+    --------
+    >>> bs = constraints_from_dicts([{"nodes": [0, 1], "weights": [1, -1]},
+    ...                              {"nodes": [1, 2], "weights": [2, -2]}], int)
+    >>> bs[0].user_index.tolist(), bs[0].records_ptr.tolist()
+    ([0, 1], [0, 0, 0])
     """
     batches = []
     for c, item in enumerate(items):
@@ -232,11 +347,106 @@ def constraints_from_dicts(items: Sequence[Mapping], index, *, where: str = "con
         owner = item.get("owner")
         own = [index(owner)] if owner is not None else None
         src = str(item.get("source", "user"))
+        prov = dict(source=src, owner=own, records=(_EMPTY_PTR1, _EMPTY_IDX), user_index=[c])
         try:
             if w.ndim == 1:
-                batches.append(ConstraintBatch([nodes], weights=[w], source=src, owner=own))
+                batches.append(ConstraintBatch([nodes], weights=[w], **prov))
             else:
-                batches.append(ConstraintBatch([nodes], blocks=[w], source=src, owner=own))
+                batches.append(ConstraintBatch([nodes], blocks=[w], **prov))
         except ConstraintError as exc:
             raise ConstraintError(f"{at}: {exc}") from None
     return ConstraintBatch.concatenate(batches)
+
+
+_EMPTY_PTR1 = np.zeros(2, np.int64)
+_EMPTY_IDX = np.empty(0, np.int64)
+
+
+def _row_of(ptr: np.ndarray, pos: int) -> int:
+    """Row of the CSR entry at ``pos``."""
+    return int(np.searchsorted(ptr, pos, side="right") - 1)
+
+
+def _as_csr(records, m: int, source: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(ptr, idx)`` int64 arrays from the ``records`` argument of :class:`ConstraintBatch`."""
+    if records is None:
+        return None, None
+    if isinstance(records, tuple) and len(records) == 2 and isinstance(records[0], np.ndarray):
+        ptr = np.asarray(records[0], dtype=np.int64)
+        idx = np.asarray(records[1], dtype=np.int64).reshape(-1)
+    else:
+        rows = list(records)
+        if len(rows) != m:
+            raise ConstraintError(f"{source}: records must give one list of record ids per constraint ({m}), "
+                                  f"got {len(rows)}")
+        ids = [np.unique(np.asarray(r, dtype=np.int64).reshape(-1)) for r in rows]
+        ptr = np.concatenate([[0], np.cumsum([a.size for a in ids])]).astype(np.int64)
+        idx = np.concatenate(ids).astype(np.int64) if ids else np.empty(0, np.int64)
+    if ptr.shape != (m + 1,) or ptr[0] != 0 or ptr[-1] != idx.size:
+        raise ConstraintError(f"{source}: records_ptr must have shape ({m + 1},), start at 0 and end at "
+                              f"len(records_idx) = {idx.size}")
+    return ptr, idx
+
+
+def csr_rows(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CSR ``(ptr, idx)`` of the distinct non-negative entries of each row of ``ids`` (-1 pads).
+
+    Parameters
+    ----------
+    ids : array_like of int, shape (m, w)
+        Record ids per row, in any order, repeats allowed; negative entries
+        are ignored.
+
+    Returns
+    -------
+    ptr : numpy.ndarray
+        ``(m + 1,)`` int64.
+    idx : numpy.ndarray
+        Each row's distinct ids, increasing.
+
+    Examples
+    --------
+    >>> ptr, idx = csr_rows(np.array([[3, -1, 1, 3], [-1, -1, -1, -1]]))
+    >>> ptr.tolist(), idx.tolist()
+    ([0, 2, 2], [1, 3])
+    """
+    x = np.sort(np.asarray(ids, dtype=np.int64).reshape(len(ids), -1), axis=1)
+    keep = x >= 0
+    keep[:, 1:] &= x[:, 1:] != x[:, :-1]
+    ptr = np.zeros(len(x) + 1, np.int64)
+    np.cumsum(keep.sum(axis=1), out=ptr[1:])
+    return ptr, x[keep]
+
+
+def csr_take(ptr: np.ndarray, idx: np.ndarray, rows) -> tuple[np.ndarray, np.ndarray]:
+    """The CSR rows ``rows`` (in that order, repeats allowed) of ``(ptr, idx)``.
+
+    Examples
+    --------
+    >>> p, i = csr_take(np.array([0, 2, 3]), np.array([5, 7, 9]), [1, 0, 1])
+    >>> p.tolist(), i.tolist()
+    ([0, 1, 3, 4], [9, 5, 7, 9])
+    """
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    start = ptr[rows]
+    length = ptr[rows + 1] - start
+    new_ptr = np.zeros(rows.size + 1, np.int64)
+    np.cumsum(length, out=new_ptr[1:])
+    pos = np.repeat(start - new_ptr[:-1], length) + np.arange(new_ptr[-1], dtype=np.int64)
+    return new_ptr, idx[pos]
+
+
+def csr_concatenate(parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack CSR ``(ptr, idx)`` pairs row-wise.
+
+    Examples
+    --------
+    >>> p, i = csr_concatenate([(np.array([0, 1]), np.array([4])), (np.array([0, 0, 2]), np.array([1, 2]))])
+    >>> p.tolist(), i.tolist()
+    ([0, 1, 1, 3], [4, 1, 2])
+    """
+    if not parts:
+        return np.zeros(1, np.int64), np.empty(0, np.int64)
+    shifts = np.cumsum([0] + [int(p[-1]) for p, _ in parts[:-1]])
+    ptr = np.concatenate([[0]] + [p[1:] + s for (p, _), s in zip(parts, shifts)]).astype(np.int64)
+    return ptr, np.concatenate([i for _, i in parts]).astype(np.int64)

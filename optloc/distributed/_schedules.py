@@ -1,4 +1,4 @@
-"""Spectral bounds, the node-by-node gradient, and convergence checks of sampling schedules.
+"""The node-by-node gradient and convergence checks of sampling schedules.
 
 The gradient laws of fang2020-mixed-measurements (46)-(49) and
 chen2022-angle-tetrahedra (32)-(44) all move the free estimates along
@@ -6,92 +6,30 @@ chen2022-angle-tetrahedra (32)-(44) all move the free estimates along
 ``I - k h_i M_ff`` (sampled and aperiodic laws) or of ``2 x 2`` block
 companion matrices (partial communication), so convergence is decided by a
 spectral radius over one period of the schedule.  This module computes those
-radii exactly, independently of the papers' sufficient conditions (Lemma 5,
+radii exactly (from the :class:`~optloc.distributed.spectral.SpectralBounds`
+of ``M_ff``), independently of the papers' sufficient conditions (Lemma 5,
 Theorem 5, Theorem 6 of chen2022), which are checked separately and are not
 sufficient (see ``tests/test_laws.py``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import warnings
 
 import numpy as np
-import scipy.linalg as la
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
 
-from .._utils.checks import as_float_array, check_finite, matrix_norm1
-from ..exceptions import DivergenceWarning, IllConditionedWarning, InputError, NotLocalizableError
+from .._utils.checks import as_float_array, check_finite, positive
+from ..exceptions import DivergenceWarning, IllConditionedWarning, InputError
+from ..system import AnchoredSystem
+from .spectral import SpectralBounds
 
-__all__ = ["SpectralBounds", "spectral_bounds", "checked_bounds", "LocalGradient", "cycle_contraction",
-           "pattern_from_instants", "lemma5_conditions", "check_step", "check_schedule", "refuse_divergent",
-           "positive", "intervals_array", "initial_free", "full_positions", "DENSE_EIG_LIMIT", "STEP_WARN_FRACTION"]
+__all__ = ["LocalGradient", "cycle_contraction", "pattern_from_instants", "lemma5_conditions", "check_step",
+           "check_schedule", "refuse_divergent", "intervals_array", "initial_free", "STEP_WARN_FRACTION"]
 
-#: Up to this order every eigenvalue of ``M_ff`` is computed (dense); above it
-#: only the extreme ones (Lanczos), and schedule checks bound the whole interval.
-DENSE_EIG_LIMIT = 1500
-#: Relative widening of Lanczos estimates so that the interval contains the spectrum.
-LANCZOS_MARGIN = 1e-6
 #: A step ``h`` with ``h * lambda_max > 2 * STEP_WARN_FRACTION`` is legal but
 #: converges slowly (the top mode contracts by less than 2 %): warn.
 STEP_WARN_FRACTION = 0.99
-
-
-@dataclass(frozen=True)
-class SpectralBounds:
-    """Extreme eigenvalues of a symmetric positive definite matrix.
-
-    Attributes
-    ----------
-    lam_min, lam_max : float
-        Smallest and largest eigenvalue (widened by :data:`LANCZOS_MARGIN`
-        when they come from Lanczos).
-    norm_inf : float
-        ``||A||_inf`` (largest absolute row sum).
-    eigenvalues : numpy.ndarray or None
-        All eigenvalues when the matrix is small enough to afford them.
-    """
-
-    lam_min: float
-    lam_max: float
-    norm_inf: float
-    eigenvalues: np.ndarray | None = None
-
-    @property
-    def condition(self) -> float:
-        """``lam_max / lam_min``."""
-        return self.lam_max / self.lam_min if self.lam_min > 0 else np.inf
-
-    def spectrum_points(self) -> np.ndarray:
-        """The eigenvalues, or the interval end points when they are unknown."""
-        if self.eigenvalues is not None:
-            return self.eigenvalues
-        return np.array([self.lam_min, self.lam_max])
-
-
-def spectral_bounds(a: sp.spmatrix, *, dense_limit: int = DENSE_EIG_LIMIT) -> SpectralBounds:
-    """Extreme eigenvalues of the SPD matrix ``a`` (all of them when small).
-
-    Examples
-    --------
-    >>> b = spectral_bounds(sp.diags([1.0, 2.0, 4.0]))
-    >>> float(b.lam_min), float(b.lam_max), b.condition
-    (1.0, 4.0, 4.0)
-    """
-    a = sp.csc_matrix(a)
-    n = a.shape[0]
-    norm_inf = float(abs(a).sum(axis=1).max()) if a.nnz else 0.0
-    if n <= dense_limit:
-        w = la.eigvalsh(a.toarray())  # small by the branch condition
-        return SpectralBounds(float(w[0]), float(w[-1]), norm_inf, w)
-    v0 = np.random.default_rng(0).standard_normal(n)  # fixed: reproducible checks
-    lam_max = float(spla.eigsh(a, k=1, which="LA", tol=1e-8, v0=v0, return_eigenvectors=False)[0])
-    lu = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    inv = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
-    mu = float(spla.eigsh(inv, k=1, which="LA", tol=1e-8, v0=v0, return_eigenvectors=False)[0])
-    return SpectralBounds((1.0 - LANCZOS_MARGIN) / mu, (1.0 + LANCZOS_MARGIN) * lam_max, norm_inf)
 
 
 class LocalGradient:
@@ -103,9 +41,25 @@ class LocalGradient:
     ``R_f^T (R_f p_f + R_a p_a)``.  Scalar constraints use the ``m x n``
     weight matrix (three right-hand sides), block constraints the rows of
     ``G``.  Nothing ``n x n`` is formed.
+
+    Parameters
+    ----------
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
+    >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+    >>> g = LocalGradient(ConstraintSystem([b], 3).anchored([0, 2], [[0, 0, 0], [2, 2, 2]]))
+    >>> g(np.zeros((1, 3))).tolist()   # M_ff x + M_fa p_a = 4 x - 2 (p_0 + p_2)
+    [[-4.0, -4.0, -4.0]]
     """
 
-    def __init__(self, system, free: np.ndarray, anchors: np.ndarray, anchor_positions: np.ndarray) -> None:
+    def __init__(self, anchored: AnchoredSystem) -> None:
+        system, free, anchors = anchored.system, anchored.free, anchored.anchors
+        anchor_positions = anchored.require_positions("LocalGradient")
         c = system.C.tocsc()
         self.cf = c[:, free].tocsr()
         self.cf_t = self.cf.T.tocsr()
@@ -183,7 +137,7 @@ def cycle_contraction(steps: np.ndarray, bounds: SpectralBounds) -> float:
     return float(np.max(np.prod(np.abs(1.0 - np.outer(cand, steps)), axis=1)))
 
 
-def pattern_from_instants(offsets, period: float) -> np.ndarray:
+def pattern_from_instants(offsets: ArrayLike, period: float) -> np.ndarray:
     """Intervals of the instants ``{i * period + o : o in offsets}``, one period long.
 
     chen2022 section VI samples at ``3 i T`` and ``(3 i + 2) T``: offsets
@@ -200,32 +154,6 @@ def pattern_from_instants(offsets, period: float) -> np.ndarray:
     return np.diff(np.concatenate([off, [off[0] + period]]))
 
 
-def checked_bounds(system, part, anchor_positions, bounds: SpectralBounds | None = None,
-                   rtol: float = 1e-10) -> SpectralBounds:
-    """Spectral bounds of ``M_ff``; a singular ``M_ff`` raises ``NotLocalizableError``.
-
-    The error comes from the closed form's singularity test, which names the
-    free nodes the null space moves; ``bounds`` (from an earlier call) skips
-    the computation.
-    """
-    if bounds is not None:
-        if not isinstance(bounds, SpectralBounds):
-            raise TypeError(f"bounds: expected SpectralBounds, got {type(bounds).__name__}")
-        return bounds
-    from ..solvers.closed_form import solve_closed_form  # the reference singularity test
-
-    a = part.K_ff if part.K_ff is not None else part.M_ff  # M_ff = K_ff (x) I_3: same spectrum, 1/3 the order
-    scale = matrix_norm1(a)
-    try:
-        out = spectral_bounds(a)
-    except RuntimeError:  # a singular factorization on the Lanczos path
-        out = None
-    if out is None or out.lam_min <= rtol * scale:
-        solve_closed_form(system.anchored(part.anchors, anchor_positions))  # raises, naming the nodes
-        raise NotLocalizableError(f"M_ff is numerically singular (lambda_min <= {rtol:g} * ||M_ff||_1)")
-    return out
-
-
 def lemma5_conditions(bounds: SpectralBounds, intervals: np.ndarray, gain: float,
                       delta0: float | None) -> dict:
     """chen2022 Lemma 5 / Theorem 5: ``rho(I - k Delta_0 L) < 1`` and ``||k Delta~_k L||_inf <= 1``."""
@@ -235,18 +163,7 @@ def lemma5_conditions(bounds: SpectralBounds, intervals: np.ndarray, gain: float
     return {"delta0": d0, "rho_delta0": rho0, "norm_inf": ninf, "holds": bool(rho0 < 1 and ninf <= 1)}
 
 
-def positive(value, name: str) -> float:
-    """``float(value)``, which must be finite and positive (else ``InputError`` naming ``name``)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a positive number, got {value!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise InputError(f"{name}: expected a positive number, got {value!r}")
-    return v
-
-
-def intervals_array(intervals) -> np.ndarray:
+def intervals_array(intervals: ArrayLike) -> np.ndarray:
     """Sampling intervals as a positive float vector."""
     d = as_float_array(intervals, "intervals").ravel()
     if d.size == 0 or not np.isfinite(d).all() or (d <= 0).any():
@@ -254,7 +171,7 @@ def intervals_array(intervals) -> np.ndarray:
     return d
 
 
-def initial_free(initial, n: int, free: np.ndarray) -> np.ndarray:
+def initial_free(initial: ArrayLike | None, n: int, free: np.ndarray) -> np.ndarray:
     """``(n_f, 3)`` initial free estimates from ``(n, 3)``, ``(n_f, 3)`` or None (zeros)."""
     nf = free.size
     x0 = np.zeros((nf, 3)) if initial is None else as_float_array(initial, "initial", (-1, 3))
@@ -264,14 +181,6 @@ def initial_free(initial, n: int, free: np.ndarray) -> np.ndarray:
         raise InputError(f"initial: expected shape ({n}, 3) or ({nf}, 3), got {x0.shape}")
     check_finite(x0, "initial")
     return np.array(x0, float)
-
-
-def full_positions(n, part, pa, x) -> np.ndarray:
-    """``(n, 3)`` positions from anchor positions and a free estimate."""
-    p = np.empty((n, 3))
-    p[part.anchors] = pa
-    p[part.free] = x
-    return p
 
 
 def check_step(a: float, b: SpectralBounds, force: bool, what: str) -> None:

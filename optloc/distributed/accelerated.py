@@ -34,15 +34,19 @@ class detects and reports (``ConvergenceError``); below ``a`` it only slows.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg as la
+from numpy.typing import ArrayLike
 
 from .._utils.checks import as_seed_rng
 from ..exceptions import InputError
-from ..system import ConstraintSystem
-from .base import Cost, IterativeMethod, NeighbourStructure, check_localizable
+from ..solvers.closed_form import solve_closed_form
+from ..solvers.result import Solution
+from ..system import AnchoredSystem
+from .base import Cost, IterativeMethod, NeighbourStructure
 
 __all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev"]
 
@@ -59,9 +63,10 @@ class SpectralEstimate(NamedTuple):
     cost: Cost          #: messages and rounds spent
 
 
-def _operator(system: ConstraintSystem, part):
-    """``x -> M_ff x`` on ``(n_f, 3)`` arrays and ``c = M_fa p_a``, plus the Gershgorin bound."""
-    if system.is_scalar:
+def _operator(anchored: AnchoredSystem) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
+    """``x -> M_ff x`` on ``(n_f, 3)`` arrays, and the Gershgorin bound of ``M_ff``."""
+    part = anchored.partition
+    if anchored.system.is_scalar:
         k = part.K_ff.tocsr()
         gersh = float(abs(k).sum(axis=1).max()) if k.shape[0] else 0.0
         return (lambda x: k @ x), gersh
@@ -110,15 +115,16 @@ def modified_chebyshev(mu: np.ndarray, *, rtol: float = 1e-13) -> tuple[np.ndarr
     return np.array(alpha), np.array(beta)
 
 
-def neighbour_spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: int = 8, max_steps: int = 8,
-                    stable: float = 0.05, margin_low: float = 0.0, margin_high: float = 0.0,
-                    seed=0, edges=None) -> SpectralEstimate:
+def neighbour_spectral_bounds(anchored: AnchoredSystem, *, min_steps: int = 8, max_steps: int = 8,
+                              stable: float = 0.05, margin_low: float = 0.0, margin_high: float = 0.0,
+                              seed: int | np.random.Generator | None = 0,
+                              edges: ArrayLike | None = None) -> SpectralEstimate:
     """Neighbour-only spectral interval of ``M_ff`` (see module docstring).
 
     Parameters
     ----------
-    system, anchors
-        The system and its anchor set.
+    anchored : AnchoredSystem
+        The constraints and anchors (positions are not read).
     min_steps, max_steps : int
         First and largest number of moment steps (doubling in between).
     stable : float
@@ -137,14 +143,15 @@ def neighbour_spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: i
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
     >>> est = neighbour_spectral_bounds(ConstraintSystem([b], 4).anchored([0, 3]), min_steps=4)
     >>> round(est.theta_min, 6), round(est.theta_max, 6)   # K_ff = [[5, -4], [-4, 5]]
     (1.0, 9.0)
     """
-    part = system.partition(anchors)
-    structure = NeighbourStructure(system.anchored(part.anchors), edges=edges)
-    op, gersh = _operator(system, part)
+    part = anchored.partition
+    structure = NeighbourStructure(anchored, edges=edges)
+    op, gersh = _operator(anchored)
     if not part.free.size or gersh <= 0:
         raise InputError("neighbour_spectral_bounds: M_ff is empty or zero; nothing to estimate")
     per, red = structure.product_cost(), structure.reduction_cost()
@@ -182,17 +189,23 @@ def neighbour_spectral_bounds(system: ConstraintSystem, anchors, *, min_steps: i
 
 
 class Chebyshev(IterativeMethod):
-    """Chebyshev semi-iteration on ``M_ff x = -M_fa p_a``; use :func:`solve_chebyshev`."""
+    """Chebyshev semi-iteration on ``M_ff x = -M_fa p_a``; use :func:`solve_chebyshev`.
+
+    ``bounds``, ``adaptive``, ``seed`` as there, ``cycle_min`` the shortest
+    cycle; the rest are :class:`~optloc.distributed.base.IterativeMethod`'s.
+    """
 
     method = "chebyshev"
 
-    def __init__(self, system: ConstraintSystem, anchors, anchor_positions, *, bounds=None, adaptive: bool = True,
-                 seed=0, cycle_min: int = 50, **options) -> None:
-        super().__init__(system, anchors, anchor_positions, **options)
-        self.op, gersh = _operator(system, self.part)
-        self.c = -(self.part.K_fa @ self.pa if system.is_scalar else (self.part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
+    def __init__(self, anchored: AnchoredSystem, *, bounds: tuple[float, float] | None = None,
+                 adaptive: bool = True, seed: int | np.random.Generator | None = 0, cycle_min: int = 50,
+                 **options: Any) -> None:
+        super().__init__(anchored, **options)
+        self.op, gersh = _operator(anchored)
+        part = self.part
+        self.c = -(part.K_fa @ self.pa if anchored.system.is_scalar else (part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
         if bounds is None:
-            est = neighbour_spectral_bounds(system.anchored(self.part.anchors), seed=seed)
+            est = neighbour_spectral_bounds(anchored, seed=seed)
             self.estimate_cost = est.cost
             # a Ritz value outside (0, b_G) means the moments lost accuracy: take the
             # resolution of an s-step polynomial instead; adaptation corrects either
@@ -254,16 +267,16 @@ class Chebyshev(IterativeMethod):
         return self.x
 
 
-def solve_chebyshev(system: ConstraintSystem, anchors, anchor_positions, *, bounds=None, adaptive: bool = True,
-                    tolerance: float = 1e-10, max_iterations: int = 1_000_000, check: bool = True,
-                    initial=None, seed=0, **options):
+def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | None = None,
+                    adaptive: bool = True, tolerance: float = 1e-10, max_iterations: int = 1_000_000,
+                    check: bool = False, initial: ArrayLike | None = None,
+                    seed: int | np.random.Generator | None = 0, **options: Any) -> Solution:
     """Locate the free nodes by neighbour-only Chebyshev semi-iteration.
 
     Parameters
     ----------
-    system : ConstraintSystem
-    anchors, anchor_positions
-        As in :func:`~optloc.solvers.solve_closed_form`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     bounds : (float, float), optional
         Spectral interval ``(a, b)`` of ``M_ff``.  Default: ``b`` the
         Gershgorin bound, ``a`` the smallest Ritz value of 8 neighbour-only
@@ -277,8 +290,13 @@ def solve_chebyshev(system: ConstraintSystem, anchors, anchor_positions, *, boun
         On the relative residual ``||M_ff x + M_fa p_a|| / ||M_fa p_a||``.
     max_iterations : int
     check : bool
-        Refuse a non-localizable system first (the closed form's verdict).
+        Refuse a non-localizable system first by the closed form's verdict
+        (a centralized factorization, so off by default: the method itself
+        is neighbour-only).  Without it a system that is not localizable is
+        not detected in advance; the free nodes it leaves undetermined stay
+        where the iteration left them.
     initial : array_like, optional
+        ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     seed : None, int or Generator
         Start vector of the spectral estimate.
     **options
@@ -306,14 +324,16 @@ def solve_chebyshev(system: ConstraintSystem, anchors, anchor_positions, *, boun
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
     >>> sol = solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 3], [[0, 0, 0], [3, 6, 9]]))
     >>> sol.status, np.round(sol.positions[1:3], 8).tolist()
     ('optimal', [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
     """
     if check:
-        check_localizable(system.anchored(anchors, anchor_positions))
-    method = Chebyshev(system.anchored(anchors, anchor_positions), bounds=bounds, adaptive=adaptive, seed=seed, tolerance=tolerance, max_iterations=max_iterations, **options)
+        solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
+    method = Chebyshev(anchored, bounds=bounds, adaptive=adaptive, seed=seed, tolerance=tolerance,
+                       max_iterations=max_iterations, **options)
     sol = method.solve(initial)
     sol.info["bounds"] = (method.a, method.b)
     return sol

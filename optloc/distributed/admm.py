@@ -25,14 +25,21 @@ fixed point is the minimizer of ``J``, the closed form.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from ..exceptions import InputError
-from ..system import ConstraintSystem
-from .base import Cost, IterativeMethod, check_localizable
+from ..solvers.closed_form import solve_closed_form
+from ..solvers.result import Solution
+from ..system import AnchoredSystem
+from .base import Cost, IterativeMethod
+from .blocks import ConstraintBlock
 
-__all__ = ["ADMM", "solve_admm", "RHO_SCALE"]
+__all__ = ["ADMM", "solve_admm", "default_rho", "RHO_SCALE"]
 
 #: Default penalty: ``rho = RHO_SCALE * median_c ||A_c||_F^2 / k_c``, the mean
 #: squared block norm of a constraint, which makes ADMM invariant to scaling
@@ -41,70 +48,23 @@ __all__ = ["ADMM", "solve_admm", "RHO_SCALE"]
 RHO_SCALE = 0.3
 
 
-class _Batch:
-    """Per-batch constants: free slots, anchor data, blocks with anchor columns zeroed."""
-
-    def __init__(self, batch, free_index: np.ndarray, pa_full: np.ndarray) -> None:
-        self.nodes = batch.nodes
-        self.fi = free_index[batch.nodes]  # (m, k), -1 for anchors
-        self.free = self.fi >= 0
-        self.scalar = batch.is_scalar
-        if self.scalar:
-            w = batch.weights
-            self.b = np.einsum("mk,mkc->mc", np.where(self.free, 0.0, w), pa_full[batch.nodes])
-            self.w = np.where(self.free, w, 0.0)
-            self.ww = np.sum(self.w**2, axis=1)
-        else:
-            blk = batch.blocks
-            anc = np.where(self.free[:, :, None, None], 0.0, blk)
-            self.b = np.einsum("mkrc,mkc->mr", anc, pa_full[batch.nodes])
-            self.a = np.where(self.free[:, :, None, None], blk, 0.0)
-            self.aat = np.einsum("mkrc,mksc->mrs", self.a, self.a)
-        self.atb = self._at(self.b)  # (m, k, 3)
-
-    def _at(self, y: np.ndarray) -> np.ndarray:
-        if self.scalar:
-            return self.w[:, :, None] * y[:, None, :]
-        return np.einsum("mkrc,mr->mkc", self.a, y)
-
-    def _apply(self, z: np.ndarray) -> np.ndarray:
-        if self.scalar:
-            return np.einsum("mk,mkc->mc", self.w, z)
-        return np.einsum("mkrc,mkc->mr", self.a, z)
-
-    def factor(self, rho: float) -> None:
-        if self.scalar:
-            self.sinv = 1.0 / (0.5 * rho + self.ww)
-        else:
-            r = self.aat.shape[1]
-            self.sinv = np.linalg.inv(self.aat + 0.5 * rho * np.eye(r))  # batch of r x r (r <= 6)
-
-    def prox(self, v: np.ndarray, rho: float) -> np.ndarray:
-        q = rho * v - 2.0 * self.atb
-        aq = self._apply(q)
-        y = aq * self.sinv[:, None] if self.scalar else np.einsum("mrs,ms->mr", self.sinv, aq)
-        return (q - self._at(y)) / rho
-
-    def scale(self) -> float:
-        sq = self.ww if self.scalar else np.einsum("mrs->m", self.aat) / 3.0
-        return sq / np.maximum(self.free.sum(axis=1), 1)
-
-
 class ADMM(IterativeMethod):
     """Consensus ADMM (see module docstring); use :func:`solve_admm`.
 
     Extra parameters: ``rho`` (None: the default above), ``adaptive``
     (residual balancing, Boyd (3.13): multiply ``rho`` by ``tau`` when the
     primal residual exceeds ``mu`` times the dual one, divide in the opposite
-    case, during the first ``adapt_iterations`` iterations), ``atol``.
+    case, during the first ``adapt_iterations`` iterations), ``atol``; the
+    rest are :class:`~optloc.distributed.base.IterativeMethod`'s.
     """
 
     method = "admm"
 
-    def __init__(self, system: ConstraintSystem, anchors, anchor_positions, *, rho: float | None = None,
-                 adaptive: bool = False, mu: float = 10.0, tau: float = 2.0, adapt_iterations: int = 1000,
-                 atol: float = 0.0, **options) -> None:
-        super().__init__(system, anchors, anchor_positions, **options)
+    def __init__(self, anchored: AnchoredSystem, *, rho: float | None = None, adaptive: bool = False,
+                 mu: float = 10.0, tau: float = 2.0, adapt_iterations: int = 1000, atol: float = 0.0,
+                 **options: Any) -> None:
+        super().__init__(anchored, **options)
+        system = anchored.system
         if rho is not None and not rho > 0:
             raise InputError(f"rho: expected a positive penalty, got {rho}")
         if not (mu > 1 and tau > 1):
@@ -115,24 +75,24 @@ class ADMM(IterativeMethod):
         fidx[self.part.free] = np.arange(self.part.free.size)
         pa_full = np.zeros((system.n, 3))
         pa_full[self.part.anchors] = self.pa
-        self.batches = [_Batch(b, fidx, pa_full) for b in system.batches]
+        self.blocks = [ConstraintBlock(b, fidx, pa_full) for b in system.batches]
         # one flat array of (constraint, member) slots; anchor slots point at a zero row
         nf = self.part.free.size
-        fi = np.concatenate([bt.fi.ravel() for bt in self.batches]) if self.batches else np.zeros(0, int)
+        fi = np.concatenate([bt.fi.ravel() for bt in self.blocks]) if self.blocks else np.zeros(0, int)
         self.slot_free = fi >= 0
         self.slots = np.where(self.slot_free, fi, nf)
-        self.bounds = np.cumsum([0] + [bt.fi.size for bt in self.batches])
+        self.bounds = np.cumsum([0] + [bt.fi.size for bt in self.blocks])
         cols = np.flatnonzero(self.slot_free)
         self.gather = sp.csr_matrix((np.ones(cols.size), (fi[cols], cols)), shape=(nf, fi.size))
         self.copies = np.asarray(self.gather.sum(axis=1)).ravel()
-        self.rho = default_rho(self.batches) if rho is None else float(rho)
+        self.rho = default_rho(self.blocks) if rho is None else float(rho)
 
     def step_cost(self) -> Cost:
         return self.structure.owner_exchange_cost()
 
     def start(self, x0: np.ndarray) -> None:
         self.x = x0
-        for bt in self.batches:
+        for bt in self.blocks:
             bt.factor(self.rho)
         self.u = np.zeros((self.slots.size, 3))
         self.z = np.zeros_like(self.u)
@@ -143,7 +103,7 @@ class ADMM(IterativeMethod):
 
     def step(self) -> float:
         v = self._at_slots(self.x) - self.u
-        for bt, lo, hi in zip(self.batches, self.bounds[:-1], self.bounds[1:]):
+        for bt, lo, hi in zip(self.blocks, self.bounds[:-1], self.bounds[1:]):
             self.z[lo:hi] = bt.prox(v[lo:hi].reshape(bt.fi.shape + (3,)), self.rho).reshape(-1, 3)
         z = self.z
         x_new = (self.gather @ (z + self.u)) / self.copies[:, None]
@@ -175,7 +135,7 @@ class ADMM(IterativeMethod):
             return
         self.rho *= factor
         self.u /= factor  # scaled dual u = y / rho
-        for bt in self.batches:
+        for bt in self.blocks:
             bt.factor(self.rho)
         self.info["rho_changes"] += 1
 
@@ -186,9 +146,9 @@ class ADMM(IterativeMethod):
         return self.x
 
 
-def default_rho(batches) -> float:
+def default_rho(blocks: Sequence[ConstraintBlock]) -> float:
     """``RHO_SCALE`` times the median over constraints of the mean squared free block norm."""
-    scales = np.concatenate([bt.scale() for bt in batches]) if batches else np.ones(1)
+    scales = np.concatenate([bt.scale() for bt in blocks]) if blocks else np.ones(1)
     return RHO_SCALE * float(np.median(scales))
 
 
@@ -196,17 +156,16 @@ def _norm(a: np.ndarray) -> float:
     return float(np.sqrt(np.einsum("ij,ij->", a, a)))
 
 
-def solve_admm(system: ConstraintSystem, anchors, anchor_positions, *, rho: float | None = None,
-               adaptive: bool = False, tolerance: float = 1e-10, max_iterations: int = 100_000,
-               check: bool = True, initial=None, **options):
+def solve_admm(anchored: AnchoredSystem, *, rho: float | None = None, adaptive: bool = False,
+               tolerance: float = 1e-10, max_iterations: int = 100_000, check: bool = False,
+               initial: ArrayLike | None = None, **options: Any) -> Solution:
     """Locate the free nodes by neighbour-only consensus ADMM.
 
     Parameters
     ----------
-    system : ConstraintSystem
-        Any constraints (scalar or block, mixed).
-    anchors, anchor_positions
-        As in :func:`~optloc.solvers.solve_closed_form`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions (any constraints:
+        scalar or block, mixed).
     rho : float, optional
         Penalty; default ``RHO_SCALE`` times the median mean squared block
         norm of the constraints.
@@ -216,7 +175,11 @@ def solve_admm(system: ConstraintSystem, anchors, anchor_positions, *, rho: floa
         Relative primal/dual tolerance.
     max_iterations : int
     check : bool
-        Refuse a non-localizable system first (the closed form's verdict).
+        Refuse a non-localizable system first by the closed form's verdict
+        (a centralized factorization, so off by default: the method itself
+        is neighbour-only).  Without it a system that is not localizable is
+        not detected in advance; the iteration then returns one of the
+        minimizers or diverges.
     initial : array_like, optional
         ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     **options
@@ -243,14 +206,16 @@ def solve_admm(system: ConstraintSystem, anchors, anchor_positions, *, rho: floa
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     >>> sol = solve_admm(ConstraintSystem([b], 3).anchored([0, 2], [[0, 0, 0], [2, 4, 6]]))
     >>> sol.status, np.round(sol.positions[1], 6).tolist(), sol.info["rounds_per_step"]
     ('optimal', [1.0, 2.0, 3.0], 2)
     """
     if check:
-        check_localizable(system.anchored(anchors, anchor_positions))
-    method = ADMM(system.anchored(anchors, anchor_positions), rho=rho, adaptive=adaptive, tolerance=tolerance, max_iterations=max_iterations, **options)
+        solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
+    method = ADMM(anchored, rho=rho, adaptive=adaptive, tolerance=tolerance, max_iterations=max_iterations,
+                  **options)
     sol = method.solve(initial)
     sol.info["rho"] = method.rho
     return sol

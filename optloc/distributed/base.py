@@ -3,7 +3,7 @@
 Two pieces, used by every method in :mod:`optloc.distributed`:
 
 :class:`NeighbourStructure` -- who talks to whom
-    Built from a :class:`~optloc.system.ConstraintSystem` and the anchor set.
+    Built from an :class:`~optloc.system.AnchoredSystem` (the positions are not needed).
     Constraint ``c`` (numbered across ``system.batches`` in order, batch ``b``
     rows at ``offset[b] .. offset[b+1]``) has an **owner** -- the node that
     built it, ``ConstraintBatch.owner``, or its first node when the owner is
@@ -53,11 +53,11 @@ Two pieces, used by every method in :mod:`optloc.distributed`:
     Optionally ``converged(measure) -> bool`` (default
     ``measure <= tolerance``).  :meth:`IterativeMethod.solve` stops on
 
-    * convergence -> status ``"optimal"``, stop_reason names the test;
-    * ``max_iterations`` -> status ``"max_iterations"``;
+    * convergence -> status :data:`~optloc.solvers.result.OPTIMAL`, stop_reason names the test;
+    * ``max_iterations`` -> status :data:`~optloc.solvers.result.MAX_ITERATIONS`;
     * divergence (non-finite estimate, or measure above ``divergence_factor``
       times the first one) -> :class:`~optloc.exceptions.ConvergenceError`,
-      or status ``"diverged"`` plus a :class:`~optloc.exceptions.DivergenceWarning`
+      or status :data:`~optloc.solvers.result.DIVERGED` plus a :class:`~optloc.exceptions.DivergenceWarning`
       when ``on_divergence="return"``: never silently.
 
     ``Solution.info`` holds ``messages``, ``rounds`` (totals, setup included),
@@ -75,20 +75,21 @@ from __future__ import annotations
 import time
 import warnings
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
+from numpy.typing import ArrayLike
 
-from .._utils.checks import anchor_block, as_float_array, choice
+from .._utils.checks import as_float_array, choice
 from ..exceptions import ConvergenceError, DivergenceWarning, InputError
-from ..solvers.closed_form import solve_closed_form
-from ..solvers.result import OPTIMAL, Solution
-from ..system import ConstraintSystem, Partition
+from ..solvers.result import DIVERGED, MAX_ITERATIONS, OPTIMAL, Solution
+from ..system import AnchoredSystem, ConstraintSystem
 from ._schedules import initial_free
 
-__all__ = ["Cost", "NeighbourStructure", "IterativeMethod", "prepare", "check_localizable"]
+__all__ = ["Cost", "NeighbourStructure", "IterativeMethod"]
 
 
 class Cost(NamedTuple):
@@ -98,30 +99,13 @@ class Cost(NamedTuple):
     rounds: int
 
 
-def prepare(system: ConstraintSystem, anchors, anchor_positions) -> tuple[Partition, np.ndarray]:
-    """Partition and checked ``(n_a, 3)`` anchor positions (as ``solve_closed_form`` reads them)."""
-    if not isinstance(system, ConstraintSystem):
-        raise TypeError(f"system: expected a ConstraintSystem, got {type(system).__name__}")
-    part = system.partition(anchors)
-    return part, anchor_block(system.n, part.anchors, anchor_positions, system.labels)
-
-
-def check_localizable(system: ConstraintSystem, anchors, anchor_positions) -> Solution:
-    """The closed form's verdict: raises ``NotLocalizableError`` when ``M_ff`` is singular.
-
-    Returns the closed-form solution (a reference for tests; methods do not use it).
-    """
-    return solve_closed_form(system.anchored(anchors, anchor_positions))
-
-
 class NeighbourStructure:
     """Owners, members, neighbours and protocol costs of a system (see module docstring).
 
     Parameters
     ----------
-    system : ConstraintSystem
-    anchors : array_like
-        Boolean mask or anchor indices.
+    anchored : AnchoredSystem
+        The constraints and anchors (positions are not read).
     edges : array_like of int, shape (e, 2), optional
         Extra neighbour pairs (e.g. ``Network.edges``, the measurement graph).
 
@@ -136,12 +120,13 @@ class NeighbourStructure:
     Cost(messages=4, rounds=2)
     """
 
-    def __init__(self, system: ConstraintSystem, anchors, *, edges=None) -> None:
+    def __init__(self, anchored: AnchoredSystem, *, edges: ArrayLike | None = None) -> None:
+        if not isinstance(anchored, AnchoredSystem):
+            raise TypeError(f"anchored: expected an AnchoredSystem, got {type(anchored).__name__}")
+        system = anchored.system
         self.n = system.n
-        mask = np.zeros(self.n, bool)
-        mask[system.partition(anchors).anchors] = True
-        self.anchor_mask = mask
-        self.free = np.flatnonzero(~mask)
+        self.anchor_mask = anchored.mask
+        self.free = anchored.free
         self.offset = np.cumsum([0] + [b.m for b in system.batches])
         owners, rows, cols = [], [], []
         for b, off in zip(system.batches, self.offset):
@@ -247,11 +232,8 @@ class IterativeMethod(ABC):
 
     Parameters
     ----------
-    system : ConstraintSystem
-    anchors : array_like
-        Boolean mask or anchor indices.
-    anchor_positions : array_like
-        ``(n_a, 3)`` or ``(n, 3)`` as in :func:`~optloc.solvers.solve_closed_form`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     max_iterations : int
         Iteration budget.
     tolerance : float
@@ -268,15 +250,30 @@ class IterativeMethod(ABC):
         Raise :class:`ConvergenceError`, or warn and return status ``"diverged"``.
     callback : callable, optional
         ``callback(iteration, estimate, measure)`` after each step.
+
+    Attributes
+    ----------
+    anchored : AnchoredSystem
+    system : ConstraintSystem
+    part : Partition
+        ``anchored.partition``.
+    pa : numpy.ndarray
+        ``(n_a, 3)`` anchor positions.
+    structure : NeighbourStructure
     """
 
+    #: ``Solution.method``: the registry name of :mod:`optloc.methods`.
     method = "iterative"
 
-    def __init__(self, system: ConstraintSystem, anchors, anchor_positions, *, max_iterations: int = 10_000,
-                 tolerance: float = 1e-10, divergence_factor: float = 1e8, history_every: int = 0,
-                 truth=None, edges=None, on_divergence: str = "raise", callback=None) -> None:
-        self.system = system
-        self.part, self.pa = prepare(system.anchored(anchors, anchor_positions))
+    def __init__(self, anchored: AnchoredSystem, *, max_iterations: int = 10_000, tolerance: float = 1e-10,
+                 divergence_factor: float = 1e8, history_every: int = 0, truth: ArrayLike | None = None,
+                 edges: ArrayLike | None = None, on_divergence: str = "raise",
+                 callback: Callable[[int, np.ndarray, float], object] | None = None) -> None:
+        if not isinstance(anchored, AnchoredSystem):
+            raise TypeError(f"anchored: expected an AnchoredSystem, got {type(anchored).__name__}")
+        system = anchored.system
+        self.anchored, self.system = anchored, system
+        self.part, self.pa = anchored.partition, anchored.require_positions(self.method)
         if int(max_iterations) < 1:
             raise InputError(f"max_iterations: expected at least 1, got {max_iterations}")
         if not tolerance >= 0:
@@ -289,7 +286,7 @@ class IterativeMethod(ABC):
         self.divergence_factor, self.history_every = float(divergence_factor), int(history_every)
         self.on_divergence = choice(on_divergence, "on_divergence", ("raise", "return"))
         self.truth = None if truth is None else as_float_array(truth, "truth", (system.n, 3))[self.part.free]
-        self.structure = NeighbourStructure(system.anchored(self.part.anchors), edges=edges)
+        self.structure = NeighbourStructure(anchored, edges=edges)
         self.callback = callback
         self.info: dict = {}
         self.messages = self.rounds = 0
@@ -323,15 +320,12 @@ class IterativeMethod(ABC):
 
     def positions(self, x: np.ndarray) -> np.ndarray:
         """Full ``(n, 3)`` positions from a free estimate."""
-        p = np.empty((self.system.n, 3))
-        p[self.part.anchors] = self.pa
-        p[self.part.free] = x
-        return p
+        return self.anchored.full_positions(x)
 
     def _error(self, x: np.ndarray) -> float:
         return float(np.sqrt(np.mean(np.sum((x - self.truth) ** 2, axis=1)))) if x.size else 0.0
 
-    def solve(self, initial=None) -> Solution:
+    def solve(self, initial: ArrayLike | None = None) -> Solution:
         """Run from ``initial`` (``(n, 3)`` or ``(n_f, 3)``; default zeros) to a stop."""
         t0 = time.perf_counter()
         x0 = initial_free(initial, self.system.n, self.part.free)
@@ -342,7 +336,7 @@ class IterativeMethod(ABC):
         errors = [] if self.truth is None else [self._error(x0)]
         history, hist_it = ([self.positions(x0)], [0]) if self.history_every else (None, [])
         measures, cum_m, cum_r = [], [self.messages], [self.rounds]
-        status, reason, it = "max_iterations", f"reached max_iterations={self.max_iterations}", 0
+        status, reason, it = MAX_ITERATIONS, f"reached max_iterations={self.max_iterations}", 0
         for it in range(1, self.max_iterations + 1):
             measure = float(self.step())
             self.count(per_step)
@@ -359,12 +353,12 @@ class IterativeMethod(ABC):
                 self.callback(it, x, measure)
             if not (np.isfinite(measure) and np.isfinite(x).all()) or \
                     measure > self.divergence_factor * max(measures[0], np.finfo(float).tiny):
-                status, reason = "diverged", f"diverged at iteration {it} (measure {measure:.3g}, first {measures[0]:.3g})"
+                status, reason = DIVERGED, f"diverged at iteration {it} (measure {measure:.3g}, first {measures[0]:.3g})"
                 break
             if self.converged(measure):
                 status, reason = OPTIMAL, self.info.get("stop_test", f"measure {measure:.3g} <= tolerance {self.tolerance:g}")
                 break
-        if status == "diverged":
+        if status == DIVERGED:
             msg = f"{self.method}: {reason}; check the step size / penalty and the spectral bounds"
             if self.on_divergence == "raise":
                 raise ConvergenceError(msg)

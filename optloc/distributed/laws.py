@@ -3,7 +3,7 @@
 Every law moves the free estimates along ``-k (M_ff p_f + M_fa p_a)``
 (fang2020-mixed-measurements (46)-(49), chen2022-angle-tetrahedra (32)-(34)),
 the right-hand side evaluated constraint by constraint
-(:class:`~optloc.distributed._schedules.LocalGradient`): each constraint's
+(:class:`~optloc.distributed.LocalGradient`): each constraint's
 residual is formed from its members' estimates and each free member adds
 ``W_ci^T r_c``, so a node uses only its constraints and its neighbours'
 values.  Messages and rounds are counted by
@@ -18,6 +18,11 @@ schedule (aperiodic laws), or of the block companion matrices of (45)
 or Theorem 6 say; their conditions are reported in ``Solution.info`` and are
 not sufficient (``tests/test_laws.py`` has the counterexamples).
 
+The spectral bounds of ``M_ff`` are computed centrally before a law runs
+(:func:`~optloc.distributed.spectral.checked_bounds`); a singular ``M_ff``
+raises ``NotLocalizableError``.  Naming every free node that cannot be
+located needs the closed form's factorization: ``check=True``.
+
 Scale.  ``M_ff`` depends on how each constraint is normalized (tetrahedral
 blocks: the rows of ``[B C D]`` are an orthonormal basis of ``Null(S)``;
 displacement constraints: unit-norm weight vectors), so gains and step
@@ -28,36 +33,41 @@ counts and rates ``lambda_min / lambda_max``.
 from __future__ import annotations
 
 import time
-import warnings
+from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
+from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
-from .._utils.checks import as_float_array, choice
+from .._utils.checks import as_float_array, choice, positive
 from ..exceptions import InputError, SolverError
-from ..solvers.result import OPTIMAL, Solution
+from ..solvers.result import MAX_ITERATIONS, OPTIMAL, Solution
+from ..system import AnchoredSystem
+from ._schedules import (LocalGradient, check_schedule, check_step, cycle_contraction, initial_free,
+                         intervals_array, lemma5_conditions)
+from .base import IterativeMethod, NeighbourStructure
 from .partial import partial_communication
-from ._schedules import (LocalGradient, SpectralBounds, check_schedule, check_step, checked_bounds,
-                         cycle_contraction, full_positions, initial_free, intervals_array, lemma5_conditions,
-                         positive)
-from .base import IterativeMethod, NeighbourStructure, prepare
+from .spectral import SpectralBounds, checked_bounds
 
-__all__ = ["gradient_flow", "gradient_descent", "aperiodic_sampling", "partial_communication",
-           "lemma5_conditions", "SampledLaw"]
+__all__ = ["gradient_flow", "gradient_descent", "aperiodic_sampling", "partial_communication", "SampledLaw"]
 
 IVP_METHODS = ("RK45", "RK23", "DOP853", "BDF", "Radau")
 
 
 class SampledLaw(IterativeMethod):
-    """``x <- x - h_t (M_ff x + M_fa p_a)`` with the steps ``h_t`` repeated cyclically."""
+    """``x <- x - h_t (M_ff x + M_fa p_a)`` with the steps ``h_t`` repeated cyclically.
+
+    ``method`` is ``"gradient"``, or ``"aperiodic"`` for :func:`aperiodic_sampling`.
+    """
 
     method = "gradient"
 
-    def __init__(self, system, anchors, anchor_positions, *, steps, **options) -> None:
-        super().__init__(system, anchors, anchor_positions, **options)
+    def __init__(self, anchored: AnchoredSystem, *, steps: ArrayLike, method: str = "gradient",
+                 **options: Any) -> None:
+        self.method = method
+        super().__init__(anchored, **options)
         self.steps = np.asarray(steps, float).ravel()
-        self.grad = LocalGradient(system, self.part.free, self.part.anchors, self.pa)
+        self.grad = LocalGradient(anchored)
 
     def start(self, x0: np.ndarray) -> None:
         self.x, self.t = x0, 0
@@ -75,18 +85,15 @@ class SampledLaw(IterativeMethod):
         return self.x
 
 
-def gradient_descent(system, anchors, anchor_positions, *, step="optimal", gain: float = 1.0,
-                     force: bool = False, bounds: SpectralBounds | None = None, initial=None,
-                     **options) -> Solution:
+def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal", gain: float = 1.0,
+                     force: bool = False, bounds: SpectralBounds | None = None, check: bool = False,
+                     initial: ArrayLike | None = None, **options: Any) -> Solution:
     """Sampled gradient law ``p_f <- p_f - k h (M_ff p_f + M_fa p_a)``.
 
     Parameters
     ----------
-    system : ConstraintSystem
-    anchors : array_like
-        Boolean mask or anchor indices.
-    anchor_positions : array_like
-        ``(n_a, 3)`` or ``(n, 3)``.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     step : float or "optimal"
         Sampling period ``h``.  ``"optimal"`` takes ``2 / (k (lambda_min +
         lambda_max))``, the constant step with the best rate
@@ -99,6 +106,11 @@ def gradient_descent(system, anchors, anchor_positions, *, step="optimal", gain:
         then stops with ``ConvergenceError`` (or status ``"diverged"``).
     bounds : SpectralBounds, optional
         Spectral bounds of ``M_ff`` from an earlier call (skips their computation).
+    check : bool
+        When ``M_ff`` is singular, name the free nodes that cannot be located
+        by the closed form's test (a centralized factorization, off by
+        default).  Without it the ``NotLocalizableError`` says ``M_ff`` is
+        singular and names only the free nodes in no constraint.
     initial : array_like, optional
         ``(n, 3)`` or ``(n_f, 3)`` initial estimates (default zeros).
     **options
@@ -117,7 +129,7 @@ def gradient_descent(system, anchors, anchor_positions, *, step="optimal", gain:
     InputError
         Step at or above ``2 / (k lambda_max)`` without ``force``.
     NotLocalizableError
-        ``M_ff`` singular.
+        ``M_ff`` singular (see ``check``).
 
     References
     ----------
@@ -134,32 +146,32 @@ def gradient_descent(system, anchors, anchor_positions, *, step="optimal", gain:
     >>> sol.positions[1].round(8).tolist(), sol.status
     ([1.0, 1.0, 1.0], 'optimal')
     """
-    part, pa = prepare(system.anchored(anchors, anchor_positions))
+    anchored.require_positions("gradient_descent")
     gain = positive(gain, "gain")
-    b = checked_bounds(system, part, pa, bounds)
+    b = checked_bounds(anchored, bounds=bounds, check=check)
     h = 2.0 / (gain * (b.lam_min + b.lam_max)) if isinstance(step, str) and choice(step, "step", ("optimal",)) \
         else positive(step, "step")
     check_step(gain * h, b, force, what=f"step {h:.6g} (gain {gain:g})")
-    method = SampledLaw(system, part.anchors, pa, steps=[gain * h], **options)
+    method = SampledLaw(anchored, steps=[gain * h], **options)
     method.info.update(step=h, gain=gain, lambda_min=b.lam_min, lambda_max=b.lam_max,
                        rate=cycle_contraction(np.array([gain * h]), b))
     return method.solve(initial)
 
 
-def aperiodic_sampling(system, anchors, anchor_positions, *, intervals, gain: float = 1.0,
-                       delta0: float | None = None, force: bool = False,
-                       bounds: SpectralBounds | None = None, initial=None, **options) -> Solution:
+def aperiodic_sampling(anchored: AnchoredSystem, *, intervals: ArrayLike, gain: float = 1.0,
+                       delta0: float | None = None, force: bool = False, bounds: SpectralBounds | None = None,
+                       check: bool = False, initial: ArrayLike | None = None, **options: Any) -> Solution:
     """Aperiodically sampled law (37) / (43): ``x <- x - k Delta_k (M_ff x + M_fa p_a)``.
 
     Parameters
     ----------
-    system, anchors, anchor_positions
-        As in :func:`gradient_descent`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     intervals : array_like
         Sampling intervals ``Delta_k = t_{k+1} - t_k`` of one period of the
         schedule, repeated cyclically (chen2022 Fig. 2: instants ``3iT`` and
         ``(3i+2)T`` give ``(2T, T)``; see
-        :func:`~optloc.distributed._schedules.pattern_from_instants`).
+        :func:`~optloc.distributed.pattern_from_instants`).
     gain : float
         ``k_c`` of (43) (1 gives (37)).
     delta0 : float, optional
@@ -167,7 +179,7 @@ def aperiodic_sampling(system, anchors, anchor_positions, *, intervals, gain: fl
         ``min Delta_k``, so that ``Delta~_k = Delta_k - Delta_0 >= 0``).
     force : bool
         Run a schedule that the spectral check finds divergent (with a warning).
-    bounds, initial, **options
+    bounds, check, initial, **options
         As in :func:`gradient_descent`.
 
     Returns
@@ -183,6 +195,8 @@ def aperiodic_sampling(system, anchors, anchor_positions, *, intervals, gain: fl
     InputError
         The schedule diverges (``rho_cycle >= 1``) and ``force`` is False;
         non-positive intervals.
+    NotLocalizableError
+        ``M_ff`` singular (see ``check``).
 
     References
     ----------
@@ -198,30 +212,31 @@ def aperiodic_sampling(system, anchors, anchor_positions, *, intervals, gain: fl
     >>> sol.positions[2].round(8).tolist(), sol.info["lemma5"]["holds"]
     ([2.0, 2.0, 2.0], True)
     """
-    part, pa = prepare(system.anchored(anchors, anchor_positions))
+    anchored.require_positions("aperiodic_sampling")
     gain = positive(gain, "gain")
     d = intervals_array(intervals)
-    b = checked_bounds(system, part, pa, bounds)
+    b = checked_bounds(anchored, bounds=bounds, check=check)
     lemma = lemma5_conditions(b, d, gain, delta0)
     rho = cycle_contraction(gain * d, b)
     check_schedule(rho, lemma["holds"], "Lemma 5", force)
-    method = SampledLaw(system, part.anchors, pa, steps=gain * d, **options)
-    method.method = "aperiodic"
+    method = SampledLaw(anchored, steps=gain * d, method="aperiodic", **options)
     method.info.update(intervals=d.tolist(), gain=gain, lemma5=lemma, rho_cycle=rho,
                        rate=rho ** (1.0 / d.size), lambda_min=b.lam_min, lambda_max=b.lam_max)
     return method.solve(initial)
 
 
-def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = None, tau: float | None = None,
+def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: float | None = None,
                   t_final: float | None = None, n_samples: int = 200, tolerance: float = 1e-8,
-                  method: str = "RK45", rtol: float = 1e-10, atol: float = 1e-12, truth=None, edges=None,
-                  bounds: SpectralBounds | None = None, initial=None) -> Solution:
+                  integrator: str = "RK45", rtol: float = 1e-10, atol: float = 1e-12,
+                  truth: ArrayLike | None = None, edges: ArrayLike | None = None,
+                  bounds: SpectralBounds | None = None, check: bool = False,
+                  initial: ArrayLike | None = None) -> Solution:
     """Continuous law ``dp_f/dt = -k (M_ff p_f + M_fa p_a)`` integrated by ``solve_ivp``.
 
     Parameters
     ----------
-    system, anchors, anchor_positions
-        As in :func:`gradient_descent`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     gain : float, optional
         ``k`` (default 1, or the ``k_c`` that ``tau`` sets).
     tau : float, optional
@@ -235,20 +250,22 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
     tolerance : float
         Stop (a terminal event) when ``||M_ff p_f + M_fa p_a||`` falls below
         ``tolerance`` times its initial value.
-    method : {"RK45", "RK23", "DOP853", "BDF", "Radau"}
-        Integrator; the implicit ones get the sparse Jacobian ``-k M_ff``.
+    integrator : {"RK45", "RK23", "DOP853", "BDF", "Radau"}
+        ``solve_ivp`` method; the implicit ones get the sparse Jacobian ``-k M_ff``.
     rtol, atol : float
         Integrator tolerances.
     truth : array_like, optional
         ``(n, 3)`` true positions: ``info["errors"]`` (RMS over free nodes) per sample.
     edges : array_like, optional
         Extra neighbour pairs for the message counts.
-    bounds, initial
+    bounds, check, initial
         As in :func:`gradient_descent`.
 
     Returns
     -------
     Solution
+        Status ``"optimal"`` when the relative gradient fell below
+        ``tolerance``, else ``"max_iterations"`` (``t_final`` reached).
         ``history`` holds the ``(n, 3)`` estimates at ``info["times"]``.
         Continuous communication sends infinitely many messages:
         ``info["messages"]`` and ``info["rounds"]`` are ``inf``;
@@ -269,9 +286,10 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
     ([1.0, 1.0, 1.0], 'optimal')
     """
     t0 = time.perf_counter()
-    part, pa = prepare(system.anchored(anchors, anchor_positions))
-    choice(method, "method", IVP_METHODS)
-    b = checked_bounds(system, part, pa, bounds)
+    system, part = anchored.system, anchored.partition
+    anchored.require_positions("gradient_flow")
+    choice(integrator, "integrator", IVP_METHODS)
+    b = checked_bounds(anchored, bounds=bounds, check=check)
     if gain is not None and tau is not None:
         raise InputError("gain and tau: give at most one (tau sets k_c = ln 10 / (tau lambda_min))")
     k = np.log(10.0) / (positive(tau, "tau") * b.lam_min) if tau is not None else \
@@ -280,7 +298,7 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
     tf = np.log(b.condition / tol) / (k * b.lam_min) if t_final is None else positive(t_final, "t_final")
     nf = part.free.size
     x0 = initial_free(initial, system.n, part.free)
-    grad = LocalGradient(system, part.free, part.anchors, pa)
+    grad = LocalGradient(anchored)
     g0 = max(float(np.linalg.norm(grad(x0))), np.finfo(float).tiny)
 
     def rhs(_t, y):
@@ -290,9 +308,9 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
         return float(np.linalg.norm(grad(y.reshape(nf, 3)))) - tol * g0
 
     small.terminal, small.direction = True, -1
-    extra = {"jac": -k * part.M_ff} if method in ("BDF", "Radau") else {}
+    extra = {"jac": -k * part.M_ff} if integrator in ("BDF", "Radau") else {}
     t_eval = np.linspace(0.0, tf, max(int(n_samples), 2))
-    out = solve_ivp(rhs, (0.0, tf), x0.ravel(), method=method, t_eval=t_eval, events=small,
+    out = solve_ivp(rhs, (0.0, tf), x0.ravel(), method=integrator, t_eval=t_eval, events=small,
                     rtol=rtol, atol=atol, **extra)
     times, ys = list(out.t), [y for y in out.y.T]
     hit = out.t_events[0].size > 0
@@ -301,20 +319,20 @@ def gradient_flow(system, anchors, anchor_positions, *, gain: float | None = Non
         ys.append(out.y_events[0][0])
     if not out.success and not hit:
         raise SolverError(f"gradient_flow: solve_ivp failed: {out.message}")
-    hist = [full_positions(system.n, part, pa, y.reshape(nf, 3)) for y in ys]
-    structure = NeighbourStructure(system.anchored(part.anchors), edges=edges)
+    hist = [anchored.full_positions(y) for y in ys]
+    structure = NeighbourStructure(anchored, edges=edges)
     info = {"gain": k, "tau": tau, "t_final": tf, "times": times, "nfev": int(out.nfev),
             "messages": float("inf"), "rounds": float("inf"),
             "messages_per_evaluation": structure.product_cost().messages,
-            "lambda_min": b.lam_min, "lambda_max": b.lam_max, "integrator": method}
+            "lambda_min": b.lam_min, "lambda_max": b.lam_max, "integrator": integrator}
     if truth is not None:
         tr = as_float_array(truth, "truth", (system.n, 3))[part.free]
         info["errors"] = [float(np.sqrt(np.mean(np.sum((y.reshape(nf, 3) - tr) ** 2, axis=1)))) for y in ys]
     pos = hist[-1]
     final = float(np.linalg.norm(grad(ys[-1].reshape(nf, 3)))) / g0
     hit = hit or final <= tol
-    return Solution(positions=pos, free=part.free, labels=system.labels, method="gradient_flow",
-                    status=OPTIMAL if hit else "max_iterations",
+    return Solution(positions=pos, free=part.free, labels=system.labels, method="flow",
+                    status=OPTIMAL if hit else MAX_ITERATIONS,
                     residual_norm=float(np.linalg.norm(system.residuals(pos))),
                     solve_time=time.perf_counter() - t0, iterations=len(times) - 1,
                     stop_reason=(f"||M_ff p_f + M_fa p_a|| <= {tol:g} times its initial value at t = {times[-1]:.6g}"

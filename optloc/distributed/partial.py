@@ -21,17 +21,23 @@ product of the ``T_k`` over one period decides convergence.
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
 
+from .._utils.checks import positive
 from ..exceptions import InputError, OptlocWarning
 from ..solvers.result import Solution
-from ._schedules import (SpectralBounds, check_schedule, checked_bounds, intervals_array, lemma5_conditions,
-                         positive)
-from .base import Cost, IterativeMethod, prepare
+from ..system import AnchoredSystem
+from ._schedules import check_schedule, intervals_array, lemma5_conditions
+from .base import Cost, IterativeMethod
+from .spectral import SpectralBounds, checked_bounds
 
 __all__ = ["partial_communication", "partial_cycle_radius", "PARTIAL_DENSE_LIMIT"]
 
@@ -44,12 +50,13 @@ class PartialLaw(IterativeMethod):
 
     method = "partial_communication"
 
-    def __init__(self, system, anchors, anchor_positions, *, steps, current, stale, links_up, m_ff,
-                 **options) -> None:
-        super().__init__(system, anchors, anchor_positions, **options)
+    def __init__(self, anchored: AnchoredSystem, *, steps: Sequence[float], current: Sequence[sp.csr_matrix],
+                 stale: Sequence[sp.csr_matrix], links_up: Sequence[int], m_ff: sp.spmatrix,
+                 **options: Any) -> None:
+        super().__init__(anchored, **options)
         self.steps, self.current, self.stale, self.links_up = steps, current, stale, links_up
         self.m_ff = m_ff.tocsr()
-        self.const = (system.partition(self.part.anchors).M_fa @ self.pa.reshape(-1))
+        self.const = self.part.M_fa @ self.pa.reshape(-1)
 
     def start(self, x0: np.ndarray) -> None:
         # the initial estimates are exchanged once at setup, so p(t_{-1}) = p(t_0)
@@ -75,15 +82,16 @@ class PartialLaw(IterativeMethod):
         return self.x.reshape(-1, 3)
 
 
-def partial_communication(system, anchors, anchor_positions, *, intervals, links, gain: float = 1.0,
-                          delta0: float | None = None, force: bool = False,
-                          bounds: SpectralBounds | None = None, initial=None, **options) -> Solution:
+def partial_communication(anchored: AnchoredSystem, *, intervals: ArrayLike, links: Sequence[Sequence[tuple]],
+                          gain: float = 1.0, delta0: float | None = None, force: bool = False,
+                          bounds: SpectralBounds | None = None, check: bool = False,
+                          initial: ArrayLike | None = None, **options: Any) -> Solution:
     """Aperiodic law on a 2-jointly localizable schedule of links (44).
 
     Parameters
     ----------
-    system, anchors, anchor_positions
-        As in :func:`~optloc.distributed.laws.gradient_descent`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     intervals : array_like
         Sampling intervals of one period, repeated cyclically.
     links : sequence of sequences of label pairs
@@ -96,8 +104,10 @@ def partial_communication(system, anchors, anchor_positions, *, intervals, links
         ``Delta_0`` of Theorem 6 (default ``min Delta_k``).
     force : bool
         Run a schedule that the spectral check finds divergent (with a warning).
-    bounds, initial, **options
-        As in :func:`~optloc.distributed.laws.gradient_descent`.
+    bounds, check, initial, **options
+        As in :func:`~optloc.distributed.laws.gradient_descent` (``check``:
+        name the unlocalizable free nodes by the closed form's test when
+        ``M_ff`` is singular; off by default).
 
     Returns
     -------
@@ -113,6 +123,8 @@ def partial_communication(system, anchors, anchor_positions, *, intervals, links
         A coupled free pair is up at neither of two consecutive instants (not
         2-jointly localizable), an unknown label, or a divergent schedule
         without ``force``.
+    NotLocalizableError
+        ``M_ff`` singular.
 
     References
     ----------
@@ -124,25 +136,25 @@ def partial_communication(system, anchors, anchor_positions, *, intervals, links
     >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
     >>> s = ConstraintSystem([b], 4)
-    >>> sol = partial_communication(s, [0, 3], [[0, 0, 0], [3, 3, 3]], intervals=[0.2, 0.1],
+    >>> sol = partial_communication(s.anchored([0, 3], [[0, 0, 0], [3, 3, 3]]), intervals=[0.2, 0.1],
     ...                             links=[[(1, 2)], []], tolerance=1e-12)
     >>> sol.positions[1].round(8).tolist(), sol.info["rho_cycle"] < 1
     ([1.0, 1.0, 1.0], True)
     """
-    part, pa = prepare(system.anchored(anchors, anchor_positions))
+    anchored.require_positions("partial_communication")
+    part = anchored.partition
     gain = positive(gain, "gain")
     d = intervals_array(intervals)
-    b = checked_bounds(system, part, pa, bounds)
-    sets = _link_sets(system, part, links)
+    b = checked_bounds(anchored, bounds=bounds, check=check)
+    sets = _link_sets(anchored, links)
     period = math.lcm(d.size, len(sets))
     steps = [gain * d[k % d.size] for k in range(period)]
-    current, stale, up = _split(system, part, [sets[k % len(sets)] for k in range(period)])
+    current, stale, up = _split(anchored, [sets[k % len(sets)] for k in range(period)])
     m_ff = part.M_ff.tocsr()
     theorem = theorem6_conditions(b, m_ff, np.array([d[k % d.size] for k in range(period)]), gain, stale, delta0)
     rho, exact = partial_cycle_radius(steps, current, stale)
     check_schedule(rho, theorem["holds"], "Theorem 6", force)
-    method = PartialLaw(system, part.anchors, pa, steps=steps, current=current, stale=stale, links_up=up,
-                        m_ff=m_ff, **options)
+    method = PartialLaw(anchored, steps=steps, current=current, stale=stale, links_up=up, m_ff=m_ff, **options)
     method.info.update(intervals=d.tolist(), gain=gain, theorem6=theorem, rho_cycle=rho, rho_exact=exact,
                        rate=rho ** (1.0 / period), lambda_min=b.lam_min, lambda_max=b.lam_max)
     sol = method.solve(initial)
@@ -150,7 +162,8 @@ def partial_communication(system, anchors, anchor_positions, *, intervals, links
     return sol
 
 
-def theorem6_conditions(bounds, m_ff, intervals, gain, stale, delta0) -> dict:
+def theorem6_conditions(bounds: SpectralBounds, m_ff: sp.spmatrix, intervals: np.ndarray, gain: float,
+                        stale: Sequence[sp.spmatrix], delta0: float | None) -> dict:
     """Theorem 6: ``rho(H_1) < 1`` and ``||H_2||_inf <= 1`` for every instant of the period.
 
     ``H_1 = [[I - k Delta_0 L, 0], [I, 0]]`` has the eigenvalues of
@@ -168,7 +181,8 @@ def theorem6_conditions(bounds, m_ff, intervals, gain, stale, delta0) -> dict:
     return {"delta0": d0, "rho_H1": rho_h1, "norm_H2": norm_h2, "holds": bool(rho_h1 < 1 and norm_h2 <= 1)}
 
 
-def partial_cycle_radius(steps, current, stale) -> tuple[float, bool]:
+def partial_cycle_radius(steps: Sequence[float], current: Sequence[sp.spmatrix],
+                         stale: Sequence[sp.spmatrix]) -> tuple[float, bool]:
     """Spectral radius of ``prod_k T_k`` over one period; ``(radius, exact)``.
 
     Dense for at most :data:`PARTIAL_DENSE_LIMIT` free nodes, otherwise ARPACK
@@ -196,19 +210,17 @@ def partial_cycle_radius(steps, current, stale) -> tuple[float, bool]:
                        v0=np.random.default_rng(0).standard_normal(2 * n))
         return float(np.abs(mu).max()), False
     except spla.ArpackNoConvergence:
-        import warnings
-
         warnings.warn("partial_communication: the period map's spectral radius did not converge (ARPACK); "
                       "convergence is not verified in advance", OptlocWarning, stacklevel=3)
         return 0.0, False
 
 
-def _link_sets(system, part, links) -> list:
+def _link_sets(anchored: AnchoredSystem, links) -> list:
+    system = anchored.system
     if isinstance(links, (str, bytes)) or not hasattr(links, "__len__") or len(links) == 0:
         raise InputError("links: expected a non-empty sequence (one entry per instant) of label pairs")
     index = {lab: i for i, lab in enumerate(system.labels)}
-    anchor = np.zeros(system.n, bool)
-    anchor[part.anchors] = True
+    anchor = anchored.mask
     sets = []
     for k, instant in enumerate(links):
         s = set()
@@ -223,8 +235,9 @@ def _link_sets(system, part, links) -> list:
     return sets
 
 
-def _split(system, part, sets) -> tuple[list, list, list]:
+def _split(anchored: AnchoredSystem, sets) -> tuple[list, list, list]:
     """``C_k``, ``S_k`` (sparse, ``3 n_f`` square) and links up per instant."""
+    system, part = anchored.system, anchored.partition
     m = part.M_ff.tocoo()
     free = part.free
     ni, nj = free[m.row // 3], free[m.col // 3]

@@ -32,13 +32,19 @@ of updating ``p`` and ``zeta`` in the same round.  ``lambda_max(Phi) <=
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
+from .._utils.checks import positive
 from ..exceptions import InputError
 from ..solvers.result import Solution
-from ._schedules import LocalGradient, SpectralBounds, checked_bounds, positive, refuse_divergent
-from .base import Cost, IterativeMethod, NeighbourStructure, prepare
+from ..system import AnchoredSystem, ConstraintSystem
+from ._schedules import LocalGradient, refuse_divergent
+from .base import Cost, IterativeMethod, NeighbourStructure
+from .spectral import SpectralBounds, checked_bounds
 
 __all__ = ["primal_dual", "max_consensus", "step_bound_by_consensus", "PrimalDual"]
 
@@ -48,10 +54,10 @@ class PrimalDual(IterativeMethod):
 
     method = "primal_dual"
 
-    def __init__(self, system, anchors, anchor_positions, *, eps: np.ndarray, **options) -> None:
-        super().__init__(system, anchors, anchor_positions, **options)
+    def __init__(self, anchored: AnchoredSystem, *, eps: np.ndarray, **options: Any) -> None:
+        super().__init__(anchored, **options)
         self.eps = np.asarray(eps, float).reshape(-1, 1)
-        self.op = LocalGradient(system, self.part.free, self.part.anchors, self.pa)
+        self.op = LocalGradient(anchored)
 
     def start(self, x0: np.ndarray) -> None:
         self.x = x0
@@ -73,7 +79,7 @@ class PrimalDual(IterativeMethod):
         return self.x
 
 
-def max_consensus(adjacency: sp.spmatrix, values: np.ndarray) -> tuple[np.ndarray, int]:
+def max_consensus(adjacency: sp.spmatrix, values: ArrayLike) -> tuple[np.ndarray, int]:
     """Synchronous max-consensus: every node takes the max over itself and its neighbours.
 
     Returns the final values (the maximum of each connected component) and
@@ -102,7 +108,7 @@ def max_consensus(adjacency: sp.spmatrix, values: np.ndarray) -> tuple[np.ndarra
         x, rounds = new, rounds + 1
 
 
-def step_bound_by_consensus(system, anchors, *, structure: NeighbourStructure | None = None
+def step_bound_by_consensus(anchored: AnchoredSystem, *, structure: NeighbourStructure | None = None
                             ) -> tuple[np.ndarray, Cost, dict]:
     """``1 / (||H^||_1 ||H^||_inf)`` per free node, by max-consensus, and its cost.
 
@@ -111,10 +117,20 @@ def step_bound_by_consensus(system, anchors, *, structure: NeighbourStructure | 
     are in; both maxima then spread in the same messages.  Components of the
     neighbour graph get their own bound (their blocks of ``H^`` are decoupled).
 
-    Returns ``(bound per free node, Cost, figures)``.
+    Parameters
+    ----------
+    anchored : AnchoredSystem
+        The constraints and anchors (positions are not read).
+    structure : NeighbourStructure, optional
+        Of ``anchored`` (default: built here, without extra edges).
+
+    Returns
+    -------
+    tuple
+        ``(bound per free node, Cost, figures)``.
     """
-    part = system.partition(anchors)
-    s = structure if structure is not None else NeighbourStructure(system.anchored(part.anchors))
+    system, part = anchored.system, anchored.partition
+    s = structure if structure is not None else NeighbourStructure(anchored)
     fc = (3 * part.free[:, None] + np.arange(3)).ravel()
     h = abs(system.R.tocsc()[:, fc]).tocsr()
     row_owner = _row_owner(system, s)
@@ -142,17 +158,17 @@ def step_bound_by_consensus(system, anchors, *, structure: NeighbourStructure | 
     return bound[part.free], cost, figures
 
 
-def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = None, fraction: float = 0.99,
-                force: bool = False, bounds: SpectralBounds | None = None, initial=None, **options) -> Solution:
+def primal_dual(anchored: AnchoredSystem, *, epsilon: float | None = None, fraction: float = 0.99,
+                force: bool = False, bounds: SpectralBounds | None = None, check: bool = False,
+                initial: ArrayLike | None = None, **options: Any) -> Solution:
     """wu's primal-dual localization with the step found by max-consensus.
 
     Parameters
     ----------
-    system : ConstraintSystem
-        Any constraints (gravity x-y / z, displacement, tetrahedral); rows
-        are used as given (the gravity builder has scaled them by ``1 / sqrt(sigma_i)``).
-    anchors, anchor_positions
-        As in :func:`~optloc.distributed.laws.gradient_descent`.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.  Any constraints
+        (gravity x-y / z, displacement, tetrahedral); rows are used as given
+        (the gravity builder has scaled them by ``1 / sqrt(sigma_i)``).
     epsilon : float, optional
         Step; default ``fraction / (||H^||_1 ||H^||_inf)`` per connected
         component, found by simulated max-consensus (its messages and rounds
@@ -161,8 +177,10 @@ def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = No
         Fraction of the consensus bound used by default (the bound is strict).
     force : bool
         Run a given ``epsilon`` at or above ``1 / lambda_max(Phi)`` anyway (with a warning).
-    bounds, initial, **options
-        As in :func:`~optloc.distributed.laws.gradient_descent`.
+    bounds, check, initial, **options
+        As in :func:`~optloc.distributed.laws.gradient_descent` (``check``:
+        name the unlocalizable free nodes by the closed form's test when
+        ``Phi = M_ff`` is singular; off by default).
 
     Returns
     -------
@@ -194,12 +212,13 @@ def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = No
     >>> sol.positions[1].round(8).tolist(), sol.info["consensus_rounds"]
     ([1.0, 2.0, 3.0], 1)
     """
-    part, pa = prepare(system.anchored(anchors, anchor_positions))
+    anchored.require_positions("primal_dual")
+    part = anchored.partition
     if not (0 < fraction <= 1):
         raise InputError(f"fraction: expected a value in (0, 1], got {fraction!r}")
-    b = checked_bounds(system, part, pa, bounds)
-    structure = NeighbourStructure(system.anchored(part.anchors), edges=options.get("edges"))
-    bound, cost, figures = step_bound_by_consensus(system, part.anchors, structure=structure)
+    b = checked_bounds(anchored, bounds=bounds, check=check)
+    structure = NeighbourStructure(anchored, edges=options.get("edges"))
+    bound, cost, figures = step_bound_by_consensus(anchored, structure=structure)
     if epsilon is None:
         eps = fraction * bound
     else:
@@ -210,7 +229,7 @@ def primal_dual(system, anchors, anchor_positions, *, epsilon: float | None = No
             refuse_divergent(msg, force, stacklevel=2)
         eps = np.full(part.free.size, e)
         cost = Cost(0, 0)
-    method = PrimalDual(system, part.anchors, pa, eps=eps, **options)
+    method = PrimalDual(anchored, eps=eps, **options)
     gamma = b.spectrum_points()
     e0 = float(np.min(eps)) if eps.size else 0.0
     method.info.update(figures, epsilon=e0, lambda_max=b.lam_max, rate=_rate(e0, gamma))
@@ -230,7 +249,7 @@ def _rate(eps: float, gamma: np.ndarray) -> float:
     return float(mod.max())
 
 
-def _row_owner(system, s: NeighbourStructure) -> np.ndarray:
+def _row_owner(system: ConstraintSystem, s: NeighbourStructure) -> np.ndarray:
     """Owner of each row of ``system.R`` (scalar constraints first, three rows each, then blocks)."""
     scal, blk = [], []
     for bt, off in zip(system.batches, s.offset):

@@ -14,6 +14,7 @@ __all__ = [
     "RANK_RTOL",
     "BORDERLINE",
     "NODE_TOL",
+    "SEQUENTIAL_RANK_RTOL",
     "PIN_TOL",
     "BACKWARD_TOL",
     "NULL_ACCURACY",
@@ -41,6 +42,10 @@ BORDERLINE = 100.0
 #: A free node is unlocalizable when a unit null vector of ``M_ff`` has a
 #: component above this on one of its coordinates.
 NODE_TOL = 1e-6
+#: Sequential localization (:mod:`optloc.distributed.sequential`): a block (or
+#: its projection) has full rank when its smallest singular value exceeds
+#: ``SEQUENTIAL_RANK_RTOL`` times the largest weight of the constraints used.
+SEQUENTIAL_RANK_RTOL = 1e-8
 #: Unknowns whose pivot is below this fraction of their diagonal entry are
 #: pinned before refactoring (generous: over-pinning is exact, only costlier).
 PIN_TOL = 1e-6

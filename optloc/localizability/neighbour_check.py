@@ -33,8 +33,8 @@ import scipy.linalg as la
 
 from .._utils.checks import as_seed_rng
 from ..exceptions import InputError, OptlocWarning
-from ..solvers.closed_form import NODE_TOL, RANK_RTOL
-from ..system import ConstraintSystem
+from ..linalg.tolerances import NODE_TOL, RANK_RTOL
+from ..system import AnchoredSystem, ConstraintSystem
 
 __all__ = ["distributed_check", "DistributedCheck", "RESIDUAL_TOL"]
 
@@ -75,23 +75,23 @@ class DistributedCheck:
     ritz_values: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-def distributed_check(system: ConstraintSystem, anchors, *, block_size: int = 16, degree: int = 10,
-                      max_iterations: int = 300, tolerance: float | None = None,
-                      node_tolerance: float | None = None, seed=None) -> DistributedCheck:
+def distributed_check(anchored: AnchoredSystem, *, block_size: int = 16, degree: int = 10,
+                      max_iterations: int = 300, rank_tolerance: float = RANK_RTOL,
+                      node_tolerance: float = NODE_TOL, seed: int | np.random.Generator | None = None
+                      ) -> DistributedCheck:
     """Neighbour-only orthogonal iteration by which each free node decides its localizability.
 
     Parameters
     ----------
-    system : ConstraintSystem
-    anchors : array_like
-        Mask or indices.
+    anchored : AnchoredSystem
+        The constraints and the anchors (positions are not needed).
     block_size : int
         Initial number of iterated vectors; doubled while every Ritz value is
         null (the null space may be larger than the block).
     degree : int
         Degree of the Chebyshev filter (exchanges per iteration).
     max_iterations : int
-    tolerance, node_tolerance : float, optional
+    rank_tolerance, node_tolerance : float
         As in :func:`~optloc.localizability.check_localizability`.
     seed : None, int or numpy.random.Generator
         Starting block.
@@ -114,10 +114,9 @@ def distributed_check(system: ConstraintSystem, anchors, *, block_size: int = 16
     """
     if block_size < 1 or degree < 1 or max_iterations < 1:
         raise InputError("block_size, degree, max_iterations: expected positive integers")
-    rtol = RANK_RTOL if tolerance is None else tolerance
-    ntol = NODE_TOL if node_tolerance is None else node_tolerance
+    rtol, ntol = float(rank_tolerance), float(node_tolerance)
     rng = as_seed_rng(seed)
-    part = system.partition(anchors)
+    system, part = anchored.system, anchored.partition
     scalar = system.is_scalar
     a = (part.K_ff if scalar else part.M_ff).tocsr()
     nu, block = a.shape[0], 1 if scalar else 3

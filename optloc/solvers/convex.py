@@ -37,14 +37,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
+from typing import Any
 
 from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 
-from .._utils.checks import anchor_block, choice
+from .._utils.checks import choice
 from ..exceptions import InputError, NotLocalizableError
-from ..system import ConstraintSystem
+from ..system import AnchoredSystem
 from . import _convex_options as opt
 from .formulation import SOLVER_FORMS, Formulation
 from ._convex_solve import DEFAULT_SOLVER_OPTIONS, SOLVERS
@@ -62,18 +63,16 @@ EXACT_RTOL = 1e-8
 
 
 def formulate(
-    system: ConstraintSystem,
-    anchors,
-    anchor_positions,
+    anchored: AnchoredSystem,
     *,
-    weights=None,
+    weights: np.ndarray | None = None,
     loss: str = "squares",
     huber_threshold: float | str = "auto",
-    soft_anchors=None,
-    bounds=None,
-    known=None,
-    planes=None,
-    range_limits=None,
+    soft_anchors: float | np.ndarray | dict | None = None,
+    bounds: tuple | None = None,
+    known: np.ndarray | dict | None = None,
+    planes: Iterable | None = None,
+    range_limits: np.ndarray | None = None,
     constraints: Iterable | Callable | None = None,
     check_localizable: bool = True,
 ) -> Formulation:
@@ -81,12 +80,8 @@ def formulate(
 
     Parameters
     ----------
-    system : ConstraintSystem
-        Constraints of the network.
-    anchors : array_like
-        Boolean mask of length ``n`` or anchor indices.
-    anchor_positions : array_like
-        ``(n_a, 3)`` in increasing anchor order, or ``(n, 3)`` (anchor rows read).
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
     weights : array_like, optional
         ``(n_constraints,)`` positive weights, constraints counted over
         ``system.batches`` in order.  Constraint ``c``'s rows are multiplied by
@@ -161,13 +156,14 @@ def formulate(
     fang2020-mixed-measurements eq. (35), (41)-(42); wu-gravity-relative-position section 3.4.
     """
     t0 = time.perf_counter()
-    if not isinstance(system, ConstraintSystem):
-        raise TypeError(f"system: expected a ConstraintSystem, got {type(system).__name__}")
+    if not isinstance(anchored, AnchoredSystem):
+        raise TypeError(f"anchored: expected an AnchoredSystem (ConstraintSystem.anchored(...)), "
+                        f"got {type(anchored).__name__}")
     choice(loss, "loss", LOSSES)
-    n = system.n
-    part = system.partition(anchors)
-    anc, free = part.anchors, part.free
-    pa = _anchor_rows(anchor_positions, system, anc)
+    system, n = anchored.system, anchored.n
+    anc, free = anchored.anchors, anchored.free
+    anchored.require_positions("formulate")
+    pa = anchored.full_positions()
     sigma = opt.check_soft_anchors(soft_anchors, anc, system.labels)
     w = opt.check_weights(weights, system)
     if loss == "huber" and huber_threshold != "auto":
@@ -175,7 +171,7 @@ def formulate(
             raise InputError(f"huber_threshold: expected a finite number > 0 or 'auto', got {huber_threshold!r}")
     reference = None
     if check_localizable or (loss == "huber" and huber_threshold == "auto"):
-        reference = _reference(system, anc, pa, strict=check_localizable)
+        reference = _reference(anchored, strict=check_localizable)
     rw = system.R if w is None else sp.diags(np.sqrt(w[opt.row_constraint_index(system)])) @ system.R
     perm = (3 * np.arange(n)[None, :] + np.arange(3)[:, None]).ravel()  # coordinate-major -> node-major
     f = Formulation(system, rw.tocsc()[:, perm], loss, free, anc[sigma == 0], anc[sigma > 0], pa)
@@ -195,13 +191,28 @@ def formulate(
     return f
 
 
-def solve_cvxpy(system: ConstraintSystem, anchors, anchor_positions, *, solver: str = "clarabel",
-                warm_start: bool = False, accept_inaccurate: bool = False, verbose: bool = False,
-                solver_options: dict | None = None, **options) -> Solution:
+def solve_cvxpy(anchored: AnchoredSystem, *, solver: str = "clarabel", warm_start: bool = False,
+                accept_inaccurate: bool = False, verbose: bool = False, solver_options: dict | None = None,
+                **options: Any) -> Solution:
     """:func:`formulate` then :meth:`Formulation.solve` in one call.
 
-    ``options`` go to :func:`formulate` (``loss``, ``weights``, ``bounds``...),
-    ``solver_options`` to the solver.
+    Parameters
+    ----------
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions.
+    solver : {"clarabel", "osqp", "scs"}
+        CVXPY back end.
+    warm_start, accept_inaccurate, verbose
+        As in :meth:`Formulation.solve`.
+    solver_options : dict, optional
+        Options of the back end (checked against its known options).
+    **options
+        Options of :func:`formulate` (``loss``, ``weights``, ``bounds``...).
+
+    Returns
+    -------
+    Solution
+        ``method="cvxpy:<solver>"``.
 
     Examples
     --------
@@ -216,24 +227,16 @@ def solve_cvxpy(system: ConstraintSystem, anchors, anchor_positions, *, solver: 
     fang2020-mixed-measurements eq. (35).
     """
     choice(solver, "solver", SOLVERS)
-    f = formulate(system.anchored(anchors, anchor_positions), **options)
+    f = formulate(anchored, **options)
     return f.solve(solver, warm_start=warm_start, accept_inaccurate=accept_inaccurate, verbose=verbose,
                    **(solver_options or {}))
 
 
 # ---------------------------------------------------------------- helpers
-def _anchor_rows(anchor_positions, system: ConstraintSystem, anc: np.ndarray) -> np.ndarray:
-    """``(n, 3)`` array with the anchor rows filled (NaN elsewhere)."""
-    pa = anchor_block(system.n, anc, anchor_positions, system.labels)
-    out = np.full((system.n, 3), np.nan)
-    out[anc] = pa
-    return out
-
-
-def _reference(system, anc, pa, strict: bool) -> Solution | None:
+def _reference(anchored: AnchoredSystem, strict: bool) -> Solution | None:
     """Closed-form least squares: the localizability test (and the Huber scale)."""
     try:
-        return solve_closed_form(system.anchored(anc, pa[anc]))
+        return solve_closed_form(anchored)
     except NotLocalizableError:
         if strict:
             raise
