@@ -82,7 +82,7 @@ def case(name, system, anchors, positions, grad_cap, admm_cap):
     t = time.perf_counter()
     admm = solve_admm(system.anchored(anchors, positions), truth=ref.positions, check=False, tolerance=1e-12, max_iterations=admm_cap)
     rows.append(("ADMM (default rho)", _reach(admm, fr), admm.iterations, time.perf_counter() - t))
-    g = _Gradient(system, anchors, positions, truth=ref.positions, max_iterations=grad_cap, tolerance=0)
+    g = _Gradient(system.anchored(anchors, positions), truth=ref.positions, max_iterations=grad_cap, tolerance=0)
     g.lam = lam
     t = time.perf_counter()
     grad = g.solve()
@@ -115,11 +115,11 @@ def main() -> None:
     f = ROOT / "problems" / "chen2022_fig2.json"
     if f.exists():
         prob = load_problem(f)
-        _, _, system = build_system(prob)
+        system = build_system(prob).system
         case("chen2022 Fig. 2", system, prob.network.anchors, prob.network.positions, args.grad_cap, args.admm_cap)
     for n in args.sizes:
         net = random_network(n, n_anchors=8, min_degree=12, seed=0)
-        _, _, system = build_system(Problem(net))
+        system = build_system(Problem(net)).system
         anchors = net.anchors.copy()
         part = solve_closed_form(system.anchored(anchors, net.positions[anchors]), partial=True)
         anchors[[net.labels.index(lab) for lab in part.unlocalizable]] = True

@@ -47,7 +47,7 @@ def one(args) -> dict:
     system, anchors, pos = synthetic(args.n)
     build = time.perf_counter() - t0
     engine = "mpi" if args.mpi else "inprocess"
-    sol = solve_partitioned(system.anchored(anchors, pos[anchors]), engine=engine, n_parts=args.parts, tolerance=0.0, max_rounds=args.rounds)
+    sol = solve_partitioned(system.anchored(anchors, pos[anchors]), engine=engine, n_parts=args.parts, tolerance=0.0, max_iterations=args.rounds)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     return {"engine": engine, "n": args.n, "parts": sol.info["n_parts"], "rounds": sol.info["rounds"],
             "build_s": build, "total_s": sol.solve_time, "round_s": sol.info["round_time"] / args.rounds,

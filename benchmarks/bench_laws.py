@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from optloc import ConstraintSystem, NotLocalizableError, Problem, build_system, load_problem, random_network, solve_closed_form
-from optloc.distributed._schedules import checked_bounds, cycle_contraction, pattern_from_instants
+from optloc.distributed import cycle_contraction, pattern_from_instants
+from optloc.distributed.spectral import checked_bounds
 from optloc.distributed.laws import aperiodic_sampling, gradient_descent, partial_communication
 from optloc.distributed.primal_dual import primal_dual
 
@@ -105,7 +106,7 @@ def best_pattern_period(bounds, pattern_units=(2.0, 1.0)):
 
 def run_fig2(budget: int) -> list[str]:
     problem = load_problem(ROOT / "problems" / "chen2022_fig2.json")
-    _, _, system = build_system(problem)
+    system = build_system(problem).system
     net = problem.network
     init = net.positions.copy()
     init[~net.anchors] = FIG2_INITIAL
@@ -128,11 +129,10 @@ def run_fig2(budget: int) -> list[str]:
 def run_random(n_free: int, budget: int) -> list[str]:
     t0 = time.perf_counter()
     problem = Problem(random_network(n_free, n_anchors=8, degree=14, min_degree=8, seed=0))
-    _, _, system = build_system(problem)
+    system = build_system(problem).system
     net = problem.network
     system, anchors, dead = localizable_part(system, net)
-    part = system.partition(anchors)
-    b = checked_bounds(system, part, net.positions[part.anchors])
+    b = checked_bounds(system.anchored(anchors, net.positions))
     label = f"random mixed {n_free} (kappa {b.condition:.3g}, {dead} set aside)"
     print(f"<!-- {label}: setup {time.perf_counter() - t0:.1f} s -->", flush=True)
     kw = dict(truth=net.positions, tolerance=1e-13, max_iterations=budget, bounds=b, edges=net.edges)

@@ -3,62 +3,110 @@
 Every measurement type becomes matrix-weighted linear constraints
 ``sum_j W_j p_j = 0``; localization is then sparse least squares and
 localizability a rank test.
+
+The names below are imported on first use (``import optloc`` and ``optloc --help``
+stay fast; the CVXPY layer in particular is loaded only when it is used).
 """
 
-from .constraints import (
-    ConstraintBatch,
-    LinearConstraint,
-    displacement_constraints,
-    gravity_alignment,
-    gravity_constraints,
-    tetrahedral_constraints,
-)
-from .exceptions import (
-    CollocatedNodesError,
-    ConstraintError,
-    ConvergenceError,
-    RankFailure,
-    DegenerateNeighbourhoodError,
-    DivergenceWarning,
-    IllConditionedWarning,
-    InputError,
-    MeasurementError,
-    NotLocalizableError,
-    OptlocError,
-    OptlocWarning,
-    ProblemFileError,
-    SolverError,
-)
-from .generators import random_network
-from .io import Problem, load_problem, save_problem, from_networkx, to_networkx
-from .localizability import LocalizabilityReport, check_localizability, generic_localizability
-from .measurements import Measurements, simulate
-from .methods import METHODS, Method
-from .network import SENSOR_KINDS, Network
-from .pipeline import BUILDER_KINDS, Assembly, Localization, build_system, check_problem, localize
-from .solvers import Solution, localize_partial, solve_closed_form
-from .system import AnchoredSystem, ConstraintSystem
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from ._utils.lazy import attach
 
 __version__ = "0.1.0"
 
-#: The CVXPY layer, imported on first use (``import optloc`` does not import cvxpy).
-_LAZY = {"formulate": "optloc.solvers.convex", "solve_cvxpy": "optloc.solvers.convex",
-         "Formulation": "optloc.solvers.formulation"}
+#: Public name -> module that defines it.
+_NAMES = {
+    "ConstraintBatch": "optloc.constraints",
+    "LinearConstraint": "optloc.constraints",
+    "displacement_constraints": "optloc.constraints",
+    "gravity_alignment": "optloc.constraints",
+    "gravity_constraints": "optloc.constraints",
+    "tetrahedral_constraints": "optloc.constraints",
+    "CollocatedNodesError": "optloc.exceptions",
+    "ConstraintError": "optloc.exceptions",
+    "ConvergenceError": "optloc.exceptions",
+    "RankFailure": "optloc.exceptions",
+    "DegenerateNeighbourhoodError": "optloc.exceptions",
+    "DivergenceWarning": "optloc.exceptions",
+    "IllConditionedWarning": "optloc.exceptions",
+    "InputError": "optloc.exceptions",
+    "MeasurementError": "optloc.exceptions",
+    "NotLocalizableError": "optloc.exceptions",
+    "OptlocError": "optloc.exceptions",
+    "OptlocWarning": "optloc.exceptions",
+    "ProblemFileError": "optloc.exceptions",
+    "SolverError": "optloc.exceptions",
+    "random_network": "optloc.generators",
+    "Problem": "optloc.io",
+    "load_problem": "optloc.io",
+    "save_problem": "optloc.io",
+    "from_networkx": "optloc.io",
+    "to_networkx": "optloc.io",
+    "LocalizabilityReport": "optloc.localizability",
+    "check_localizability": "optloc.localizability",
+    "generic_localizability": "optloc.localizability",
+    "Measurements": "optloc.measurements",
+    "simulate": "optloc.measurements",
+    "METHODS": "optloc.methods",
+    "Method": "optloc.methods",
+    "SENSOR_KINDS": "optloc.network",
+    "Network": "optloc.network",
+    "BUILDER_KINDS": "optloc.pipeline",
+    "Assembly": "optloc.pipeline",
+    "Localization": "optloc.pipeline",
+    "build_system": "optloc.pipeline",
+    "check_problem": "optloc.pipeline",
+    "localize": "optloc.pipeline",
+    "Solution": "optloc.solvers",
+    "localize_partial": "optloc.solvers",
+    "solve_closed_form": "optloc.solvers",
+    "AnchoredSystem": "optloc.system",
+    "ConstraintSystem": "optloc.system",
+    "formulate": "optloc.solvers.convex",
+    "solve_cvxpy": "optloc.solvers.convex",
+    "Formulation": "optloc.solvers.formulation",
+}
 
+__getattr__, __dir__ = attach(__name__, _NAMES)
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        from importlib import import_module
-
-        value = getattr(import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'optloc' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY))
-
+if TYPE_CHECKING:  # the same names, for type checkers and IDEs
+    from .constraints import (
+        ConstraintBatch,
+        LinearConstraint,
+        displacement_constraints,
+        gravity_alignment,
+        gravity_constraints,
+        tetrahedral_constraints,
+    )
+    from .exceptions import (
+        CollocatedNodesError,
+        ConstraintError,
+        ConvergenceError,
+        DegenerateNeighbourhoodError,
+        DivergenceWarning,
+        IllConditionedWarning,
+        InputError,
+        MeasurementError,
+        NotLocalizableError,
+        OptlocError,
+        OptlocWarning,
+        ProblemFileError,
+        RankFailure,
+        SolverError,
+    )
+    from .generators import random_network
+    from .io import Problem, from_networkx, load_problem, save_problem, to_networkx
+    from .localizability import LocalizabilityReport, check_localizability, generic_localizability
+    from .measurements import Measurements, simulate
+    from .methods import METHODS, Method
+    from .network import Network, SENSOR_KINDS
+    from .pipeline import Assembly, BUILDER_KINDS, Localization, build_system, check_problem, localize
+    from .solvers import Solution, localize_partial, solve_closed_form
+    from .solvers.convex import formulate, solve_cvxpy
+    from .solvers.formulation import Formulation
+    from .system import AnchoredSystem, ConstraintSystem
 
 __all__ = [
     "Network",

@@ -10,23 +10,23 @@ an unlocalizable network exits 1 whatever the method.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .exceptions import InputError
-from .io import Problem
-from .methods import ALIASES, METHODS, get_method
-from .pipeline import build_system
-from .solvers.closed_form import solve_closed_form
-from .solvers.result import NOT_CONVERGED, Solution
-from .system import ConstraintSystem
+from .methods import ALIASES, COMMAND_LINE_METHODS, COMMAND_LINE_OPTIONS, METHODS, get_method
+from .solvers.result import NOT_CONVERGED
 
-__all__ = ["CLI_METHODS", "NOT_CONVERGED", "check_options", "run_method", "is_root"]
+if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--help``
+    from .io import Problem
+    from .solvers.result import Solution
+    from .system import AnchoredSystem, ConstraintSystem
 
-#: Command-line option (argparse dest) -> library keyword.
-CLI_OPTIONS = {"solver": "solver", "loss": "loss", "huber_threshold": "huber_threshold", "tol": "tolerance",
-               "max_iter": "max_iterations", "tau": "tau", "gain": "gain", "intervals": "intervals"}
-#: Methods the command line offers: those whose required options it can give.
-CLI_METHODS = tuple(name for name, m in METHODS.items() if set(m.required) <= set(CLI_OPTIONS.values()))
+__all__ = ["CLI_METHODS", "METHOD_CHOICES", "NOT_CONVERGED", "check_options", "run_method", "is_root"]
+
+CLI_OPTIONS = COMMAND_LINE_OPTIONS
+CLI_METHODS = COMMAND_LINE_METHODS
 #: Methods the partitioned engine runs (``--engine``).
 ENGINE_METHODS = ("admm", "gradient")
 
@@ -63,6 +63,9 @@ def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     Raises what the method raises (``NotLocalizableError``,
     ``ConvergenceError``, ``SolverError``, ``InputError``).
     """
+    from .pipeline import build_system
+    from .solvers.closed_form import solve_closed_form
+
     method = get_method(args.method)
     asm = build_system(problem, displacement={"mode": args.mode})
     anchored = asm.anchored
@@ -77,7 +80,7 @@ def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     return method.run(anchored, **options), asm.system
 
 
-def _partitioned(args, anchored, initial, options: dict) -> Solution:
+def _partitioned(args, anchored: AnchoredSystem, initial: np.ndarray | None, options: dict) -> Solution:
     """ADMM or the gradient law on the partitioned engine (in-process, or one partition per MPI rank)."""
     from .distributed.engine import solve_partitioned
 

@@ -33,7 +33,6 @@ import numpy as np
 
 from ._cli_methods import CLI_METHODS, METHOD_CHOICES, NOT_CONVERGED, check_options, is_root, run_method
 from .exceptions import NotLocalizableError, OptlocError, SolverError
-from .io import load_problem
 
 __all__ = ["main"]
 
@@ -94,6 +93,8 @@ def _check(args) -> int:
 
 
 def _solve(args) -> int:
+    from .io import load_problem
+
     check_options(args)
     problem = load_problem(args.file)
     if args.partial and args.method == "closed_form":

@@ -8,8 +8,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._utils.checks import as_seed_rng
+from .data_types import Seed
 from .exceptions import InputError
 from .network import SENSOR_KINDS, Network
+from .system import ConstraintSystem
 
 __all__ = ["random_network", "random_geometric_edges", "corrupt_constraints"]
 
@@ -48,7 +50,7 @@ def random_network(
     degree: float = 10.0,
     min_degree: int = 6,
     sensors: str | Mapping[str, float] = "mixed",
-    seed=None,
+    seed: Seed = None,
     size: float = 100.0,
 ) -> Network:
     """A random geometric network in a cube with random local frames.
@@ -121,7 +123,8 @@ def _sensor_kinds(sensors, n: int, rng: np.random.Generator) -> list:
     return [kinds[c] for c in rng.choice(len(kinds), size=n, p=p / p.sum())]
 
 
-def corrupt_constraints(system, fraction: float, *, size: float = 0.3, seed=None):
+def corrupt_constraints(system: ConstraintSystem, fraction: float, *, size: float = 0.3, seed: Seed = None
+                        ) -> ConstraintSystem:
     """A copy of a scalar-weight system with gross errors in a share of its constraints.
 
     In each chosen constraint, ``size * max|w|`` moves from one weight to

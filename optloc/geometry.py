@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._utils.checks import as_seed_rng
+from .data_types import ArrayLike, Seed
 
 __all__ = [
     "DEGENERACY_TOL",
@@ -28,7 +29,7 @@ __all__ = [
 DEGENERACY_TOL = 1e-6
 
 
-def random_rotations(n: int, seed=None) -> np.ndarray:
+def random_rotations(n: int, seed: Seed = None) -> np.ndarray:
     """Draw ``n`` rotation matrices uniformly from SO(3).
 
     Parameters
@@ -159,7 +160,7 @@ def signed_volume(q: np.ndarray) -> float:
     return float(np.linalg.det(np.vstack([np.ones(4), np.asarray(q, float).T])) / 6.0)
 
 
-def affine_distance_sq(d2: np.ndarray, weights: np.ndarray, idx, x: int) -> float:
+def affine_distance_sq(d2: np.ndarray, weights: np.ndarray, idx: ArrayLike, x: int) -> float:
     """Squared distance from point ``x`` to ``sum_y w_y p_y`` (``sum w = 1``).
 
     Uses only squared distances: ``||p_x - sum w_y p_y||^2 =

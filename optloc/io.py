@@ -16,6 +16,7 @@ import networkx as nx
 import numpy as np
 
 from .constraints.base import ConstraintBatch, constraints_from_dicts
+from .data_types import Seed
 from .exceptions import InputError, OptlocError, ProblemFileError
 from .measurements import NOISE_KINDS, Measurements
 from .network import SENSOR_KINDS, Network
@@ -211,7 +212,7 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
                    str(data.get("name", "")), str(data.get("description", "")))
 
 
-def load_problem(path) -> Problem:
+def load_problem(path: str | Path) -> Problem:
     """Read a problem file.
 
     Examples
@@ -276,7 +277,7 @@ def problem_to_dict(problem: Problem, *, include_measurements: bool = True) -> d
     return out
 
 
-def save_problem(problem: Problem, path, *, include_measurements: bool = True) -> None:
+def save_problem(problem: Problem, path: str | Path, *, include_measurements: bool = True) -> None:
     """Write a problem file (indented JSON)."""
     Path(path).write_text(json.dumps(problem_to_dict(problem, include_measurements=include_measurements),
                                      indent=1) + "\n")
@@ -306,7 +307,7 @@ def to_networkx(network: Network) -> nx.Graph:
     return g
 
 
-def from_networkx(graph: nx.Graph, *, seed=None) -> Network:
+def from_networkx(graph: nx.Graph, *, seed: Seed = None) -> Network:
     """Network from a networkx graph with the attributes of :func:`to_networkx`.
 
     Missing ``position`` means unknown (free nodes only); missing ``frame``

@@ -17,13 +17,15 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import import_module
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ._utils.checks import choice
-from .solvers.result import Solution
-from .system import AnchoredSystem
 
-__all__ = ["Method", "METHODS", "ALIASES", "get_method"]
+if TYPE_CHECKING:  # imported lazily: the registry is read by ``optloc --help``
+    from .solvers.result import Solution
+    from .system import AnchoredSystem
+
+__all__ = ["Method", "METHODS", "ALIASES", "COMMAND_LINE_OPTIONS", "COMMAND_LINE_METHODS", "get_method"]
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,13 @@ METHODS: dict[str, Method] = {
 
 #: Former spellings still accepted on the command line.
 ALIASES = {"primal-dual": "primal_dual"}
+#: ``optloc solve`` option (argparse dest) -> library keyword.
+COMMAND_LINE_OPTIONS = {"solver": "solver", "loss": "loss", "huber_threshold": "huber_threshold",
+                        "tol": "tolerance", "max_iter": "max_iterations", "tau": "tau", "gain": "gain",
+                        "intervals": "intervals"}
+#: Methods the command line offers: those whose required options it can give.
+COMMAND_LINE_METHODS = tuple(name for name, m in METHODS.items()
+                             if set(m.required) <= set(COMMAND_LINE_OPTIONS.values()))
 
 
 def get_method(name: str) -> Method:

@@ -10,6 +10,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ._utils.checks import as_float_array, check_finite, check_rotations
+from .data_types import AnchorSpec, ArrayLike, Edges, NodeLabel, Positions, Seed
 from .exceptions import CollocatedNodesError, InputError
 from .geometry import random_rotations
 
@@ -75,18 +76,18 @@ class Network:
 
     def __init__(
         self,
-        positions,
-        graph,
+        positions: Positions,
+        graph: nx.Graph | Edges,
         *,
-        anchors,
-        sensors=None,
-        frames=None,
-        knows_z=None,
-        knows_gravity=None,
-        tetrahedra=None,
+        anchors: AnchorSpec,
+        sensors: str | Sequence[str | None] | None = None,
+        frames: ArrayLike | None = None,
+        knows_z: ArrayLike | None = None,
+        knows_gravity: ArrayLike | None = None,
+        tetrahedra: ArrayLike | None = None,
         labels: Sequence[Hashable] | None = None,
         directed: bool | None = None,
-        seed=None,
+        seed: Seed = None,
         collocation_tol: float = COLLOCATION_TOL,
     ) -> None:
         pos = as_float_array(positions, "positions", (-1, 3))
@@ -136,7 +137,7 @@ class Network:
         self._graph: nx.Graph | None = None
 
     # ------------------------------------------------------------ validation
-    def index(self, label) -> int:
+    def index(self, label: NodeLabel) -> int:
         """Index of the node with ``label``; :class:`InputError` if unknown."""
         try:
             return self._index[label]
@@ -294,7 +295,7 @@ class Network:
         idx = np.arange(self.n) if nodes is None else np.asarray(list(nodes), dtype=int)
         return bool(np.isfinite(self.positions[idx]).all())
 
-    def transformed(self, matrix=None, translation=None) -> Network:
+    def transformed(self, matrix: ArrayLike | None = None, translation: ArrayLike | None = None) -> Network:
         """Copy with positions ``p -> A p + t``; frames turn with the rotation factor of ``A``
 
         (so a similarity leaves every local measurement unchanged)."""

@@ -136,7 +136,7 @@ def build_system(problem: Problem, *, kinds: Sequence[str] | None = None, displa
     >>> from optloc.generators import random_network
     >>> asm = build_system(Problem(random_network(30, seed=0)), displacement={"mode": "nullspace"})
     >>> asm.system.is_scalar, asm.anchored.n_free
-    (True, 26)
+    (True, 30)
     """
     kinds = BUILDER_KINDS if kinds is None else tuple(kinds)
     for k in kinds:

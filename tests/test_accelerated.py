@@ -21,7 +21,7 @@ BUNDLED = sorted(p.name for p in PROBLEMS.glob("*.json"))
 
 def _load(name):
     prob = load_problem(PROBLEMS / name)
-    _, _, system = build_system(prob)
+    system = build_system(prob).system
     return system, prob.network
 
 
@@ -97,7 +97,7 @@ def test_ten_times_fewer_rounds_than_best_step_gradient():
     system, net = _load("random_mixed_100.json")
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     cheb = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-9)
-    grad = BestStepGradient(system, net.anchors, net.positions, truth=ref.positions, tolerance=1e-9,
+    grad = BestStepGradient(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-9,
                             max_iterations=500_000).solve()
     assert grad.status == cheb.status == "optimal"
     assert grad.info["rounds_per_step"] == cheb.info["rounds_per_step"] == 2  # owner relay
@@ -120,7 +120,7 @@ def test_bad_bounds_and_unlocalizable():
         solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(2.0, 1.0))
     b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     with pytest.raises(NotLocalizableError, match="free nodes 3"):
-        solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 2], np.zeros((2, 3))))
+        solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 2], np.zeros((2, 3))), check=True)
 
 
 def test_relay_through_owner_costs_a_round_unless_members_are_neighbours():

@@ -56,7 +56,7 @@ def block_system(seed: int = 0, n_free: int = 12):
 @pytest.mark.parametrize("name", BUNDLED)
 def test_bundled_problems_match_closed_form(name):
     prob = load_problem(PROBLEMS / name)
-    _, _, system = build_system(prob)
+    system = build_system(prob).system
     net = prob.network
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     sol = solve_admm(system.anchored(net.anchors, net.positions), truth=ref.positions)
@@ -69,7 +69,7 @@ def test_bundled_problems_match_closed_form(name):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_random_networks_match_closed_form(seed):
     net = random_network(25, n_anchors=8, min_degree=12, seed=seed)
-    _, _, system = build_system(Problem(net))
+    system = build_system(Problem(net)).system
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     sol = solve_admm(system.anchored(net.anchors, net.positions[net.anchors]), adaptive=seed == 1)
     assert sol.status == "optimal"
@@ -124,7 +124,7 @@ def test_not_localizable_is_refused():
     b = ConstraintBatch([[0, 1, 2], [1, 2, 4]], weights=[[1.0, -2.0, 1.0], [1.0, -2.0, 1.0]])
     system = ConstraintSystem([b], 5)
     with pytest.raises(NotLocalizableError, match="free nodes 3"):
-        solve_admm(system.anchored([0, 2, 4], np.zeros((3, 3))))
+        solve_admm(system.anchored([0, 2, 4], np.zeros((3, 3))), check=True)
 
 
 @pytest.mark.parametrize("kw, match", [({"rho": -1.0}, "rho: expected a positive"),

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from optloc.distributed.admm import solve_admm
-from optloc.distributed.engine import RankFailure, _coupling, partition_nodes, solve_partitioned
+from optloc.distributed.engine import (InProcessTransport, RankFailure, coupling_graph, partition_nodes,
+                                       solve_partitioned)
 from optloc.exceptions import InputError
 from optloc.io import load_problem
 from optloc.pipeline import build_system
@@ -21,13 +22,13 @@ REPO = PROBLEMS.parent
 
 def _load(name):
     prob = load_problem(PROBLEMS / name)
-    _, _, system = build_system(prob)
+    system = build_system(prob).system
     return system, prob.network
 
 
 def _cut(system, anchors, labels):
     free = np.flatnonzero(labels >= 0)
-    g = _coupling(system, labels >= 0).tocoo()
+    g = coupling_graph(system.anchored(labels < 0)).tocoo()
     lab = labels[free]
     return int((lab[g.row] != lab[g.col]).sum() // 2)
 
@@ -53,7 +54,7 @@ def test_partitioned_gradient_is_the_gradient_law():
     x = np.zeros((part.free.size, 3))
     for _ in range(60):
         x = x - step * (part.K_ff @ x + part.K_fa @ pa)
-    sol = solve_partitioned(system.anchored(net.anchors, net.positions), method="gradient", n_parts=3, max_rounds=60)
+    sol = solve_partitioned(system.anchored(net.anchors, net.positions), method="gradient", n_parts=3, max_iterations=60)
     assert sol.status == "max_iterations" and sol.info["step"] == pytest.approx(step)
     np.testing.assert_allclose(sol.positions[part.free], x, rtol=1e-12, atol=1e-12)
 
@@ -65,7 +66,7 @@ def test_partition_is_balanced_with_few_cuts(metis, monkeypatch):
     else:
         monkeypatch.setitem(sys.modules, "pymetis", None)  # force the networkx fallback
     system, net = _load("random_mixed_100.json")
-    labels = partition_nodes(system, net.anchors, 4, seed=0)
+    labels = partition_nodes(system.anchored(net.anchors), 4, seed=0)
     sizes = np.bincount(labels[labels >= 0])
     assert labels[net.anchors].tolist() == [-1] * int(net.anchors.sum())
     assert sizes.size == 4 and sizes.max() <= 1.25 * sizes.min()
@@ -75,11 +76,12 @@ def test_partition_is_balanced_with_few_cuts(metis, monkeypatch):
     assert _cut(system, net.anchors, labels) < 0.7 * _cut(system, net.anchors, shuffled)
 
 
-def test_restart_after_rank_failure_reaches_same_answer(tmp_path):
+def test_restart_after_rank_failure_reaches_same_answer(tmp_path, monkeypatch):
     system, net = _load("chen2022_fig2.json")
     clean = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9)
-    with pytest.raises(RankFailure, match="partition 1 failed at round 157"):
-        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50, fail_at=(1, 157))
+    with monkeypatch.context() as m, pytest.raises(RankFailure, match="partition 1 failed at round 157"):
+        m.setattr(InProcessTransport, "_fail_at", (1, 157))  # the transport's test hook
+        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rank0_gen0.npz", "rank0_gen1.npz",
                                                           "rank1_gen0.npz", "rank1_gen1.npz"]
     resumed = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50, resume=True)

@@ -192,4 +192,4 @@ def test_anchor_positions_one_row_per_anchor(solver):
     system = ConstraintSystem([ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])], 3)
     fn = solve_closed_form if solver == "closed_form" else gradient_descent
     with pytest.raises(InputError, match=r"anchor_positions: expected 2 rows \(one per anchor\), got 1"):
-        fn(system, [0, 2], [[0.0, 0.0, 0.0]])
+        fn(system.anchored([0, 2], [[0.0, 0.0, 0.0]]))

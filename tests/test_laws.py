@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 
 from optloc import Problem, build_system, load_problem, random_network, solve_closed_form
 from optloc.constraints import ConstraintBatch
-from optloc.distributed._schedules import (LocalGradient, SpectralBounds, cycle_contraction, pattern_from_instants,
-                                           spectral_bounds)
+from optloc.distributed import LocalGradient, cycle_contraction, pattern_from_instants
 from optloc.distributed.laws import aperiodic_sampling, gradient_descent, gradient_flow, partial_communication
 from optloc.exceptions import (ConvergenceError, IllConditionedWarning, InputError, NotLocalizableError,
                                OptlocWarning)
+from optloc.distributed.spectral import SpectralBounds, spectral_bounds
 from optloc.system import ConstraintSystem
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
@@ -27,7 +27,7 @@ def _load(name):
         problem = Problem(random_network(30, seed=0, degree=12))
     else:
         problem = load_problem(PROBLEMS / f"{name}.json")
-    _, _, system = build_system(problem)
+    system = build_system(problem).system
     return problem.network, system
 
 
@@ -63,7 +63,7 @@ def test_local_gradient_is_the_sparse_product(name):
     part = system.partition(net.anchors)
     pa = net.positions[part.anchors]
     x = np.random.default_rng(0).normal(size=(part.free.size, 3))
-    g = LocalGradient(system, part.free, part.anchors, pa)(x)
+    g = LocalGradient(system.anchored(net.anchors, pa))(x)
     want = part.M_ff @ x.ravel() + part.M_fa @ pa.ravel()
     np.testing.assert_allclose(g.ravel(), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
 
@@ -113,6 +113,8 @@ def test_unlocalizable_system_is_an_error():
     system = ConstraintSystem([b], 4)
     with pytest.raises(NotLocalizableError, match="3"):
         gradient_descent(system.anchored([0, 2], np.zeros((4, 3))))
+    with pytest.raises(NotLocalizableError, match="free nodes 3"):
+        gradient_descent(system.anchored([0, 2], np.zeros((4, 3))), check=True)
     with pytest.raises(NotLocalizableError):
         aperiodic_sampling(system.anchored([0, 2], np.zeros((4, 3))), intervals=[0.1])
 
@@ -136,7 +138,7 @@ def test_gradient_flow_tau_gives_ten_percent_on_the_slowest_mode():
 def test_gradient_flow_reaches_the_closed_form(method):
     net, system = _load("fang2020_fig4")
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
-    sol = gradient_flow(system.anchored(net.anchors, net.positions), method=method, gain=1.0)
+    sol = gradient_flow(system.anchored(net.anchors, net.positions), integrator=method, gain=1.0)
     assert sol.status == "optimal"
     _assert_within_gradient_bound(sol, ref, system.partition(net.anchors), 1e-8)
     assert len(sol.history) == len(sol.info["times"])

@@ -24,7 +24,7 @@ def dense_anchors():
                                         ("combinations", "single")])
 def test_agrees_with_the_closed_form_without_noise(dense_anchors, mode, rule):
     net = dense_anchors.network
-    _, _, system = build_system(dense_anchors, mode=mode)
+    system = build_system(dense_anchors, displacement={"mode": mode}).system
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     sol = sequential_localization(system.anchored(net.anchors, net.positions[net.anchors]), rule=rule, truth=net.positions)
     assert sol.status == "optimal" and sol.unlocalizable == []
@@ -39,7 +39,7 @@ def test_agrees_with_the_closed_form_without_noise(dense_anchors, mode, rule):
 
 def test_elimination_reaches_more_than_single_constraints(dense_anchors):
     net = dense_anchors.network
-    _, _, system = build_system(dense_anchors)  # compact null-space constraints
+    system = build_system(dense_anchors).system  # compact null-space constraints
     single = sequential_localization(system.anchored(net.anchors, net.positions), rule="single")
     elim = sequential_localization(system.anchored(net.anchors, net.positions), rule="eliminate")
     assert single.info["n_localized"] < elim.info["n_localized"] == net.n - 20
@@ -93,7 +93,7 @@ def test_nodes_never_reached_are_reported():
 def test_tetrahedral_network_fig2():
     """chen2022 Fig. 2: two anchors; elimination over the three tetrahedra localizes 3, 4, 6, then 5."""
     problem = load_problem(PROBLEMS / "chen2022_fig2.json")
-    _, _, system = build_system(problem)
+    system = build_system(problem).system
     net = problem.network
     sol = sequential_localization(system.anchored(net.anchors, net.positions))
     assert [(lab, r) for lab, r, _ in sol.info["order"]] == [(3, 1), (4, 1), (6, 1), (5, 2)]
@@ -107,7 +107,7 @@ def test_noisy_measurements_give_finite_estimates():
     problem = Problem(random_network(40, n_anchors=16, seed=3), noise={"relative_position": 0.01,
                                                                          "distance": 0.01, "bearing": 0.001,
                                                                          "angle": 0.001, "ratio": 0.001}, seed=3)
-    _, _, system = build_system(problem)
+    system = build_system(problem).system
     net = problem.network
     sol = sequential_localization(system.anchored(net.anchors, net.positions), truth=net.positions)
     located = np.isfinite(sol.positions).all(axis=1)
@@ -121,6 +121,6 @@ def test_bad_arguments():
     with pytest.raises(InputError, match="rule: expected one of"):
         sequential_localization(system.anchored([0, 2], np.zeros((2, 3))), rule="greedy")
     with pytest.raises(InputError, match="tol"):
-        sequential_localization(system.anchored([0, 2], np.zeros((2, 3))), tol=2.0)
+        sequential_localization(system.anchored([0, 2], np.zeros((2, 3))), rank_tolerance=2.0)
     with pytest.raises(InputError, match="expected 2 rows"):
         sequential_localization(system.anchored([0, 2], np.zeros((1, 3))))

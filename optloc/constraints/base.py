@@ -410,12 +410,15 @@ def csr_rows(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     >>> ptr.tolist(), idx.tolist()
     ([0, 2, 2], [1, 3])
     """
-    x = np.sort(np.asarray(ids, dtype=np.int64).reshape(len(ids), -1), axis=1)
+    x = np.asarray(ids)
+    if x.dtype.kind not in "iu":
+        x = x.astype(np.int64)
+    x = np.sort(x.reshape(len(x), -1), axis=1)
     keep = x >= 0
     keep[:, 1:] &= x[:, 1:] != x[:, :-1]
     ptr = np.zeros(len(x) + 1, np.int64)
     np.cumsum(keep.sum(axis=1), out=ptr[1:])
-    return ptr, x[keep]
+    return ptr, x[keep].astype(np.int64)
 
 
 def csr_take(ptr: np.ndarray, idx: np.ndarray, rows) -> tuple[np.ndarray, np.ndarray]:

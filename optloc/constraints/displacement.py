@@ -34,6 +34,14 @@ Two enumerations are offered:
     falls back to its 4- and 3-combinations.
 
 Builders read only measurements and the graph, never true positions.
+
+Provenance (``ConstraintBatch.records``): a Case 1 constraint carries the
+relative-position records of its owner that formed its measured matrix (all
+of them in ``"nullspace"`` mode, the 4 or 3 of the combination otherwise); a
+Case 2.1 node adds no constraint of its own (it is served by its lender's
+Case 1 constraints, records included); a Case 2.2 constraint carries every
+record its set's ratio-of-distance estimate read
+(:mod:`~optloc.constraints.ratios`).
 """
 
 from __future__ import annotations
@@ -47,9 +55,9 @@ from .._utils.checks import choice
 from .._utils.cliques import adjacency_sets as _adjacency_sets, neighbourhood_cliques as _cliques
 from ..exceptions import InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
-from ..measurements import Measurements
+from ..measurements import PAIR_KINDS, VECTOR_KINDS, Measurements
 from .algorithm3 import algorithm3, coplanar_constraint
-from .base import ConstraintBatch
+from .base import ConstraintBatch, csr_take
 from .ratios import ratio_matrix
 from .ratios_batch import LocalFacts, embed_batch, ratio_matrices
 
@@ -138,8 +146,9 @@ def displacement_constraints(
         for i in r_nodes.tolist():
             out.routes[i] = "case 1"
     measured_by_r = _measured_by(rp, net.n)
-    r_set = set(r_nodes.tolist())
-    others = [i for i in range(net.n) if i not in r_set and _measures(measurements, i)]
+    measures = _measures(measurements)
+    measures[r_nodes] = False
+    others = np.flatnonzero(measures).tolist()
     case22 = []
     for i in others:
         lenders = measured_by_r.get(i, [])
@@ -162,15 +171,22 @@ def displacement_constraints(
         nodes = np.array([t[0] for t in items])
         weights = np.array([t[1] for t in items])
         owner = np.array([t[2] for t in items])
-        out.batches.append(ConstraintBatch(nodes, weights=weights, source=src, owner=owner))
+        recs = [t[3] for t in items]
+        ptr = np.concatenate([[0], np.cumsum([r.size for r in recs])]).astype(np.int64)
+        out.batches.append(ConstraintBatch(nodes, weights=weights, source=src, owner=owner,
+                                           records=(ptr, np.concatenate(recs).astype(np.int64))))
     for i in range(net.n):
         out.routes.setdefault(i, "none: no measurements")
     return out
 
 
-def _measures(meas: Measurements, i: int) -> bool:
-    loc = meas.local(i)
-    return bool(loc["vectors"] or loc["distance"] or loc["angle"] or loc["ratio"])
+def _measures(meas: Measurements) -> np.ndarray:
+    """Mask of the nodes with sensor records (vectors, distances, angles or ratios)."""
+    out = np.zeros(meas.network.n, bool)
+    for kind, t in meas.tables.items():
+        if kind in VECTOR_KINDS or kind == "distance" or kind in PAIR_KINDS:
+            out[t.at] = True
+    return out
 
 
 def _measured_by(rp, n: int) -> dict:
@@ -188,6 +204,7 @@ def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplana
     """Case 1, vectorized over relative-position nodes of equal degree."""
     t = meas.tables["relative_position"]
     n = meas.network.n
+    first_id = meas.offsets["relative_position"]
     rows_of = [t.rows_at(i, n) for i in nodes.tolist()]
     deg = np.array([r.size for r in rows_of])
     batches = []
@@ -220,7 +237,11 @@ def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplana
             w = np.concatenate([-mu.sum(axis=1, keepdims=True), mu], axis=1)
             all_nodes = np.concatenate([owner[node_rows][:, None], nb], axis=1)
             src = "relative_position/" + ("nullspace" if mode == "nullspace" else f"combination{size}")
-            batches.append(ConstraintBatch(all_nodes, weights=w, source=src, owner=owner[node_rows]))
+            # the records that formed each matrix: rows_at gives a node's rows increasing, subsets are increasing
+            rec = np.sort(first_id + rows[node_rows[:, None], idx[sub_rows]], axis=1)
+            ptr = np.arange(rec.shape[0] + 1, dtype=np.int64) * size
+            batches.append(ConstraintBatch(all_nodes, weights=w, source=src, owner=owner[node_rows],
+                                           records=(ptr, rec.ravel().astype(np.int64))))
     return batches
 
 
@@ -298,10 +319,11 @@ def _nullspace_sets(facts, sets_by_size: dict, tol: float) -> tuple[list, list]:
         step = max(1, _BATCH_TRIPLES // max(1, s * (s - 1) * (s - 2) // 2))
         for start in range(0, len(arr), step):
             chunk = arr[start : start + step]
-            d2, ok = ratio_matrices(facts, chunk)
+            d2, ok, (rptr, ridx) = ratio_matrices(facts, chunk, return_records=True)
             failed += chunk[~ok].tolist()
             if not ok.any():
                 continue
+            good_rows = np.flatnonzero(ok)
             good = chunk[ok]
             q = embed_batch(d2[ok])
             e = np.transpose(q[:, 1:] - q[:, :1], (0, 2, 1))  # (b, 3, s - 1)
@@ -312,38 +334,39 @@ def _nullspace_sets(facts, sets_by_size: dict, tol: float) -> tuple[list, list]:
             mu = basis[which, :, col]
             w = np.concatenate([-mu.sum(axis=1, keepdims=True), mu], axis=1)
             batches.append(ConstraintBatch(good[which], weights=w, source="mixed/nullspace",
-                                           owner=good[which, 0]))
+                                           owner=good[which, 0], records=csr_take(rptr, ridx, good_rows[which])))
     return batches, failed
 
 
-def _add(rows, src, nodes, w, owner) -> None:
+def _add(rows, src, nodes, w, owner, records) -> None:
     # Degenerate branches give zero weights (e.g. the colinear constraint (29)
     # leaves i and l out); dropping those nodes lets equal constraints reached
-    # by different routes be recognized as one.
+    # by different routes be recognized as one.  The records stay those of the
+    # whole set: its joint estimate fixed the weights that remain.
     w = np.asarray(w, float)
     keep = np.abs(w) > 1e-14 * np.abs(w).max()
     nodes = [v for v, k in zip(nodes, keep) if k]
-    rows.setdefault((src, len(nodes)), []).append((nodes, w[keep], owner))
+    rows.setdefault((src, len(nodes)), []).append((nodes, w[keep], owner, records))
 
 
 def _clique_combinations(meas, i, clique, tol, coplanar, rows, branches) -> None:
     labels = meas.network.labels
     for four in combinations(clique, 4):
         nodes = [i, *four]
-        d2 = ratio_matrix(meas, nodes)
+        d2, recs = ratio_matrix(meas, nodes, return_records=True)
         if d2 is None:
             continue
         w, branch = algorithm3(d2, tol, labels=[labels[v] for v in nodes])
         branches[branch] = branches.get(branch, 0) + 1
-        _add(rows, f"mixed/algorithm3-{branch}", nodes, w, i)
+        _add(rows, f"mixed/algorithm3-{branch}", nodes, w, i, recs)
     if not coplanar:
         return
     for three in combinations(clique, 3):
         nodes = [i, *three]
-        d2 = ratio_matrix(meas, nodes)
+        d2, recs = ratio_matrix(meas, nodes, return_records=True)
         if d2 is None:
             continue
         w, branch = coplanar_constraint(d2, tol, labels=[labels[v] for v in nodes])
         if w is not None:
             branches[branch + "-4node"] = branches.get(branch + "-4node", 0) + 1
-            _add(rows, f"mixed/coplanar-{branch}", nodes, w, i)
+            _add(rows, f"mixed/coplanar-{branch}", nodes, w, i, recs)

@@ -16,6 +16,16 @@ sine rule gives ``d_il / d_ij = sin t_j / sin t_l`` and
 ``sin t_j / sin t_j`` (case (a1)/(b2)) and ``sin t_i / sin t_j`` (case (b1)).
 A bearing node knows ``cos t_i = g_ij^T g_il`` (a cosine, not the angle the
 paper writes): ``t_i = arccos(g_ij^T g_il)``.
+
+Provenance.  A set's estimate uses, for every vertex ``a`` and pair ``b, c``
+of the others: the log ratio ``log(d_ab / d_ac)`` (the two vector or two
+distance records at ``a``, or one ratio record), and the angle at ``a``
+(the two vector records, or one angle record) when a side-angle-side or a
+sine-rule equation takes it, i.e. when the ratio at that vertex is known or
+the triangle ``(a, b, c)`` has at least two known angles.  Those records are
+the provenance of the constraints built from the set (``return_records``).
+Equations a tolerance rejects (``MIN_SINE``) still count: a change of their
+records could bring them back.
 """
 
 from __future__ import annotations
@@ -36,31 +46,36 @@ __all__ = ["ratio_matrix", "MIN_SINE"]
 MIN_SINE = 1e-9
 
 
-def _angle(local: dict, b: int, c: int) -> float | None:
+def _angle(local: dict, b: int, c: int) -> tuple[float | None, tuple]:
+    """Angle at vertex ``a`` between ``b`` and ``c``, and the ids of the records it comes from."""
     vec = local["vectors"]
     if b in vec and c in vec:
         u, v = vec[b], vec[c]
         cos = float(u @ v) / float(np.linalg.norm(u) * np.linalg.norm(v))
-        return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+        ids = local["ids"]["vectors"]
+        return float(np.arccos(np.clip(cos, -1.0, 1.0))), (ids[b], ids[c])
     key = (b, c) if b < c else (c, b)
-    return local["angle"].get(key)
+    if key in local["angle"]:
+        return local["angle"][key], (local["ids"]["angle"][key],)
+    return None, ()
 
 
-def _log_ratio(local: dict, b: int, c: int) -> float | None:
-    """``log(d_ab / d_ac)`` from what vertex ``a`` measured, if anything."""
-    vec, dist = local["vectors"], local["distance"]
+def _log_ratio(local: dict, b: int, c: int) -> tuple[float | None, tuple]:
+    """``log(d_ab / d_ac)`` from what vertex ``a`` measured, if anything, and the ids of its records."""
+    vec, dist, ids = local["vectors"], local["distance"], local["ids"]
     if local["kind"] == "relative_position" and b in vec and c in vec:
-        return float(np.log(np.linalg.norm(vec[b]) / np.linalg.norm(vec[c])))
+        return float(np.log(np.linalg.norm(vec[b]) / np.linalg.norm(vec[c]))), (ids["vectors"][b],
+                                                                                 ids["vectors"][c])
     if b in dist and c in dist:
-        return float(np.log(dist[b] / dist[c]))
+        return float(np.log(dist[b] / dist[c])), (ids["distance"][b], ids["distance"][c])
     if b < c and (b, c) in local["ratio"]:
-        return float(np.log(local["ratio"][(b, c)]))
+        return float(np.log(local["ratio"][(b, c)])), (ids["ratio"][(b, c)],)
     if c < b and (c, b) in local["ratio"]:
-        return -float(np.log(local["ratio"][(c, b)]))
-    return None
+        return -float(np.log(local["ratio"][(c, b)])), (ids["ratio"][(c, b)],)
+    return None, ()
 
 
-def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
+def ratio_matrix(measurements: Measurements, nodes, *, return_records: bool = False):
     """Squared-distance matrix of ``nodes`` up to scale, from measurements only.
 
     Parameters
@@ -69,12 +84,17 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
         The network's measurements.
     nodes : sequence of int
         A set of mutually adjacent nodes.
+    return_records : bool
+        Also return the global ids of the records the estimate used (module
+        docstring).
 
     Returns
     -------
     numpy.ndarray or None
         ``(s, s)`` matrix ``d_ab^2 / d_01^2`` (``D_r`` of eq. (34)), or None
         when the measurements do not fix every ratio.
+    records : numpy.ndarray
+        Only with ``return_records``: increasing record ids (empty with None).
 
     Examples
     --------
@@ -85,6 +105,9 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
     >>> d2 = ratio_matrix(simulate(net), [0, 1, 2])
     >>> bool(np.allclose(d2[1, 2], 25 / 9))
     True
+    >>> _, ids = ratio_matrix(simulate(net), [0, 1, 2], return_records=True)
+    >>> ids.tolist()  # the angle record at each vertex (sine rule)
+    [0, 1, 2]
     """
     nodes = list(nodes)
     s = len(nodes)
@@ -97,16 +120,21 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
     rows: list[tuple[int, int, float]] = []  # x_e1 - x_e2 = value
     locals_ = [measurements.local(v) for v in nodes]
     angles = {}
+    used: list = []  # ids of the records the equations read
+    angle_ids = {}
     for a in range(s):
         others = [b for b in range(s) if b != a]
         for b, c in combinations(others, 2):
-            lr = _log_ratio(locals_[a], nodes[b], nodes[c])
+            lr, lr_ids = _log_ratio(locals_[a], nodes[b], nodes[c])
             if lr is not None:
                 rows.append((edge(a, b), edge(a, c), lr))
-            th = _angle(locals_[a], nodes[b], nodes[c])
+                used += lr_ids
+            th, th_ids = _angle(locals_[a], nodes[b], nodes[c])
             if th is not None:
                 angles[(a, b, c)] = angles[(a, c, b)] = th
+                angle_ids[(a, b, c)] = angle_ids[(a, c, b)] = th_ids
                 if lr is not None:  # side-angle-side at one vertex
+                    used += th_ids
                     rho = np.exp(-lr)  # d_ac / d_ab
                     third = 1.0 + rho * rho - 2.0 * rho * np.cos(th)
                     if third > MIN_SINE:
@@ -116,6 +144,8 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
         known = [t is not None for t in th]
         if sum(known) < 2:
             continue
+        for key in ((a, b, c), (b, a, c), (c, a, b)):
+            used += angle_ids.get(key, ())
         if all(known):
             shift = (sum(th) - np.pi) / 3.0
             th = [t - shift for t in th]
@@ -128,6 +158,14 @@ def ratio_matrix(measurements: Measurements, nodes) -> np.ndarray | None:
         # side opposite a is (b, c), opposite b is (a, c), opposite c is (a, b)
         rows.append((edge(b, c), edge(a, b), float(np.log(sines[0] / sines[2]))))
         rows.append((edge(a, c), edge(a, b), float(np.log(sines[1] / sines[2]))))
+    d2 = _solve(rows, pairs, col, s)
+    if not return_records:
+        return d2
+    return d2, (np.unique(np.asarray(used, dtype=np.int64)) if d2 is not None else np.empty(0, np.int64))
+
+
+def _solve(rows: list, pairs: list, col: dict, s: int) -> np.ndarray | None:
+    """Least-squares log side lengths from the equations ``rows`` (None when they do not fix all ratios)."""
     if not rows:
         return None if s > 1 else np.zeros((1, 1))
     # Every row reads x_e1 - x_e2 = v: an incidence matrix, so the normal

@@ -11,6 +11,11 @@ one sparse product, their connectivity from the matrix-tree theorem (the
 reduced Laplacian of a 0/1-weighted graph has determinant = number of
 spanning trees, >= 1 iff connected), and the solve from one stacked
 ``numpy.linalg.solve``.
+
+Provenance: :class:`LocalFacts` keeps, beside each fact, the global id of the
+record(s) it comes from, so ``ratio_matrices(..., return_records=True)``
+returns the records each set's estimate read (the rule of
+:mod:`~optloc.constraints.ratios`) as CSR arrays, vectorized like the rest.
 """
 
 from __future__ import annotations
@@ -34,7 +39,14 @@ class LocalFacts:
     ----------
     unit : (nnz, 3) unit ray per measured neighbour (relative position, bearing), NaN if none
     logd : (nnz,) log distance per measured neighbour (relative position, distance), NaN if none
-    ang, lr : flat per-node ``deg x deg`` tables of angle records and log ratio records
+    unit_rec, logd_rec : (nnz,) global id of the record behind ``unit`` / ``logd``, -1 if none
+    ang_row, lr_row : flat per-node ``deg x deg`` tables: row of the angle record (-1: none), and
+        ``2 * row + flipped`` of the ratio record (``flipped``: the record is ``d_ac / d_ab``)
+    ang, lr : the same tables as values (angles, log ratios, NaN if none), made on first use
+
+    The pair tables hold record rows (int32 unless the tables are huge)
+    rather than values, which halves their memory and keeps the provenance
+    for free.
     """
 
     def __init__(self, measurements: Measurements) -> None:
@@ -45,26 +57,53 @@ class LocalFacts:
         self.deg = np.diff(self.indptr)
         self.keys = np.repeat(np.arange(self.n, dtype=np.int64), self.deg) * self.n + adj.indices
         nnz = adj.nnz
+        itype = np.int32 if 2 * measurements.n_records + 2 < np.iinfo(np.int32).max else np.int64
         self.unit = np.full((nnz, 3), np.nan)
         self.logd = np.full(nnz, np.nan)
+        self.unit_rec = np.full(nnz, -1, itype)
+        self.logd_rec = np.full(nnz, -1, itype)
         self.off2 = np.concatenate([[0], np.cumsum(self.deg**2)])
-        self.ang = np.full(int(self.off2[-1]), np.nan)
-        self.lr = np.full(int(self.off2[-1]), np.nan)
+        self.ang_row = np.full(int(self.off2[-1]), -1, itype)
+        self.lr_row = np.full(int(self.off2[-1]), -1, itype)
+        offsets = measurements.offsets
+        self._ang_off, self._lr_off = offsets.get("angle", 0), offsets.get("ratio", 0)
+        # values by row; the trailing NaN is what row -1 (no record) reads
+        self._ang_val = np.full(1, np.nan)
+        self._lr_val = np.full(1, np.nan)
         for kind, t in measurements.tables.items():
+            ids = (offsets[kind] + np.arange(len(t))).astype(itype)
             if kind in ("relative_position", "bearing"):
                 g = self.gpos(t.at, t.to)
                 norm = np.linalg.norm(t.value, axis=1)
                 self.unit[g] = t.value / norm[:, None]
+                self.unit_rec[g] = ids
                 if kind == "relative_position":
                     self.logd[g] = np.log(norm)
+                    self.logd_rec[g] = ids
             elif kind == "distance":
-                self.logd[self.gpos(t.at, t.to)] = np.log(t.value)
+                g = self.gpos(t.at, t.to)
+                self.logd[g] = np.log(t.value)
+                self.logd_rec[g] = ids
             elif kind in ("angle", "ratio"):
-                table = self.ang if kind == "angle" else self.lr
-                v = t.value if kind == "angle" else np.log(t.value)
+                rows = np.arange(len(t), dtype=itype)
                 f1, f2 = self.flat(t.at, t.to[:, 0], t.to[:, 1]), self.flat(t.at, t.to[:, 1], t.to[:, 0])
-                table[f1] = v
-                table[f2] = v if kind == "angle" else -v
+                if kind == "angle":
+                    self.ang_row[f1] = self.ang_row[f2] = rows
+                    self._ang_val = np.concatenate([t.value, [np.nan]])
+                else:
+                    self.lr_row[f1], self.lr_row[f2] = 2 * rows, 2 * rows + 1
+                    v = np.log(t.value)
+                    self._lr_val = np.concatenate([np.stack([v, -v], 1).ravel(), [np.nan]])
+
+    @property
+    def ang(self) -> np.ndarray:
+        """Flat pair table of angle values (NaN: no record)."""
+        return self._ang_val[self.ang_row]
+
+    @property
+    def lr(self) -> np.ndarray:
+        """Flat pair table of log-ratio values (NaN: no record)."""
+        return self._lr_val[self.lr_row]
 
     def gpos(self, a, b) -> np.ndarray:
         """CSR position of the measured pair ``(a, b)`` (must be an edge)."""
@@ -85,21 +124,46 @@ class LocalFacts:
         """``log(d_ab / d_ac)`` as measured at ``a`` (NaN if unknown)."""
         return self.log_ratio_at(a, self.gpos(a, b), self.gpos(a, c))
 
-    def angle_at(self, a, gab, gac) -> np.ndarray:
-        """:meth:`angle` from CSR positions of ``(a, b)`` and ``(a, c)``."""
+    def angle_at(self, a, gab, gac, flat=None) -> np.ndarray:
+        """:meth:`angle` from CSR positions of ``(a, b)`` and ``(a, c)`` (``flat``: their pair-table index)."""
         cos = np.clip(np.einsum("...k,...k->...", self.unit[gab], self.unit[gac]), -1.0, 1.0)
         th = np.arccos(cos)
         missing = ~np.isfinite(th)
         if missing.any():
-            th[missing] = self.ang[self._flat(a[missing], gab[missing], gac[missing])]
+            f = flat[missing] if flat is not None else self._flat(a[missing], gab[missing], gac[missing])
+            th[missing] = self._ang_val[self.ang_row[f]]
         return th
 
-    def log_ratio_at(self, a, gab, gac) -> np.ndarray:
+    def log_ratio_at(self, a, gab, gac, flat=None) -> np.ndarray:
         """:meth:`log_ratio` from CSR positions."""
         out = self.logd[gab] - self.logd[gac]
         missing = ~np.isfinite(out)
         if missing.any():
-            out[missing] = self.lr[self._flat(a[missing], gab[missing], gac[missing])]
+            f = flat[missing] if flat is not None else self._flat(a[missing], gab[missing], gac[missing])
+            out[missing] = self._lr_val[self.lr_row[f]]
+        return out
+
+    def angle_records_at(self, a, gab, gac) -> np.ndarray:
+        """Global ids of the records behind :meth:`angle_at`, shape ``(..., 2)`` (-1 pads, ``(-1, -1)``: none)."""
+        u1, u2 = self.unit_rec[gab], self.unit_rec[gac]
+        vec = (u1 >= 0) & (u2 >= 0)
+        out = np.stack([u1, u2], axis=-1)
+        if not vec.all():
+            miss = ~vec
+            row = self.ang_row[self._flat(a[miss], gab[miss], gac[miss])]
+            out[miss] = np.stack([np.where(row >= 0, row + self._ang_off, -1), np.full_like(row, -1)], axis=-1)
+        return out
+
+    def log_ratio_records_at(self, a, gab, gac) -> np.ndarray:
+        """Global ids of the records behind :meth:`log_ratio_at`, shape ``(..., 2)`` (-1 pads)."""
+        d1, d2 = self.logd_rec[gab], self.logd_rec[gac]
+        dist = (d1 >= 0) & (d2 >= 0)
+        out = np.stack([d1, d2], axis=-1)
+        if not dist.all():
+            miss = ~dist
+            code = self.lr_row[self._flat(a[miss], gab[miss], gac[miss])]
+            out[miss] = np.stack([np.where(code >= 0, code // 2 + self._lr_off, -1), np.full_like(code, -1)],
+                                 axis=-1)
         return out
 
 
@@ -129,32 +193,54 @@ def _template(s: int):
     inc_t = sp.csr_matrix((np.concatenate([np.ones(n_s), -np.ones(n_s)]),
                            (np.concatenate([e1, e2]), np.tile(np.arange(n_s), 2))), shape=(n_e, n_s))
     pa, pb = np.array(pairs).T
-    return trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb
+    tri_of = np.zeros(len(trip), dtype=int)  # triangle of each triple (a bijection with (triangle, vertex))
+    for at in (at_a, at_b, at_c):
+        tri_of[at] = np.arange(len(tri))
+    # triple (a; b, c) -> the ordered pairs (a, b) and (a, c) it reads, as flat indices a * s + b
+    pair_t = sp.csr_matrix((np.ones(2 * len(trip)), (np.concatenate([ta * s + tb, ta * s + tc]),
+                                                     np.tile(np.arange(len(trip)), 2))), shape=(s * s, len(trip)))
+    return trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb, (tri_of, pair_t)
 
 
-def ratio_matrices(facts: LocalFacts, sets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ratio_matrices(facts: LocalFacts, sets: np.ndarray, *, return_records: bool = False) -> tuple:
     """Squared-distance matrices (up to scale) of many node sets of equal size.
 
     Parameters
     ----------
     facts : LocalFacts
     sets : (B, s) int array of mutually adjacent nodes.
+    return_records : bool
+        Also return the records each determined set's estimate read.
 
     Returns
     -------
     d2 : (B, s, s) with ``d2[:, 0, 1] = 1`` where determined.
     ok : (B,) bool, which sets the measurements determine.
+    records : tuple (ptr, idx)
+        Only with ``return_records``: CSR arrays, row ``b`` the increasing
+        global record ids of set ``b`` (empty where not ``ok``).
+
+    Examples
+    --------
+    >>> from optloc.network import Network
+    >>> from optloc.measurements import simulate
+    >>> net = Network([[0, 0, 0], [3, 0, 0], [0, 4, 0]], [(0, 1), (1, 2), (0, 2)], anchors=[0],
+    ...               sensors="angle", seed=0)
+    >>> d2, ok, (ptr, idx) = ratio_matrices(LocalFacts(simulate(net)), np.array([[0, 1, 2]]), return_records=True)
+    >>> bool(ok[0]), round(float(d2[0, 1, 2]), 9), idx[ptr[0] : ptr[1]].tolist()
+    (True, 2.777777778, [0, 1, 2])
     """
     sets = np.asarray(sets, np.int64)
     nb, s = sets.shape
-    trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb = _template(s)
+    trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb, prov = _template(s)
     # CSR position of every ordered pair of the set, looked up once (the
     # diagonal is meaningless and never read)
     gp = facts.gpos(sets[:, :, None], sets[:, None, :])
     ta = sets[:, trip[:, 0]]
     gab, gac = gp[:, trip[:, 0], trip[:, 1]], gp[:, trip[:, 0], trip[:, 2]]
-    theta = facts.angle_at(ta, gab, gac)
-    lr = facts.log_ratio_at(ta, gab, gac)
+    flat = facts._flat(ta, gab, gac)  # pair-table index of every triple, shared by the look-ups
+    theta = facts.angle_at(ta, gab, gac, flat)
+    lr = facts.log_ratio_at(ta, gab, gac, flat)
     # direct ratios at a vertex
     v1 = lr
     # side-angle-side at a vertex: d_bc / d_ab from rho = d_ac / d_ab and the angle
@@ -163,6 +249,7 @@ def ratio_matrices(facts: LocalFacts, sets: np.ndarray) -> tuple[np.ndarray, np.
     ok2 = np.isfinite(third) & (third > MIN_SINE)
     v2 = 0.5 * np.log(np.where(ok2, third, 1.0))
     vals, valid = [v1, v2], [np.isfinite(v1), ok2]
+    cnt = None
     if len(tri):
         th = np.stack([theta[:, at_a], theta[:, at_b], theta[:, at_c]])  # (3, B, T3)
         known = np.isfinite(th)
@@ -187,7 +274,50 @@ def ratio_matrices(facts: LocalFacts, sets: np.ndarray) -> tuple[np.ndarray, np.
         x[ok, 1:] = np.linalg.solve(red[ok], rhs[ok, 1:, None])[..., 0]
     d2 = np.zeros((nb, s, s))
     d2[:, pa, pb] = d2[:, pb, pa] = np.exp(2.0 * x)
-    return d2, ok
+    if not return_records:
+        return d2, ok
+    return d2, ok, _set_records(facts, ok, gp, gab, gac, flat, cnt, prov)
+
+
+def _set_records(facts: LocalFacts, ok, gp, gab, gac, flat, cnt, prov) -> tuple[np.ndarray, np.ndarray]:
+    """CSR record ids per set: log ratios that are known, angles that an equation takes (module rule).
+
+    Per triple ``(a; b, c)`` the angle and the log ratio come either from
+    per-pair records (vectors, distances at ``(a, b)`` and ``(a, c)``) or from
+    one pair record at ``a`` (angle, ratio).  Per-pair records are collected
+    per ordered pair of the set (one sparse product marks the pairs some
+    used fact reads), pair records per triple, so every id appears once and
+    no per-set deduplication is needed.
+    """
+    tri_of, pair_t = prov
+    keep = np.flatnonzero(ok)
+    ptr = np.zeros(ok.size + 1, np.int64)
+    if not keep.size:
+        return ptr, np.empty(0, np.int64)
+    gb, gc, f = gab[keep], gac[keep], flat[keep]
+    itype = facts.unit_rec.dtype
+    vec = (facts.unit_rec[gb] >= 0) & (facts.unit_rec[gc] >= 0)
+    dist = (facts.logd_rec[gb] >= 0) & (facts.logd_rec[gc] >= 0)
+    row, code = facts.ang_row[f], facts.lr_row[f]
+    ang_id = np.where(~vec & (row >= 0), row + itype.type(facts._ang_off), itype.type(-1))
+    lr_id = np.where(~dist & (code >= 0), code // 2 + itype.type(facts._lr_off), itype.type(-1))
+    lr_known = dist | (lr_id >= 0)
+    th_used = vec | (ang_id >= 0)
+    th_used &= lr_known | (cnt[keep][:, tri_of] >= 2) if cnt is not None else lr_known
+    ang_id[~th_used] = -1
+    # ordered pairs (a, b) whose vector / distance record a used fact reads
+    s = gp.shape[1]
+    unit_used = (pair_t @ (th_used & vec).T.astype(np.float32)).T > 0  # (B', s * s)
+    logd_used = (pair_t @ (lr_known & dist).T.astype(np.float32)).T > 0
+    g = gp[keep].reshape(keep.size, s * s)
+    g = np.where(unit_used | logd_used, g, 0)  # the diagonal of gp is meaningless; it is never used
+    u_id = np.where(unit_used, facts.unit_rec[g], -1)
+    d_id = facts.logd_rec[g]
+    d_id = np.where(logd_used & (d_id != u_id), d_id, -1)  # a relative position is both: once
+    ids = np.sort(np.concatenate([u_id, d_id, ang_id, lr_id], axis=1).astype(itype, copy=False), axis=1)
+    found = ids >= 0
+    ptr[keep + 1] = found.sum(axis=1)
+    return np.cumsum(ptr), ids[found].astype(np.int64)
 
 
 def embed_batch(d2: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ wheel gives a runtime without system packages.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 
@@ -26,11 +27,15 @@ def comm_world():
 class MPITransport:
     """Exchange of one partition's boundary values with its neighbour ranks."""
 
-    def __init__(self, comm=None) -> None:
+    #: Test hook, set only by ``python -m optloc.distributed.engine --fail-at``:
+    #: ``(rank, round)`` at which that rank's process dies.
+    _fail_at: tuple[int, int] | None = None
+
+    def __init__(self, comm: Any = None) -> None:
         self.comm = comm_world() if comm is None else comm
         self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
 
-    def exchange(self, part, outgoing: dict) -> np.ndarray:
+    def exchange(self, part: Any, outgoing: dict) -> np.ndarray:
         """Send ``outgoing[q]`` to every rank ``q``, receive the halo in ``part.recv`` order."""
         from mpi4py import MPI
 
@@ -47,15 +52,18 @@ class MPITransport:
         return halo
 
     def allreduce(self, local: np.ndarray) -> np.ndarray:
+        """Sum of ``local`` over the ranks."""
         from mpi4py import MPI
 
         out = np.empty_like(local)
         self.comm.Allreduce(np.ascontiguousarray(local), out, op=MPI.SUM)
         return out
 
-    def allgather(self, obj):
+    def allgather(self, obj: Any) -> list:
         return self.comm.allgather(obj)
 
-    def fail(self) -> None:
-        """Simulated rank failure: the process dies without finalizing MPI."""
-        os._exit(17)
+    def fail_if_due(self, rnd: int) -> None:
+        """Simulated rank failure at round ``rnd`` (test hook): the process dies without finalizing MPI."""
+        fail = self._fail_at
+        if fail is not None and rnd == fail[1] and fail[0] == self.rank:
+            os._exit(17)

@@ -11,8 +11,8 @@ those constraints are its **halo**.  :class:`Part` exposes one round::
 with explicit index lists: ``recv[q]`` (positions in the halo of the nodes
 ``q`` owns) and ``send[q]`` (positions among the owned nodes of those
 ``q``'s halo holds), both in increasing global node order.  Under it, the
-in-process transport routes the values in memory and sums the partials in
-partition order; the MPI transport (:mod:`._transport_mpi`) does
+in-process transport (:class:`InProcessTransport`) routes the values in
+memory and sums the partials in partition order; the MPI transport does
 ``Isend``/``Irecv`` of the halo buffers and one ``Allreduce``.  Both run the
 same kernels, so the iterates agree up to summation order.
 
@@ -29,24 +29,39 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Mapping, Sequence
+from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import networkx as nx
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from .._utils.checks import choice
 from ..exceptions import InputError, RankFailure, SolverError
-from ..solvers.result import OPTIMAL, Solution
-from ..system import ConstraintSystem
-from .admm import _Batch, default_rho
-from .base import prepare
+from ..solvers.closed_form import solve_closed_form
+from ..solvers.result import MAX_ITERATIONS, OPTIMAL, Solution
+from ..system import AnchoredSystem
+from .admm import default_rho
+from .blocks import ConstraintBlock
 
-__all__ = ["partition_nodes", "Part", "solve_partitioned", "RankFailure"]
+__all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "RankFailure"]
 
 
-def _coupling(system: ConstraintSystem, free_mask: np.ndarray) -> sp.csr_matrix:
-    """Free-node graph: two free nodes are joined when a constraint touches both."""
+def coupling_graph(anchored: AnchoredSystem) -> sp.csr_matrix:
+    """Free-node graph (free nodes in increasing order): two are joined when a constraint touches both.
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
+    >>> b = ConstraintBatch([[0, 1, 2], [2, 3, 4]], weights=[[1., -2, 1]] * 2)
+    >>> coupling_graph(ConstraintSystem([b], 5).anchored([0, 4])).toarray().astype(int).tolist()
+    [[0, 1, 0], [1, 0, 1], [0, 1, 0]]
+    """
+    system = anchored.system
     rows, cols, off = [], [], 0
     for b in system.batches:
         rows.append(np.repeat(np.arange(off, off + b.m), b.k))
@@ -54,14 +69,15 @@ def _coupling(system: ConstraintSystem, free_mask: np.ndarray) -> sp.csr_matrix:
         off += b.m
     inc = sp.csr_matrix((np.ones(sum(r.size for r in rows)), (np.concatenate(rows), np.concatenate(cols))),
                         shape=(off, system.n))
-    inc = inc[:, np.flatnonzero(free_mask)]
+    inc = inc[:, anchored.free]
     g = (inc.T @ inc).tocsr()
     g.setdiag(0)
     g.eliminate_zeros()
     return g
 
 
-def partition_nodes(system: ConstraintSystem, anchors, n_parts: int, *, seed=0) -> np.ndarray:
+def partition_nodes(anchored: AnchoredSystem, n_parts: int, *, seed: int | np.random.Generator | None = 0
+                    ) -> np.ndarray:
     """Partition label per node (anchors get -1): balanced, few cut constraint couplings.
 
     METIS (``pymetis``, multilevel k-way) when installed; otherwise recursive
@@ -71,19 +87,18 @@ def partition_nodes(system: ConstraintSystem, anchors, n_parts: int, *, seed=0) 
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]], weights=[[1., -2, 1]] * 4)
-    >>> labels = partition_nodes(ConstraintSystem([b], 6), [0, 5], 2)
+    >>> labels = partition_nodes(ConstraintSystem([b], 6).anchored([0, 5]), 2)
     >>> labels[[0, 5]].tolist(), sorted(np.bincount(labels[1:5]).tolist())
     ([-1, -1], [2, 2])
     """
-    part = system.partition(anchors)
-    free_mask = np.zeros(system.n, bool)
-    free_mask[part.free] = True
+    free = anchored.free
     n_parts = int(n_parts)
-    if not 1 <= n_parts <= max(part.free.size, 1):
-        raise InputError(f"n_parts: expected 1..{part.free.size} (the free nodes), got {n_parts}")
-    g = _coupling(system, free_mask)
-    labels = np.zeros(part.free.size, np.int64)
+    if not 1 <= n_parts <= max(free.size, 1):
+        raise InputError(f"n_parts: expected 1..{free.size} (the free nodes), got {n_parts}")
+    g = coupling_graph(anchored)
+    labels = np.zeros(free.size, np.int64)
     if n_parts > 1:
         try:
             import pymetis
@@ -96,8 +111,8 @@ def partition_nodes(system: ConstraintSystem, anchors, n_parts: int, *, seed=0) 
             labels = np.asarray(res[1], np.int64)
         else:
             labels = _kl_recursive(nx.from_scipy_sparse_array(g), n_parts, seed)
-    out = np.full(system.n, -1, np.int64)
-    out[part.free] = labels
+    out = np.full(anchored.n, -1, np.int64)
+    out[free] = labels
     return out
 
 
@@ -120,10 +135,15 @@ def _kl_recursive(graph: nx.Graph, n_parts: int, seed) -> np.ndarray:
 
 
 class Part:
-    """One partition's state and kernels (see module docstring)."""
+    """One partition's state and kernels (see module docstring).
 
-    def __init__(self, system: ConstraintSystem, part, pa: np.ndarray, labels: np.ndarray, rank: int,
-                 method: str, rho: float, step: float) -> None:
+    ``labels`` is the partition of every node (-1 for anchors), ``rank`` this
+    partition, ``method`` ``"admm"`` or ``"gradient"``.
+    """
+
+    def __init__(self, anchored: AnchoredSystem, labels: np.ndarray, rank: int, method: str, rho: float,
+                 step: float) -> None:
+        system = anchored.system
         self.rank, self.method, self.rho, self.step = rank, method, rho, step
         self.own = np.flatnonzero(labels == rank)
         own_mask = labels == rank
@@ -135,12 +155,13 @@ class Part:
         lidx = np.full(system.n, -1)
         lidx[np.concatenate([self.own, self.halo])] = np.arange(self.n_own + self.n_halo)
         pa_full = np.zeros((system.n, 3))
-        pa_full[part.anchors] = pa
-        self.batches = [_Batch(system.batches[i].select(r), lidx, pa_full) for i, r in enumerate(held) if r.size]
-        fi = np.concatenate([bt.fi.ravel() for bt in self.batches]) if self.batches else np.zeros(0, int)
+        pa_full[anchored.anchors] = anchored.require_positions("solve_partitioned")
+        self.blocks = [ConstraintBlock(system.batches[i].select(r), lidx, pa_full) for i, r in enumerate(held)
+                       if r.size]
+        fi = np.concatenate([bt.fi.ravel() for bt in self.blocks]) if self.blocks else np.zeros(0, int)
         nloc = self.n_own + self.n_halo
         self.slots = np.where(fi >= 0, fi, nloc)
-        self.bounds = np.cumsum([0] + [bt.fi.size for bt in self.batches])
+        self.bounds = np.cumsum([0] + [bt.fi.size for bt in self.blocks])
         cols = np.flatnonzero((fi >= 0) & (fi < self.n_own))
         self.own_slots = cols
         self.gather = sp.csr_matrix((np.ones(cols.size), (fi[cols], cols)), shape=(self.n_own, fi.size))
@@ -154,7 +175,7 @@ class Part:
             touched = np.concatenate([system.batches[i].nodes[r][rr].ravel()
                                       for (i, r), rr in zip(enumerate(held), rows)])
             self.send[q] = np.flatnonzero(np.isin(self.own, touched))
-        for bt in self.batches:
+        for bt in self.blocks:
             bt.factor(rho)
 
     # ------------------------------------------------------------ state
@@ -173,7 +194,7 @@ class Part:
         return {"x": self.x[:self.n_own], "x_prev": self.x_prev, "z": self.z, "u": self.u,
                 "round": np.array(self.round_index)}
 
-    def load(self, st) -> None:
+    def load(self, st: Mapping[str, np.ndarray]) -> None:
         self.x = np.concatenate([st["x"], np.zeros((self.n_halo, 3))])
         self.x_prev, self.z, self.u = st["x_prev"], st["z"], st["u"]
         self.round_index = int(st["round"])
@@ -198,7 +219,7 @@ class Part:
         partials = np.array([_sq(self.z[own] - xs[own]), self.rho**2 * np.einsum("i,ij,ij->", self.copies, d, d),
                              _sq(self.z[own]), _sq(xs[own]), _sq(self.u[own])])
         v = xs - self.u
-        for bt, lo, hi in zip(self.batches, self.bounds[:-1], self.bounds[1:]):
+        for bt, lo, hi in zip(self.blocks, self.bounds[:-1], self.bounds[1:]):
             self.z[lo:hi] = bt.prox(v[lo:hi].reshape(bt.fi.shape + (3,)), self.rho).reshape(-1, 3)
         self.x_prev = self.x[:self.n_own].copy()
         self.x[:self.n_own] = (self.gather @ (self.z + self.u)) / self.copies[:, None]
@@ -206,9 +227,9 @@ class Part:
 
     def _gradient(self, xs: np.ndarray) -> np.ndarray:
         g_slots = np.empty_like(xs)
-        for bt, lo, hi in zip(self.batches, self.bounds[:-1], self.bounds[1:]):
+        for bt, lo, hi in zip(self.blocks, self.bounds[:-1], self.bounds[1:]):
             zb = xs[lo:hi].reshape(bt.fi.shape + (3,))
-            g_slots[lo:hi] = bt._at(bt._apply(zb) + bt.b).reshape(-1, 3)
+            g_slots[lo:hi] = bt.adjoint(bt.apply(zb) + bt.b).reshape(-1, 3)
         g = self.gather @ g_slots
         self.x_prev = self.x[:self.n_own].copy()
         self.x[:self.n_own] -= self.step * g
@@ -244,13 +265,24 @@ def _common_round(per_rank: list) -> int | None:
 
 
 # ---------------------------------------------------------------- driver
-class _InProcess:
+class InProcessTransport:
     """All partitions in this process; partials summed in partition order."""
 
-    def __init__(self, parts: list) -> None:
-        self.parts = parts
+    #: Test hook, never set by the library: ``(rank, round)`` at which that
+    #: partition fails with :class:`~optloc.exceptions.RankFailure`.
+    _fail_at: tuple[int, int] | None = None
+
+    def __init__(self, parts: Sequence[Part]) -> None:
+        self.parts = list(parts)
+
+    def fail_if_due(self, rnd: int) -> None:
+        """Simulate the failure the test hook asks for at round ``rnd``."""
+        fail = self._fail_at
+        if fail is not None and rnd == fail[1] and fail[0] in [p.rank for p in self.parts]:
+            raise RankFailure(f"partition {fail[0]} failed at round {rnd}")
 
     def run_round(self, outgoing: list) -> tuple[np.ndarray, list]:
+        """One round of every partition: route ``outgoing`` into the halos, sum the partials."""
         partials, new_out = [], []
         for p in self.parts:
             halo = np.empty((p.n_halo, 3))
@@ -262,17 +294,18 @@ class _InProcess:
         return np.sum(partials, axis=0), new_out
 
 
-def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, method: str = "admm",
-                      engine: str = "inprocess", n_parts: int | None = None, rho: float | None = None,
-                      step: float | None = None, tolerance: float = 1e-10, max_rounds: int = 100_000,
-                      labels=None, checkpoint_dir=None, checkpoint_every: int = 0, resume: bool = False,
-                      fail_at: tuple | None = None, initial=None, comm=None, seed=0) -> Solution:
+def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine: str = "inprocess",
+                      n_parts: int | None = None, rho: float | None = None, step: float | None = None,
+                      tolerance: float = 1e-10, max_iterations: int = 100_000, labels: ArrayLike | None = None,
+                      checkpoint_dir: str | PathLike | None = None, checkpoint_every: int = 0,
+                      resume: bool = False, check: bool = False, initial: ArrayLike | None = None,
+                      comm: Any = None, seed: int | np.random.Generator | None = 0) -> Solution:
     """Run ADMM or the gradient law partitioned, in-process or on MPI (one partition per rank).
 
     Parameters
     ----------
-    system, anchors, anchor_positions
-        As in :func:`~optloc.solvers.solve_closed_form`; under MPI every rank
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions; under MPI every rank
         passes the same (SPMD).
     method : {"admm", "gradient"}
         ADMM as :func:`~optloc.distributed.admm.solve_admm` (fixed ``rho``),
@@ -287,16 +320,20 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
     tolerance : float
         ADMM: relative primal/dual tolerance; gradient: on
         ``||M_ff x + M_fa p_a|| / ||M_fa p_a||``.
-    max_rounds : int
+    max_iterations : int
+        Round budget.
     labels : array_like, optional
         Partition label per node (default :func:`partition_nodes`).
     checkpoint_dir : path, optional
         Where each rank writes its state every ``checkpoint_every`` rounds.
+    checkpoint_every : int
+        Rounds between checkpoints (0: none).
     resume : bool
         Start from the latest round all ranks have checkpointed.
-    fail_at : (rank, round), optional
-        Test hook: that rank fails at the start of that round
-        (:class:`RankFailure` in-process; the MPI process exits).
+    check : bool
+        Refuse a non-localizable system first by the closed form's verdict
+        (a centralized factorization, on every rank under MPI; off by
+        default).  The engine itself does not test ``M_ff``.
     initial : array_like, optional
         ``(n, 3)`` start (default zeros).
     comm : mpi4py communicator, optional
@@ -306,21 +343,26 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
     Returns
     -------
     Solution
+        ``method`` is ``"admm:inprocess"``, ``"gradient:mpi"``...;
         ``info``: rounds, ``n_parts``, ``cut_halo`` (halo sizes), ``resumed_from``,
         ``round_time`` and ``exchange_time`` (seconds, this rank).
 
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3], [2, 3, 4]], weights=[[1., -2, 1]] * 3)
     >>> sol = solve_partitioned(ConstraintSystem([b], 5).anchored([0, 4], [[0, 0, 0], [4, 8, 12]]), n_parts=2)
-    >>> sol.status, np.round(sol.positions[2], 6).tolist()
-    ('optimal', [2.0, 4.0, 6.0])
+    >>> sol.method, sol.status, np.round(sol.positions[2], 6).tolist()
+    ('admm:inprocess', 'optimal', [2.0, 4.0, 6.0])
     """
     t0 = time.perf_counter()
     method = choice(method, "method", ("admm", "gradient"))
     engine = choice(engine, "engine", ("inprocess", "mpi"))
-    part, pa = prepare(system.anchored(anchors, anchor_positions))
+    system, part = anchored.system, anchored.partition
+    pa = anchored.require_positions("solve_partitioned")
+    if check:
+        solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
     transport = None
     if engine == "mpi":
         from ._transport_mpi import MPITransport
@@ -328,9 +370,8 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
         transport = MPITransport(comm)
         n_parts = transport.size
     n_parts = 2 if n_parts is None else int(n_parts)
-    lab = partition_nodes(system, part.anchors, n_parts, seed=seed) if labels is None else np.asarray(labels)
-    mask = np.zeros(system.n, bool)
-    mask[part.anchors] = True
+    lab = partition_nodes(anchored, n_parts, seed=seed) if labels is None else np.asarray(labels)
+    mask = anchored.mask
     if lab.shape != (system.n,) or (lab[~mask] < 0).any() or (lab[~mask] >= n_parts).any():
         raise InputError(f"labels: expected one partition 0..{n_parts - 1} per free node")
     fidx = np.full(system.n, -1)
@@ -338,13 +379,13 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
     if rho is None:
         pa_full = np.zeros((system.n, 3))
         pa_full[part.anchors] = pa
-        rho = default_rho([_Batch(b, fidx, pa_full) for b in system.batches])
+        rho = default_rho([ConstraintBlock(b, fidx, pa_full) for b in system.batches])
     mff = part.K_ff if system.is_scalar else part.M_ff
     gersh = float(abs(mff).sum(axis=1).max()) if part.free.size else 1.0
     step = 1.0 / gersh if step is None else float(step)
     c_norm = float(np.linalg.norm(part.K_fa @ pa if system.is_scalar else part.M_fa @ pa.reshape(-1)))
     ranks = range(n_parts) if transport is None else [transport.rank]
-    parts = [Part(system, part, pa, lab, r, method, float(rho), step) for r in ranks]
+    parts = [Part(anchored, lab, r, method, float(rho), step) for r in ranks]
     x0 = np.zeros((system.n, 3)) if initial is None else np.asarray(initial, float)
     for p in parts:
         p.init_state(x0[p.own])
@@ -352,16 +393,13 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
     if ckdir is not None:
         ckdir.mkdir(parents=True, exist_ok=True)
-    status, reason, x_final_from_prev = "max_iterations", f"reached max_rounds={max_rounds}", False
+    status, reason, x_final_from_prev = MAX_ITERATIONS, f"reached max_iterations={max_iterations}", False
     start_round = parts[0].round_index
     t_round = t_ex = 0.0
     outgoing = [p.outgoing() for p in parts] if transport is None else parts[0].outgoing()
-    local = _InProcess(parts) if transport is None else None
-    for rnd in range(start_round + 1, max_rounds + 1):
-        if fail_at is not None and rnd == fail_at[1] and fail_at[0] in [p.rank for p in parts]:
-            if transport is not None:
-                transport.fail()
-            raise RankFailure(f"partition {fail_at[0]} failed at round {rnd}")
+    local = InProcessTransport(parts) if transport is None else None
+    for rnd in range(start_round + 1, max_iterations + 1):
+        (local if transport is None else transport).fail_if_due(rnd)
         ta = time.perf_counter()
         if transport is None:
             total, outgoing = local.run_round(outgoing)
@@ -388,7 +426,7 @@ def solve_partitioned(system: ConstraintSystem, anchors, anchor_positions, *, me
     info = {"rounds": rnd, "n_parts": n_parts, "engine": engine, "rho": float(rho), "step": step,
             "cut_halo": [p.n_halo for p in parts], "resumed_from": resumed,
             "round_time": t_round, "exchange_time": t_ex}
-    return Solution(positions=positions, free=part.free, labels=system.labels, method=f"{method}/{engine}",
+    return Solution(positions=positions, free=part.free, labels=system.labels, method=f"{method}:{engine}",
                     status=status, residual_norm=res, solve_time=time.perf_counter() - t0,
                     iterations=rnd - (1 if x_final_from_prev else 0), stop_reason=reason, info=info)
 
@@ -431,7 +469,7 @@ def _collect(parts, transport, n: int, from_prev: bool) -> np.ndarray:
     return out
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """``[mpiexec -n P] python -m optloc.distributed.engine FILE [options]``: solve a problem file."""
     import argparse
 
@@ -444,17 +482,24 @@ def main(argv=None) -> int:
     ap.add_argument("--engine", default="mpi", choices=["inprocess", "mpi"])
     ap.add_argument("--n-parts", type=int, default=None)
     ap.add_argument("--tolerance", type=float, default=1e-10)
-    ap.add_argument("--max-rounds", type=int, default=100_000)
+    ap.add_argument("--max-iterations", type=int, default=100_000)
     ap.add_argument("--checkpoint-dir", default=None)
     ap.add_argument("--checkpoint-every", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--fail-at", type=int, nargs=2, default=None, metavar=("RANK", "ROUND"))
     ap.add_argument("--out", default=None, help="write positions and rounds (.npz) from rank 0")
     args = ap.parse_args(argv)
-    prob = load_problem(args.file)
-    _, _, system = build_system(prob)
-    net = prob.network
-    sol = solve_partitioned(system.anchored(net.anchors, net.positions[net.anchors]), method=args.method, engine=args.engine, n_parts=args.n_parts, tolerance=args.tolerance, max_rounds=args.max_rounds, checkpoint_dir=args.checkpoint_dir, checkpoint_every=args.checkpoint_every, resume=args.resume, fail_at=None if args.fail_at is None else tuple(args.fail_at))
+    if args.fail_at is not None:  # the test hook of the transport that runs
+        if args.engine == "mpi":
+            from ._transport_mpi import MPITransport as hooked
+        else:
+            hooked = InProcessTransport
+        hooked._fail_at = tuple(args.fail_at)
+    anchored = build_system(load_problem(args.file)).anchored
+    sol = solve_partitioned(anchored, method=args.method, engine=args.engine, n_parts=args.n_parts,
+                            tolerance=args.tolerance, max_iterations=args.max_iterations,
+                            checkpoint_dir=args.checkpoint_dir, checkpoint_every=args.checkpoint_every,
+                            resume=args.resume)
     rank = 0
     if args.engine == "mpi":
         from ._transport_mpi import comm_world

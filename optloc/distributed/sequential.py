@@ -37,52 +37,49 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 
-from .._utils.checks import anchor_block, as_float_array, choice
+from numpy.typing import ArrayLike
+
+from .._utils.checks import as_float_array, choice
 from ..exceptions import InputError
+from ..linalg.tolerances import SEQUENTIAL_RANK_RTOL
 from ..solvers.result import OPTIMAL, PARTIAL, Solution
-from ..system import ConstraintSystem
+from ..system import AnchoredSystem, ConstraintSystem
 
-__all__ = ["sequential_localization", "RANK_TOL"]
+__all__ = ["sequential_localization"]
 
-#: A block (or its projection) has full rank when its smallest singular value
-#: exceeds ``RANK_TOL`` times the largest weight of the constraints used.
-RANK_TOL = 1e-8
 RULES = ("eliminate", "single")
 
 
 def sequential_localization(
-    system: ConstraintSystem,
-    anchors,
-    anchor_positions,
+    anchored: AnchoredSystem,
     *,
     rule: str = "eliminate",
-    tol: float = RANK_TOL,
-    truth=None,
-    max_rounds: int | None = None,
+    rank_tolerance: float = SEQUENTIAL_RANK_RTOL,
+    truth: ArrayLike | None = None,
+    max_iterations: int | None = None,
 ) -> Solution:
     """Localize free nodes one after another from localized neighbours (Algorithm 4).
 
     Parameters
     ----------
-    system : ConstraintSystem
-        Constraints of the network (any kind: displacement, tetrahedral, gravity).
-    anchors : array_like
-        Boolean mask of length ``n`` or anchor indices (localized from the start).
-    anchor_positions : array_like
-        ``(n_a, 3)`` in increasing anchor order, or ``(n, 3)``.
+    anchored : AnchoredSystem
+        The constraints, anchors and anchor positions (any constraints:
+        displacement, tetrahedral, gravity; the anchors are localized from
+        the start).
     rule : {"eliminate", "single"}
         How a node uses its constraints (see the module docstring).
-    tol : float
-        Relative rank tolerance of the full-rank test.
+    rank_tolerance : float
+        Relative rank tolerance of the full-rank test
+        (:data:`~optloc.linalg.tolerances.SEQUENTIAL_RANK_RTOL`).
     truth : array_like, optional
         ``(n, 3)`` true positions; adds the error after each round.
-    max_rounds : int, optional
+    max_iterations : int, optional
         Stop after this many rounds (default: until no node can move).
 
     Returns
     -------
     Solution
-        ``positions`` hold NaN for nodes never reached, listed in
+        ``method`` is ``"sequential:<rule>"``.  ``positions`` hold NaN for nodes never reached, listed in
         ``unlocalizable`` (status ``"partial"``).  ``info["order"]`` lists
         ``(label, round, how)`` in the order nodes were localized, ``how``
         naming the equation used; ``info["messages"]`` and ``info["rounds"]``
@@ -105,10 +102,11 @@ def sequential_localization(
     """
     t0 = time.perf_counter()
     choice(rule, "rule", RULES)
-    if not (0 < tol < 1):
-        raise InputError(f"tol: expected a value in (0, 1), got {tol!r}")
-    part = system.partition(anchors)
-    pos = _initial_positions(system, part.anchors, anchor_positions)
+    if not (0 < rank_tolerance < 1):
+        raise InputError(f"rank_tolerance: expected a value in (0, 1), got {rank_tolerance!r}")
+    system, part = anchored.system, anchored.partition
+    anchored.require_positions("sequential_localization")
+    pos = anchored.full_positions()
     truth_arr = None if truth is None else as_float_array(truth, "truth", (system.n, 3))
     inc = _Incidence(system)
     localized = np.zeros(system.n, bool)
@@ -117,11 +115,11 @@ def sequential_localization(
     messages = inc.announce(part.anchors, localized)
     candidates = inc.comembers(part.anchors) & ~localized
     rounds = 0
-    while candidates.any() and (max_rounds is None or rounds < max_rounds):
+    while candidates.any() and (max_iterations is None or rounds < max_iterations):
         rounds += 1
         new = []
         for i in np.flatnonzero(candidates).tolist():
-            found = inc.locate(i, pos, localized, rule, tol)
+            found = inc.locate(i, pos, localized, rule, rank_tolerance)
             if found is not None:
                 new.append((i, *found))
         if not new:
@@ -142,7 +140,7 @@ def sequential_localization(
     if truth_arr is not None:
         info["errors"] = errors
     return Solution(
-        positions=pos, free=part.free, labels=system.labels, method=f"sequential/{rule}",
+        positions=pos, free=part.free, labels=system.labels, method=f"sequential:{rule}",
         status=PARTIAL if unreached else OPTIMAL,
         residual_norm=float(np.linalg.norm(system.residuals(np.nan_to_num(pos)))) if system.n_rows else 0.0,
         solve_time=time.perf_counter() - t0, iterations=rounds,
@@ -150,13 +148,6 @@ def sequential_localization(
         f"no unlocalized node has enough localized neighbours ({len(unreached)} never reached)",
         unlocalizable=unreached, info=info, history=history,
     )
-
-
-def _initial_positions(system, anc, anchor_positions) -> np.ndarray:
-    pa = anchor_block(system.n, anc, anchor_positions, system.labels)
-    pos = np.full((system.n, 3), np.nan)
-    pos[anc] = pa
-    return pos
 
 
 def _error(pos, truth, free) -> float:

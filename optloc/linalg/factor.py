@@ -183,7 +183,7 @@ def factor_spd(a: sp.spmatrix) -> Factorization:
     return Factorization(lu, float(pivots.min()), lambda_min(a, lu, norm1), norm1, pivots)
 
 
-def lambda_min(a: sp.csc_matrix, lu, norm1: float | None = None) -> float:
+def lambda_min(a: sp.csc_matrix, lu: spla.SuperLU, norm1: float | None = None) -> float:
     """Smallest eigenvalue of an SPD matrix from its factorization (Lanczos on the inverse).
 
     ``norm1`` is ``||a||_1`` when the caller has it.

@@ -49,8 +49,7 @@ from ..system import AnchoredSystem, ConstraintSystem
 from ._pivots import pivot_nullspace, refine_and_orthonormalize
 from .dense import gram_nullspace, psd_nullspace
 from .factor import Factorization, factor_spd, unanchored
-from .tolerances import (BORDERLINE, DENSE_RF_ENTRIES, DENSE_UNKNOWNS, NODE_TOL, NULL_ACCURACY, PIN_TOL,
-                         RANK_RTOL)
+from .tolerances import BORDERLINE, DENSE_RF_ENTRIES, DENSE_UNKNOWNS, NODE_TOL, NULL_ACCURACY, PIN_TOL, RANK_RTOL
 
 __all__ = ["NullSpace", "rf_nullspace", "psd_null"]
 

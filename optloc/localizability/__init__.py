@@ -28,8 +28,8 @@ from .assumptions import (
     fang2020_assumption2,
     fang2020_assumption3,
 )
-from .neighbour_check import DistributedCheck, distributed_check
 from .generic import GenericReport, generic_localizability
+from .neighbour_check import DistributedCheck, distributed_check
 from .reachability import gravity_graph, h_test, ns1_test, ns2_test, two_reachable
 from .report import VERDICT_NO, VERDICT_YES, LocalizabilityReport, TestResult
 from .theorems import anchor_span_test, rigidity_test, tetrahedral_test

@@ -22,6 +22,8 @@ import networkx as nx
 import numpy as np
 
 from .._utils.cliques import adjacency_sets, neighbourhood_cliques
+from ..network import Network
+from ..system import ConstraintSystem
 from .report import TestResult
 from .theorems import SPAN_TOL
 
@@ -61,7 +63,7 @@ def _anchor_fault(g: nx.Graph, network, mutual: bool) -> list:
     return bad
 
 
-def fang2020_assumption1(network) -> TestResult:
+def fang2020_assumption1(network: Network) -> TestResult:
     """Assumption 1 of fang2020, literally (mutual neighbours; positions for colinearity).
 
     Examples
@@ -115,17 +117,17 @@ def _relaxed(network, colinear: bool, number: int) -> TestResult:
                       [network.labels[v] for v in bad])
 
 
-def fang2020_assumption2(network) -> TestResult:
+def fang2020_assumption2(network: Network) -> TestResult:
     """Assumption 2 of the technical details (two anchor neighbours per anchor, three neighbours per free node)."""
     return _relaxed(network, False, 2)
 
 
-def fang2020_assumption3(network) -> TestResult:
+def fang2020_assumption3(network: Network) -> TestResult:
     """Assumption 3 of the technical details (Assumption 2, and no free node colinear with its neighbours)."""
     return _relaxed(network, True, 3)
 
 
-def chen2022_problem1(network, system) -> TestResult:
+def chen2022_problem1(network: Network, system: ConstraintSystem) -> TestResult:
     """Problem 1 of chen2022: ``n_a >= 2`` and a Z-aware node in every tetrahedron."""
     tet = [b for b in system.batches if b.source.startswith("tetrahedral")]
     ref = "chen2022-angle-tetrahedra Problem 1"
@@ -144,7 +146,7 @@ def chen2022_problem1(network, system) -> TestResult:
                       [network.labels[v] for v in bad])
 
 
-def degree_conditions(network, system=None) -> TestResult:
+def degree_conditions(network: Network, system: ConstraintSystem | None = None) -> TestResult:
     """Free nodes below the degree their constraint kinds need.
 
     fang2020 displacement constraints need four neighbours (three with the
@@ -171,7 +173,7 @@ def degree_conditions(network, system=None) -> TestResult:
                       [network.labels[v] for v in bad.tolist()])
 
 
-def all_assumptions(network, system) -> dict:
+def all_assumptions(network: Network, system: ConstraintSystem) -> dict:
     """Every assumption check that applies, keyed by name."""
     out = {}
     if system.is_scalar or any(b.is_scalar for b in system.batches):

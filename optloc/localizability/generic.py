@@ -24,6 +24,7 @@ import numpy as np
 
 from .._utils.checks import as_seed_rng
 from ..constraints.displacement import displacement_constraints
+from ..data_types import AnchorSpec, ArrayLike, Seed
 from ..exceptions import InputError
 from ..geometry import random_rotations
 from ..measurements import simulate
@@ -80,8 +81,10 @@ class GenericReport:
         return s
 
 
-def generic_localizability(network_or_graph, sensors=None, anchors=None, *, realizations: int = 5, seed=None,
-                           knows_z=None, size: float = 100.0, mode: str = "nullspace") -> GenericReport:
+def generic_localizability(network_or_graph: Network | nx.Graph, sensors: str | list | None = None,
+                           anchors: AnchorSpec | None = None, *, realizations: int = 5, seed: Seed = None,
+                           knows_z: ArrayLike | None = None, size: float = 100.0, mode: str = "nullspace"
+                           ) -> GenericReport:
     """Localizability of generic realizations of a graph with sensor kinds and anchors.
 
     Parameters

@@ -21,6 +21,7 @@ from __future__ import annotations
 import networkx as nx
 import numpy as np
 
+from ..data_types import AnchorSpec
 from ..linalg.nullspace import psd_null
 from ..linalg.tolerances import RANK_RTOL
 from ..system import AnchoredSystem, ConstraintSystem
@@ -34,7 +35,7 @@ REF = "wu-gravity-relative-position Theorem 1"
 _SOURCE = ("optloc", "super-source")
 
 
-def two_reachable(graph: nx.Graph, anchors) -> dict:
+def two_reachable(graph: nx.Graph, anchors: AnchorSpec) -> dict:
     """Node -> True when it is 2-reachable from the anchor set (NS-2).
 
     ``graph`` is directed along the measurement direction (``DiGraph``) or
@@ -75,14 +76,14 @@ def gravity_graph(system: ConstraintSystem) -> nx.DiGraph:
     return g
 
 
-def ns1_test(anchors) -> TestResult:
+def ns1_test(anchors: AnchorSpec) -> TestResult:
     """NS-1: at least two anchors."""
     n_a = int(np.count_nonzero(anchors)) if np.asarray(anchors).dtype == bool else len(anchors)
     return TestResult("wu_ns1", n_a >= 2, {"anchors": n_a}, REF + " (NS-1)",
                       "" if n_a >= 2 else "fewer than two anchors")
 
 
-def ns2_test(graph: nx.Graph, anchors, labels=None) -> TestResult:
+def ns2_test(graph: nx.Graph, anchors: AnchorSpec, labels: list | None = None) -> TestResult:
     """NS-2: every free node 2-reachable from the anchors (along the measurement direction)."""
     a = np.asarray(anchors)
     anc = np.flatnonzero(a).tolist() if a.dtype == bool else list(anchors)

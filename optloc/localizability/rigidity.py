@@ -27,7 +27,9 @@ from itertools import combinations
 import numpy as np
 import scipy.sparse as sp
 
+from ..data_types import AnchorSpec, ArrayLike, Edges, Positions
 from ..exceptions import InputError
+from ..system import ConstraintSystem
 
 __all__ = ["anchor_triangles", "angle_weights", "angle_rows", "rigidity_matrix", "ORDERED_TRIPLES",
            "ORTHOGONALITY_TOL"]
@@ -39,7 +41,7 @@ ORDERED_TRIPLES = ((0, 2, 1), (0, 1, 2), (1, 2, 0))
 ORTHOGONALITY_TOL = 1e-12
 
 
-def anchor_triangles(edges, anchors, *, complete: bool = False) -> np.ndarray:
+def anchor_triangles(edges: Edges, anchors: AnchorSpec, *, complete: bool = False) -> np.ndarray:
     """Triples ``i < j < k`` of anchors that are mutual neighbours (the set of (6)).
 
     Parameters
@@ -81,7 +83,7 @@ def anchor_triangles(edges, anchors, *, complete: bool = False) -> np.ndarray:
     return np.array(sorted(out), np.int64).reshape(-1, 3)
 
 
-def angle_weights(positions, triangles, *, tol: float = ORTHOGONALITY_TOL) -> np.ndarray:
+def angle_weights(positions: Positions, triangles: ArrayLike, *, tol: float = ORTHOGONALITY_TOL) -> np.ndarray:
     """The parameters (5) of the three angle constraints of each triangle.
 
     Returns ``(t, 3, 2)``: for constraint ``c`` of triangle ``t`` with ordered
@@ -119,7 +121,7 @@ def angle_weights(positions, triangles, *, tol: float = ORTHOGONALITY_TOL) -> np
     return out
 
 
-def angle_rows(positions, triangles, n: int, *, normalize: bool = True) -> sp.csr_matrix:
+def angle_rows(positions: Positions, triangles: ArrayLike, n: int, *, normalize: bool = True) -> sp.csr_matrix:
     """Rows (12) of the rigidity matrix: gradients of the angle constraints (1)-(3).
 
     ``(3 t, 3 n)``; with ``normalize`` each row is scaled to unit norm (the
@@ -154,7 +156,7 @@ def angle_rows(positions, triangles, n: int, *, normalize: bool = True) -> sp.cs
     return m
 
 
-def rigidity_matrix(system, positions, triangles) -> sp.csr_matrix:
+def rigidity_matrix(system: ConstraintSystem, positions: Positions, triangles: ArrayLike) -> sp.csr_matrix:
     """Angle-displacement rigidity matrix ``R(p)`` (9): rows (11) then rows (12).
 
     Only scalar (displacement) constraints have rows (11); other constraint

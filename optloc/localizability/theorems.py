@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rigidity import anchor_triangles, rigidity_matrix
+from ..data_types import Positions
 from ..linalg.nullspace import psd_null
 from ..linalg.tolerances import RANK_RTOL
 from ..system import AnchoredSystem, ConstraintSystem
 from .report import TestResult
+from .rigidity import anchor_triangles, rigidity_matrix
 
 __all__ = ["rigidity_test", "tetrahedral_test", "anchor_span_test", "K_A", "TETRAHEDRAL", "SPAN_TOL"]
 
@@ -129,7 +130,7 @@ def rigidity_test(anchored: AnchoredSystem, positions: np.ndarray, *, triangles:
     return TestResult(name, rigid, figs, ref, note)
 
 
-def K_A(positions) -> np.ndarray:
+def K_A(positions: Positions) -> np.ndarray:
     """The ``3n x 6`` matrix (26) of chen2022: translations, xy scaling, z rotation, scaling.
 
     Examples

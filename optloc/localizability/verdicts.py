@@ -95,7 +95,7 @@ def check_localizability(
 
     Examples
     --------
-    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc import ConstraintBatch, ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     >>> rep = check_localizability(ConstraintSystem([b], 4).anchored([0, 2]), tests=["rank"])
     >>> rep.localizable, rep.unlocalizable_nodes, rep.rank, rep.expected_rank

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 
 from .._utils.checks import as_float_array
 from ..exceptions import InputError
 from ..system import ConstraintSystem
+from ._cvxpy import cp
 
 __all__ = ["row_constraint_index", "check_weights", "check_soft_anchors", "bounds_constraints",
            "known_constraints", "plane_constraints", "range_constraints", "vec"]

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numbers
 import warnings
 
-from ._cvxpy import cp
 import numpy as np
 
 from ..exceptions import ConvergenceError, InputError, SolverError
-from .result import OPTIMAL
+from ._cvxpy import cp
+from .result import INACCURATE, OPTIMAL
 
 __all__ = ["SOLVERS", "DEFAULT_SOLVER_OPTIONS", "QUAD_FORM_OPTIONS", "CONE_SOLVERS", "run_solver"]
 
@@ -100,7 +100,7 @@ def run_solver(prob: cp.Problem, solver: str, *, form: str, warm_start: bool, ac
     if status == cp.OPTIMAL:
         return OPTIMAL, out
     if status == cp.OPTIMAL_INACCURATE and accept_inaccurate:
-        return "inaccurate", out
+        return INACCURATE, out
     if status == cp.USER_LIMIT:
         raise ConvergenceError(f"{solver}: iteration or time limit reached before the tolerances "
                                f"(options {opts}); raise the limit or loosen the tolerances")

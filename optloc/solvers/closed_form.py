@@ -150,7 +150,7 @@ class BlockSolve(NamedTuple):
     info: dict
 
 
-def coordinate_blocks(a) -> list[np.ndarray]:
+def coordinate_blocks(a: sp.spmatrix) -> list[np.ndarray]:
     """Groups of coordinates (0, 1, 2 = x, y, z) that ``M_ff`` couples, from its sparsity.
 
     Unknown ``u`` is coordinate ``u % 3`` of a node.  Tetrahedral and gravity

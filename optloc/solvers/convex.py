@@ -39,7 +39,6 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 
@@ -47,9 +46,10 @@ from .._utils.checks import choice
 from ..exceptions import InputError, NotLocalizableError
 from ..system import AnchoredSystem
 from . import _convex_options as opt
-from .formulation import SOLVER_FORMS, Formulation
 from ._convex_solve import DEFAULT_SOLVER_OPTIONS, SOLVERS
+from ._cvxpy import cp
 from .closed_form import solve_closed_form
+from .formulation import SOLVER_FORMS, Formulation
 from .result import Solution
 
 __all__ = ["formulate", "solve_cvxpy", "Formulation", "SOLVERS", "LOSSES", "SOLVER_FORMS",

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
-from ._cvxpy import cp
 import numpy as np
 import scipy.sparse as sp
 
 from .._utils.checks import choice
 from ..exceptions import InputError
+from ..system import ConstraintSystem
 from . import _convex_options as opt
 from ._convex_solve import SOLVERS, run_solver
+from ._cvxpy import cp
 from .result import Solution
 
 __all__ = ["Formulation", "SOLVER_FORMS"]
@@ -45,7 +47,8 @@ class Formulation:
         Seconds spent in :func:`formulate`.
     """
 
-    def __init__(self, system, rw_cm, loss, free, hard, soft, anchor_positions):
+    def __init__(self, system: ConstraintSystem, rw_cm: sp.csc_matrix, loss: str, free: np.ndarray,
+                 hard: np.ndarray, soft: np.ndarray, anchor_positions: np.ndarray) -> None:
         n = system.n
         self.system = system
         self.loss = loss
@@ -85,7 +88,7 @@ class Formulation:
                 f"constraints={len(self.constraints)}, penalties={len(self.penalties)})")
 
     # ------------------------------------------------------------ building
-    def add_constraints(self, *constraints) -> Formulation:
+    def add_constraints(self, *constraints: cp.Constraint) -> Formulation:
         """Add cvxpy constraints (on :attr:`positions` or anything else); returns ``self``.
 
         Examples
@@ -149,7 +152,7 @@ class Formulation:
 
     # ------------------------------------------------------------ solving
     def solve(self, solver: str = "clarabel", *, warm_start: bool = False, accept_inaccurate: bool = False,
-              verbose: bool = False, **solver_options) -> Solution:
+              verbose: bool = False, **solver_options: Any) -> Solution:
         """Solve with ``solver`` and return a :class:`Solution`.
 
         Parameters
