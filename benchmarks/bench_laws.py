@@ -28,11 +28,19 @@ from pathlib import Path
 
 import numpy as np
 
-from optloc import ConstraintSystem, NotLocalizableError, Problem, build_system, load_problem, random_network, solve_closed_form
+from optloc import (
+    ConstraintSystem,
+    NotLocalizableError,
+    Problem,
+    build_system,
+    load_problem,
+    random_network,
+    solve_closed_form,
+)
 from optloc.distributed import cycle_contraction, pattern_from_instants
-from optloc.distributed.spectral import checked_bounds
 from optloc.distributed.laws import aperiodic_sampling, gradient_descent, partial_communication
 from optloc.distributed.primal_dual import primal_dual
+from optloc.distributed.spectral import checked_bounds
 
 ROOT = Path(__file__).resolve().parent.parent
 LEVELS = (1e-3, 1e-6)

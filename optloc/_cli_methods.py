@@ -92,9 +92,9 @@ def is_root(engine: str | None) -> bool:
     """False on MPI ranks other than 0 (they print nothing)."""
     if engine != "mpi":
         return True
-    from mpi4py import MPI  # the engine's optional extra; --engine mpi runs only under mpiexec
+    from .distributed.engine import mpi_rank
 
-    return MPI.COMM_WORLD.Get_rank() == 0
+    return mpi_rank() == 0
 
 
 #: Former spellings accepted by ``--method`` (not listed in ``--help``).

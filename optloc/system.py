@@ -6,6 +6,15 @@ information matrix is ``M = R^T R`` (fang2020-mixed-measurements (39)).  When
 every constraint has scalar weights, ``R = C (x) I_3`` and ``M = K (x) I_3``
 with ``K = C^T C`` of size ``n x n``: solvers then factor ``K_ff`` once and
 solve three right-hand sides.
+
+Provenance.  Constraints are numbered over ``system.batches`` in order
+(constraint ``c`` of batch ``b`` is ``batch_offsets[b] + c``, as
+:class:`~optloc.distributed.base.NeighbourStructure` numbers them); rows of
+``R`` are *not* in that order (the scalar constraints come first, three rows
+each, then the rows of the block constraints), so :attr:`ConstraintSystem.row_constraint`
+gives the constraint of every row, and :attr:`ConstraintSystem.constraint_records`
+the measurement records (global ids, :mod:`optloc.measurements`) behind
+every constraint.
 """
 
 from __future__ import annotations
@@ -18,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._utils.checks import anchor_block, anchor_mask
-from .constraints.base import ConstraintBatch
+from .constraints.base import ConstraintBatch, csr_concatenate, csr_take
 from .exceptions import InputError
 
 __all__ = ["ConstraintSystem", "Partition", "AnchoredSystem"]
@@ -63,7 +72,14 @@ class ConstraintSystem:
     dedupe : bool
         Drop scalar constraints equal (up to scale and sign) to an earlier
         one, so a constraint reached by two routes enters ``R`` once; the
-        number dropped is ``n_duplicates``.
+        number dropped is ``n_duplicates``.  The kept constraint's records
+        become the union of the records of all its copies (of the copies
+        whose records are known), and its ``user_index`` is its own, or,
+        if it has none, the largest among the copies.
+    n_records : int, optional
+        Number of measurement records (``Measurements.n_records``): the
+        width of :attr:`constraint_records`.  Default: the largest record id
+        in the batches plus one.
 
     Examples
     --------
@@ -73,7 +89,8 @@ class ConstraintSystem:
     ((3, 9), [1.0, -2.0, 1.0])
     """
 
-    def __init__(self, batches: Sequence[ConstraintBatch], n: int, *, labels=None, dedupe: bool = True) -> None:
+    def __init__(self, batches: Sequence[ConstraintBatch], n: int, *, labels=None, dedupe: bool = True,
+                 n_records: int | None = None) -> None:
         self.n = int(n)
         self.labels = list(range(self.n)) if labels is None else list(labels)
         for b in batches:
@@ -86,6 +103,12 @@ class ConstraintSystem:
             batches = self._dedupe(batches)
         self.batches = batches
         self._cache: dict = {}
+        top = max((int(b.records_idx.max()) + 1 for b in batches if b.has_records and b.records_idx.size),
+                  default=0)
+        if n_records is not None and int(n_records) < top:
+            raise InputError(f"n_records: the batches use record id {top - 1}, so at least {top} records, "
+                             f"got {n_records}")
+        self.n_records = top if n_records is None else int(n_records)
 
     # ------------------------------------------------------------ dedupe
     def _dedupe(self, batches: list[ConstraintBatch]) -> list[ConstraintBatch]:
@@ -99,11 +122,15 @@ class ConstraintSystem:
             wn = np.round(w / pivot[:, None], _DEDUPE_DIGITS) + 0.0
             keys_by_k.setdefault(b.k, []).append((bi, np.concatenate([nodes, wn], axis=1)))
         keep = {bi: np.ones(b.m, bool) for bi, b in enumerate(scalar)}
+        merged: dict = {}  # bi -> (records, user_index) of all its rows after the union over copies
         for items in keys_by_k.values():
             allkeys = np.concatenate([k for _, k in items])
-            _, first = np.unique(allkeys, axis=0, return_index=True)
+            _, first, inv = np.unique(allkeys, axis=0, return_index=True, return_inverse=True)
             mask = np.zeros(len(allkeys), bool)
             mask[first] = True
+            if first.size < len(allkeys):
+                merged.update(_union_provenance([scalar[bi] for bi, _ in items], [bi for bi, _ in items],
+                                                inv.reshape(-1), first.size))
             start = 0
             for bi, k in items:
                 keep[bi] &= mask[start : start + len(k)]
@@ -111,8 +138,123 @@ class ConstraintSystem:
         out = [b for b in batches if not b.is_scalar]
         for bi, b in enumerate(scalar):
             self.n_duplicates += int((~keep[bi]).sum())
+            if bi in merged:
+                records, user = merged[bi]
+                b = ConstraintBatch(b.nodes, weights=b.weights, source=b.source, owner=b.owner, check=False,
+                                    records=records, user_index=user)
             out.append(b if keep[bi].all() else b.select(np.flatnonzero(keep[bi])))
         return [b for b in out if b.m]
+
+    # ------------------------------------------------------------ provenance
+    @property
+    def batch_offsets(self) -> np.ndarray:
+        """``(n_batches + 1,)``: constraint ``c`` of ``batches[b]`` is constraint ``batch_offsets[b] + c``.
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]])
+        >>> ConstraintSystem([b], 3).batch_offsets.tolist()
+        [0, 2]
+        """
+        return np.cumsum([0] + [b.m for b in self.batches]).astype(np.int64)
+
+    @property
+    def row_constraint(self) -> np.ndarray:
+        """``(n_rows,)``: the constraint (numbered over ``batches``) of every row of :attr:`R`.
+
+        ``R`` stacks ``C (x) I_3`` (three rows per scalar constraint, scalar
+        batches in order) above ``G`` (``r`` rows per block constraint), so
+        the row order differs from the constraint order when batches mix.
+
+        Examples
+        --------
+        >>> blk = ConstraintBatch([[0, 1]], blocks=[[[[1.0, 0, 0]], [[-1.0, 0, 0]]]])
+        >>> sc = ConstraintBatch([[1, 2]], weights=[[1.0, -1.0]])
+        >>> ConstraintSystem([blk, sc], 3).row_constraint.tolist()  # batch 0 is blk: its row comes last
+        [1, 1, 1, 0]
+        """
+        if "row_constraint" not in self._cache:
+            scalar, block = [], []
+            for b, off in zip(self.batches, self.batch_offsets[:-1].tolist()):
+                (scalar if b.is_scalar else block).append(np.repeat(np.arange(off, off + b.m), b.r))
+            parts = scalar + block
+            self._cache["row_constraint"] = np.concatenate(parts) if parts else np.empty(0, np.int64)
+        return self._cache["row_constraint"]
+
+    def rows_of_constraints(self, idx) -> np.ndarray:
+        """Rows of :attr:`R` of the constraints ``idx`` (increasing).
+
+        Examples
+        --------
+        >>> blk = ConstraintBatch([[0, 1]], blocks=[[[[1.0, 0, 0]], [[-1.0, 0, 0]]]])
+        >>> sc = ConstraintBatch([[1, 2]], weights=[[1.0, -1.0]])
+        >>> ConstraintSystem([blk, sc], 3).rows_of_constraints([0]).tolist()
+        [3]
+        """
+        want = np.zeros(self.n_constraints, bool)
+        want[np.asarray(idx, dtype=np.int64)] = True
+        return np.flatnonzero(want[self.row_constraint])
+
+    @property
+    def provenance_known(self) -> np.ndarray:
+        """``(n_constraints,)`` bool: whether each constraint's batch carries records."""
+        return np.concatenate([np.full(b.m, b.has_records) for b in self.batches] or [np.empty(0, bool)])
+
+    @property
+    def constraint_user_index(self) -> np.ndarray:
+        """``(n_constraints,)`` int64: position in the problem file's ``constraints`` list, -1 if built."""
+        return np.concatenate([b.user_index for b in self.batches] or [np.empty(0, np.int64)])
+
+    @property
+    def constraint_records(self) -> sp.csr_matrix:
+        """``(n_constraints, n_records)`` boolean CSR: entry ``(c, q)`` when record ``q`` built constraint ``c``.
+
+        Rows of constraints whose provenance is unknown are empty (see
+        :attr:`provenance_known`).  ``constraint_records[row_constraint]``
+        maps rows of ``R`` to records.
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]], records=[[0, 2], [1]])
+        >>> ConstraintSystem([b], 3).constraint_records.toarray().astype(int).tolist()
+        [[1, 0, 1], [0, 1, 0]]
+        """
+        if "constraint_records" not in self._cache:
+            ptr, idx = csr_concatenate([(b.records_ptr, b.records_idx) if b.has_records
+                                        else (np.zeros(b.m + 1, np.int64), np.empty(0, np.int64))
+                                        for b in self.batches])
+            m = sp.csr_matrix((np.ones(idx.size, bool), idx, ptr), shape=(self.n_constraints, self.n_records))
+            m.has_sorted_indices = True  # batches keep each row's ids increasing
+            self._cache["constraint_records"] = m
+        return self._cache["constraint_records"]
+
+    def records_of_constraints(self, idx) -> np.ndarray:
+        """Global record ids (increasing, each once) that built any of the constraints ``idx``.
+
+        For one id list per constraint, read rows of :attr:`constraint_records`.
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]], records=[[0, 2], [1, 2]])
+        >>> ConstraintSystem([b], 3).records_of_constraints([0, 1]).tolist()
+        [0, 1, 2]
+        """
+        m = self.constraint_records
+        _, ids = csr_take(m.indptr.astype(np.int64), m.indices.astype(np.int64), idx)
+        return np.unique(ids)
+
+    def records_of_rows(self, rows) -> np.ndarray:
+        """Global record ids (increasing, each once) behind the rows ``rows`` of :attr:`R`.
+
+        Examples
+        --------
+        >>> blk = ConstraintBatch([[0, 1]], blocks=[[[[1.0, 0, 0]], [[-1.0, 0, 0]]]], records=[[5]])
+        >>> sc = ConstraintBatch([[1, 2]], weights=[[1.0, -1.0]], records=[[3, 4]])
+        >>> s = ConstraintSystem([blk, sc], 3)
+        >>> s.records_of_rows([0]).tolist(), s.records_of_rows([3]).tolist()
+        ([3, 4], [5])
+        """
+        return self.records_of_constraints(self.row_constraint[np.asarray(rows, dtype=np.int64)])
 
     # ------------------------------------------------------------ shape
     @property
@@ -365,6 +507,33 @@ class AnchoredSystem:
     def with_positions(self, positions) -> AnchoredSystem:
         """The same system and anchors with other anchor positions."""
         return AnchoredSystem(self.system, self.anchors, positions)
+
+
+def _union_provenance(batches: list, keys: list, inv: np.ndarray, n_groups: int) -> dict:
+    """Per batch, the records and ``user_index`` of its rows after merging the copies of each constraint.
+
+    ``inv`` maps every row of the stacked ``batches`` to its group of equal
+    constraints; a row gets the union of the known records of its group and
+    its own ``user_index`` or else the group's largest.
+    """
+    sizes = [b.m for b in batches]
+    ptr, idx = csr_concatenate([(b.records_ptr, b.records_idx) if b.has_records
+                                else (np.zeros(b.m + 1, np.int64), np.empty(0, np.int64)) for b in batches])
+    width = int(idx.max()) + 1 if idx.size else 0
+    union = sp.csr_matrix((np.ones(idx.size, np.int32), (np.repeat(inv, np.diff(ptr)), idx)),
+                          shape=(n_groups, width))
+    union.sum_duplicates()  # also sorts each row's ids
+    uptr, uidx = union.indptr.astype(np.int64), union.indices.astype(np.int64)
+    user = np.concatenate([b.user_index for b in batches])
+    group_user = np.full(n_groups, -1, np.int64)
+    np.maximum.at(group_user, inv, user)
+    out, start = {}, 0
+    for key, b, m in zip(keys, batches, sizes):
+        g = inv[start : start + m]
+        mine = user[start : start + m]
+        out[key] = (csr_take(uptr, uidx, g) if b.has_records else None, np.where(mine >= 0, mine, group_user[g]))
+        start += m
+    return out
 
 
 def _coords(nodes: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ import scipy.linalg as la
 
 from optloc.constraints import ConstraintBatch
 from optloc.distributed import IterativeMethod, NeighbourStructure
-from optloc.distributed.accelerated import modified_chebyshev, solve_chebyshev, neighbour_spectral_bounds
+from optloc.distributed.accelerated import modified_chebyshev, neighbour_spectral_bounds, solve_chebyshev
 from optloc.exceptions import ConvergenceError, InputError, NotLocalizableError
 from optloc.io import load_problem
 from optloc.pipeline import build_system
@@ -110,7 +110,8 @@ def test_upper_bound_below_lambda_max_is_reported_not_silent():
     with pytest.raises(ConvergenceError, match="chebyshev: diverged at iteration"):
         solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(0.01, 0.3 * lam_max), adaptive=False)
     with pytest.warns(UserWarning, match="diverged"):
-        sol = solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(0.01, 0.3 * lam_max), adaptive=False, on_divergence="return")
+        sol = solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(0.01, 0.3 * lam_max), adaptive=False,
+                              on_divergence="return")
     assert sol.status == "diverged"
 
 

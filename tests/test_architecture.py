@@ -72,6 +72,41 @@ def test_import_graph_has_no_cycle():
     assert cycles == [], f"import cycles: {cycles[:5]}"
 
 
+#: Layers from the bottom: a module may import only from its own layer or below.
+LAYERS = [
+    ("optloc.exceptions", "optloc.data_types", "optloc._utils"),
+    ("optloc.geometry", "optloc.network", "optloc.measurements"),
+    ("optloc.constraints", "optloc.system"),
+    ("optloc.linalg",),
+    ("optloc.solvers",),
+    ("optloc.localizability", "optloc.distributed", "optloc.generators", "optloc.io"),
+    ("optloc.pipeline", "optloc.methods"),
+    ("optloc.cli", "optloc._cli_methods", "optloc"),
+]
+
+
+def _layer(module: str) -> int:
+    best = None
+    for k, group in enumerate(LAYERS):
+        for prefix in group:
+            if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > best[1]):
+                best = (k, len(prefix))
+    assert best is not None, module
+    return best[0]
+
+
+#: The one known exception: the engine's own command line (``python -m optloc.distributed.engine``)
+#: reads a problem file; the input-hardening issue merges it into ``optloc solve --engine``.
+KNOWN_UPWARD = {"optloc.distributed.engine -> optloc.pipeline"}
+
+
+def test_no_module_imports_a_higher_layer():
+    """linalg below solvers below localizability: the numerical core never reaches up (no upward import)."""
+    g = _graph()
+    up = {f"{a} -> {b}" for a, b in g.edges if _layer(b) > _layer(a)}
+    assert up == KNOWN_UPWARD
+
+
 def test_no_private_module_or_name_of_another_package_is_imported():
     mods = _modules()
     bad = []

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from known_answers import PROBLEMS
 
-import optloc._cli_methods as cli_methods
+import optloc.distributed.admm
+import optloc.solvers.closed_form
 from optloc.cli import main
 from optloc.exceptions import ConvergenceError, DivergenceWarning, OptlocError
 from optloc.io import load_problem
@@ -136,20 +137,20 @@ def test_divergence_exits_3(capsys, monkeypatch):
     def diverge(*args, **kwargs):
         raise ConvergenceError("admm: diverged at iteration 7 (measure 1e+09, first 1)")
 
-    monkeypatch.setitem(cli_methods._RUNNERS, "admm", diverge)
+    monkeypatch.setattr(optloc.distributed.admm, "solve_admm", diverge)  # the registry resolves it at run time
     code, out, err = run(capsys, "solve", PROBLEMS / "fang2020_fig4.json", "--method", "admm")
     assert code == 3 and out == ""
     assert_one_line_error(err, "admm failed", "diverged at iteration 7")
 
 
 def test_warnings_are_one_line(capsys, monkeypatch):
-    real = cli_methods._RUNNERS["closed_form"]
+    real = optloc.solvers.closed_form.solve_closed_form
 
-    def warn_then_solve(*args):
+    def warn_then_solve(*args, **kwargs):
         warnings.warn("step forced\n  past the bound", DivergenceWarning)
-        return real(*args)
+        return real(*args, **kwargs)
 
-    monkeypatch.setitem(cli_methods._RUNNERS, "closed_form", warn_then_solve)
+    monkeypatch.setattr(optloc.solvers.closed_form, "solve_closed_form", warn_then_solve)
     code, _, err = run(capsys, "solve", PROBLEMS / "fang2020_fig4.json")
     assert code == 0 and err == "optloc: warning: step forced past the bound\n"
 

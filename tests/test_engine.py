@@ -10,8 +10,13 @@ import numpy as np
 import pytest
 
 from optloc.distributed.admm import solve_admm
-from optloc.distributed.engine import (InProcessTransport, RankFailure, coupling_graph, partition_nodes,
-                                       solve_partitioned)
+from optloc.distributed.engine import (
+    InProcessTransport,
+    RankFailure,
+    coupling_graph,
+    partition_nodes,
+    solve_partitioned,
+)
 from optloc.exceptions import InputError
 from optloc.io import load_problem
 from optloc.pipeline import build_system
@@ -54,7 +59,8 @@ def test_partitioned_gradient_is_the_gradient_law():
     x = np.zeros((part.free.size, 3))
     for _ in range(60):
         x = x - step * (part.K_ff @ x + part.K_fa @ pa)
-    sol = solve_partitioned(system.anchored(net.anchors, net.positions), method="gradient", n_parts=3, max_iterations=60)
+    sol = solve_partitioned(system.anchored(net.anchors, net.positions), method="gradient", n_parts=3,
+                            max_iterations=60)
     assert sol.status == "max_iterations" and sol.info["step"] == pytest.approx(step)
     np.testing.assert_allclose(sol.positions[part.free], x, rtol=1e-12, atol=1e-12)
 
@@ -81,10 +87,12 @@ def test_restart_after_rank_failure_reaches_same_answer(tmp_path, monkeypatch):
     clean = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9)
     with monkeypatch.context() as m, pytest.raises(RankFailure, match="partition 1 failed at round 157"):
         m.setattr(InProcessTransport, "_fail_at", (1, 157))  # the transport's test hook
-        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50)
+        solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9,
+                          checkpoint_dir=tmp_path, checkpoint_every=50)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rank0_gen0.npz", "rank0_gen1.npz",
                                                           "rank1_gen0.npz", "rank1_gen1.npz"]
-    resumed = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9, checkpoint_dir=tmp_path, checkpoint_every=50, resume=True)
+    resumed = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9,
+                                checkpoint_dir=tmp_path, checkpoint_every=50, resume=True)
     assert resumed.info["resumed_from"] == 150
     assert resumed.iterations == clean.iterations
     np.testing.assert_array_equal(resumed.positions, clean.positions)
@@ -129,7 +137,8 @@ def test_mpiexec_two_ranks_match_in_process_and_resume(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     got = np.load(out)
     assert int(got["iterations"]) == local.iterations
-    np.testing.assert_allclose(got["positions"], local.positions, rtol=1e-12, atol=1e-12 * np.abs(local.positions).max())
+    np.testing.assert_allclose(got["positions"], local.positions, rtol=1e-12,
+                               atol=1e-12 * np.abs(local.positions).max())
     ck = tmp_path / "ck"
     fail = _mpiexec([str(name), "--tolerance", "1e-9", "--checkpoint-dir", str(ck), "--checkpoint-every", "40",
                      "--fail-at", "1", "130"])
@@ -139,4 +148,5 @@ def test_mpiexec_two_ranks_match_in_process_and_resume(tmp_path):
                       "--resume", "--out", str(out2)])
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resumed from 120" in again.stdout
-    np.testing.assert_allclose(np.load(out2)["positions"], got["positions"], rtol=0, atol=1e-12 * np.abs(local.positions).max())
+    np.testing.assert_allclose(np.load(out2)["positions"], got["positions"], rtol=0,
+                               atol=1e-12 * np.abs(local.positions).max())

@@ -12,9 +12,8 @@ from optloc import Problem, build_system, load_problem, random_network, solve_cl
 from optloc.constraints import ConstraintBatch
 from optloc.distributed import LocalGradient, cycle_contraction, pattern_from_instants
 from optloc.distributed.laws import aperiodic_sampling, gradient_descent, gradient_flow, partial_communication
-from optloc.exceptions import (ConvergenceError, IllConditionedWarning, InputError, NotLocalizableError,
-                               OptlocWarning)
 from optloc.distributed.spectral import SpectralBounds, spectral_bounds
+from optloc.exceptions import ConvergenceError, IllConditionedWarning, InputError, NotLocalizableError, OptlocWarning
 from optloc.system import ConstraintSystem
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
@@ -80,7 +79,8 @@ def _assert_within_gradient_bound(sol, ref, part, tol):
 def test_gradient_descent_reaches_the_closed_form(name):
     net, system = _load(name)
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
-    sol = gradient_descent(system.anchored(net.anchors, net.positions), tolerance=1e-11, max_iterations=100_000, truth=net.positions)
+    sol = gradient_descent(system.anchored(net.anchors, net.positions), tolerance=1e-11, max_iterations=100_000,
+                           truth=net.positions)
     assert sol.status == "optimal"
     _assert_within_gradient_bound(sol, ref, system.partition(net.anchors), 1e-11)
     np.testing.assert_allclose(sol.positions, ref.positions, atol=1e-6 * np.abs(ref.positions).max())
@@ -97,7 +97,8 @@ def test_step_above_the_bound_is_refused_or_diverges_loudly():
     with pytest.warns(OptlocWarning, match="stability bound"), pytest.raises(ConvergenceError, match="diverged"):
         gradient_descent(system.anchored(anchors, pos), step=0.6, force=True, initial=np.zeros((2, 3)))
     with pytest.warns(OptlocWarning):
-        sol = gradient_descent(system.anchored(anchors, pos), step=0.6, force=True, on_divergence="return", initial=np.zeros((2, 3)))
+        sol = gradient_descent(system.anchored(anchors, pos), step=0.6, force=True, on_divergence="return",
+                               initial=np.zeros((2, 3)))
     assert sol.status == "diverged"
 
 
@@ -127,7 +128,8 @@ def test_gradient_flow_tau_gives_ten_percent_on_the_slowest_mode():
     initial = net.positions.copy()
     initial[part.free] += v[:, 0].reshape(-1, 3) * 5.0  # error along the slowest eigenvector
     tau = 2.0
-    sol = gradient_flow(system.anchored(net.anchors, net.positions), tau=tau, t_final=tau, initial=initial, truth=net.positions)
+    sol = gradient_flow(system.anchored(net.anchors, net.positions), tau=tau, t_final=tau, initial=initial,
+                        truth=net.positions)
     e = sol.info["errors"]
     assert sol.info["gain"] == pytest.approx(np.log(10) / (tau * w[0]))
     assert e[-1] == pytest.approx(0.1 * e[0], rel=1e-6)  # chen2022 (34): exactly 10 % for this mode
@@ -188,7 +190,8 @@ def test_lemma5_counterexample():
     with pytest.raises(InputError, match="although Lemma 5's conditions hold"):
         aperiodic_sampling(system.anchored(anchors, pos), intervals=[2.9], delta0=1.9)
     with pytest.warns(OptlocWarning, match="diverge"):
-        sol = aperiodic_sampling(system.anchored(anchors, pos), intervals=[2.9], delta0=1.9, force=True, on_divergence="return", initial=np.zeros((2, 3)), max_iterations=100)
+        sol = aperiodic_sampling(system.anchored(anchors, pos), intervals=[2.9], delta0=1.9, force=True,
+                                 on_divergence="return", initial=np.zeros((2, 3)), max_iterations=100)
     assert sol.info["lemma5"] == {"delta0": 1.9, "rho_delta0": pytest.approx(0.9), "norm_inf": pytest.approx(1.0),
                                   "holds": True}
     assert sol.info["rho_cycle"] == pytest.approx(1.9) and sol.status == "diverged"
@@ -202,7 +205,8 @@ def test_theorem6_counterexample():
     lam = 1.0 + 2 * c * c  # lambda_max = ||M_ff||_inf
     d0 = 1.9 / lam
     with pytest.raises(InputError, match="although Theorem 6's conditions hold") as exc:
-        partial_communication(system.anchored([0, 3], np.zeros((4, 3))), intervals=[d0 + 0.98 / lam] * 2, links=[[(1, 2)], []], delta0=d0)
+        partial_communication(system.anchored([0, 3], np.zeros((4, 3))), intervals=[d0 + 0.98 / lam] * 2,
+                              links=[[(1, 2)], []], delta0=d0)
     assert "3.51" in str(exc.value)
 
 
@@ -218,7 +222,8 @@ def test_fig2_behaviour(fig2):
     net, system, initial = fig2
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     kw = dict(truth=net.positions, initial=initial, tolerance=1e-11, max_iterations=50_000)
-    flow = gradient_flow(system.anchored(net.anchors, net.positions), truth=net.positions, initial=initial, tolerance=1e-10)
+    flow = gradient_flow(system.anchored(net.anchors, net.positions), truth=net.positions, initial=initial,
+                         tolerance=1e-10)
     t = np.asarray(flow.info["times"])[_steps_to(flow, 1e-3)]
     assert 100 < t < 1000
     t_37 = pattern_from_instants([0.0, 0.2], 0.3)        # instants 3iT, (3i+2)T with T = 0.1
@@ -240,7 +245,8 @@ def test_fig2_behaviour(fig2):
 def test_partial_schedule_must_be_2_jointly_localizable(fig2):
     net, system, _ = fig2
     with pytest.raises(InputError, match="not 2-jointly localizable"):
-        partial_communication(system.anchored(net.anchors, net.positions), intervals=[0.2, 0.1], links=[[(3, 4), (3, 6), (5, 6), (4, 5)], [(4, 6)]])
+        partial_communication(system.anchored(net.anchors, net.positions), intervals=[0.2, 0.1],
+                              links=[[(3, 4), (3, 6), (5, 6), (4, 5)], [(4, 6)]])
     with pytest.raises(InputError, match="pairs of node labels"):
         partial_communication(system.anchored(net.anchors, net.positions), intervals=[0.2], links=[[(3, 99)]])
 
@@ -303,7 +309,8 @@ def test_primal_dual_converges_whenever_the_bound_holds(seed):
     eps = 0.5 / (abs(system.R).sum(axis=0).max() * abs(system.R).sum(axis=1).max())
     traj = []
     from optloc.distributed.primal_dual import primal_dual
-    sol = primal_dual(system.anchored(anchors, p3), epsilon=eps, max_iterations=40, tolerance=0.0, callback=lambda it, x, m: traj.append(x[:, 0] + 1j * x[:, 1]))
+    sol = primal_dual(system.anchored(anchors, p3), epsilon=eps, max_iterations=40, tolerance=0.0,
+                      callback=lambda it, x, m: traj.append(x[:, 0] + 1j * x[:, 1]))
     x, g = np.zeros(h.shape[0], complex), None
     ba = bmat @ p[:3]
     zeta = h @ x + ba
@@ -319,7 +326,8 @@ def test_primal_dual_default_step_reaches_the_closed_form():
     from optloc.distributed.primal_dual import primal_dual
 
     net, system = _load("fang2020_fig4")
-    sol = primal_dual(system.anchored(net.anchors, net.positions), tolerance=1e-12, max_iterations=50_000, truth=net.positions)
+    sol = primal_dual(system.anchored(net.anchors, net.positions), tolerance=1e-12, max_iterations=50_000,
+                      truth=net.positions)
     assert sol.status == "optimal"
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-8)
     assert 0 < sol.info["epsilon"] < 1 / sol.info["lambda_max"]

@@ -26,7 +26,8 @@ def test_agrees_with_the_closed_form_without_noise(dense_anchors, mode, rule):
     net = dense_anchors.network
     system = build_system(dense_anchors, displacement={"mode": mode}).system
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
-    sol = sequential_localization(system.anchored(net.anchors, net.positions[net.anchors]), rule=rule, truth=net.positions)
+    sol = sequential_localization(system.anchored(net.anchors, net.positions[net.anchors]), rule=rule,
+                                  truth=net.positions)
     assert sol.status == "optimal" and sol.unlocalizable == []
     np.testing.assert_allclose(sol.positions, ref.positions, atol=1e-6)
     np.testing.assert_allclose(sol.positions, net.positions, atol=1e-6)

@@ -47,7 +47,7 @@ from .._utils.checks import choice
 from ..exceptions import DegenerateNeighbourhoodError, InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
-from .base import ConstraintBatch
+from .base import ConstraintBatch, csr_rows, csr_take
 
 __all__ = ["gravity_constraints", "gravity_alignment", "xy_weights", "z_weights", "GRAVITY_WEIGHTS"]
 
@@ -196,7 +196,10 @@ def gravity_constraints(
     list of ConstraintBatch
         ``source="gravity_xy"`` (blocks ``(m, k, 2, 3)``) and
         ``source="gravity_z"`` (``(m, k, 1, 3)``), nodes ``[i, j_1 .. j_d]``,
-        owner ``i``.
+        owner ``i``; provenance (``records``): the gravity record of ``i``
+        and its ``d`` relative-position records, which together fixed the
+        rotated vectors whose null space (or paper weights) gave every
+        constraint of ``i``.
 
     Raises
     ------
@@ -222,6 +225,8 @@ def gravity_constraints(
     [('gravity_xy', (1, 3, 2, 3)), ('gravity_z', (1, 3, 1, 3))]
     >>> max(float(np.abs(b.residuals(net.positions)).max()) for b in bs) < 1e-12
     True
+    >>> bs[0].records_of(0).tolist()  # node 2's two relative positions (ids 0, 1) and gravity record (id 2 + 2)
+    [0, 1, 4]
     """
     choice(weights, "weights", GRAVITY_WEIGHTS)
     net = measurements.network
@@ -245,29 +250,34 @@ def gravity_constraints(
         return []
     gvec = np.zeros((n, 3))
     gvec[gt.at] = gt.value
+    gid = np.full(n, -1, np.int64)
+    gid[gt.at] = measurements.record_ids("gravity")
+    rp_first = measurements.offsets["relative_position"]
     order = np.argsort(rp.at, kind="stable")
     ptr = np.searchsorted(rp.at[order], np.arange(n + 1))
     out = []
     for d in np.unique(deg[use]).tolist():
         grp = use[deg[use] == d]
         rows = order[ptr[grp][:, None] + np.arange(d)[None, :]]
+        rec = csr_rows(np.concatenate([rp_first + rows, gid[grp][:, None]], axis=1))  # one row per node
         qp = np.einsum("bij,bdj->bdi", gravity_alignment(gvec[grp]), rp.value[rows])
         w, own = xy_weights(qp[..., 0] + 1j * qp[..., 1], mode=weights, tol=tol)
         w = w / np.sqrt(var_xy[grp[own]])[:, None]
         blk = np.zeros((w.shape[0], d, 2, 3))
         blk[:, :, 0, 0] = blk[:, :, 1, 1] = w.real
         blk[:, :, 0, 1], blk[:, :, 1, 0] = -w.imag, w.imag
-        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_xy"))
+        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_xy", csr_take(*rec, own)))
         wz, own = z_weights(qp[..., 2], mode=weights, tol=tol)
         blk = np.zeros((wz.shape[0], d, 1, 3))
         blk[:, :, 0, 2] = wz / np.sqrt(var_z[grp[own]])[:, None]
-        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_z"))
+        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_z", csr_take(*rec, own)))
     return ConstraintBatch.concatenate(out)
 
 
-def _batch(owner: np.ndarray, nbrs: np.ndarray, blocks: np.ndarray, source: str) -> ConstraintBatch:
+def _batch(owner: np.ndarray, nbrs: np.ndarray, blocks: np.ndarray, source: str, records) -> ConstraintBatch:
     full = np.concatenate([-blocks.sum(axis=1, keepdims=True), blocks], axis=1)
-    return ConstraintBatch(np.concatenate([owner[:, None], nbrs], 1), blocks=full, source=source, owner=owner)
+    return ConstraintBatch(np.concatenate([owner[:, None], nbrs], 1), blocks=full, source=source, owner=owner,
+                           records=records)
 
 
 def _variances(value, net, name: str) -> np.ndarray:

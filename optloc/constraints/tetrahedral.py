@@ -34,7 +34,7 @@ from .._utils.checks import choice
 from ..exceptions import DegenerateNeighbourhoodError, InputError, MeasurementError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
-from .base import ConstraintBatch
+from .base import ConstraintBatch, csr_rows
 
 __all__ = ["tetrahedral_constraints", "similar_tetrahedra", "tetrahedral_blocks", "s_matrix", "ZLINE_TOL"]
 
@@ -227,7 +227,13 @@ def tetrahedral_constraints(
     ConstraintBatch
         ``source="tetrahedral"``, nodes ``(m, 4)`` in vertex order ``1..4``
         (Z-aware node first), blocks ``(m, 4, 6, 3)`` = ``A, B, C, D``, owner
-        the Z-aware node (Algorithm 2, step 3).
+        the Z-aware node (Algorithm 2, step 3).  Provenance (``records``):
+        the three ``z_angle`` and the three interior ``angle`` records at
+        vertex 1, every ``ray_plane_angle`` record at vertex 1 over the
+        other three (all compete for the orientation, the most decisive
+        wins), and the second-vertex angles of the law of sines that the
+        length ratios took (those of triangles ``(1, 2, 3)`` and
+        ``(1, 3, 4)``, and of ``(1, 2, 4)`` when one of those gave no ratio).
 
     Raises
     ------
@@ -250,6 +256,9 @@ def tetrahedral_constraints(
     >>> batch = tetrahedral_constraints(simulate(net, seed=0))
     >>> batch.blocks.shape, float(np.abs(batch.residuals(net.positions)).max()) < 1e-12
     ((1, 4, 6, 3), True)
+    >>> from collections import Counter
+    >>> sorted(Counter(simulate(net).locate(batch.records_of(0))[0].tolist()).items())
+    [('angle', 7), ('ray_plane_angle', 1), ('z_angle', 3)]
     """
     if not (0 < tol < 1) or not (0 < zline_tol < 1):
         raise InputError(f"tol, zline_tol: expected values in (0, 1), got {tol!r}, {zline_tol!r}")
@@ -286,10 +295,20 @@ def tetrahedral_constraints(
                             f"{net.labels[others[t, pairs[c][0]]]!r} and {net.labels[others[t, pairs[c][1]]]!r}")
     orient = need(look.orientation(v1, others)[:, None],
                   lambda t, c: f"ray_plane_angle at {net.labels[v1[t]]!r} over {[net.labels[v] for v in others[t]]}")
-    ratio = {}
+    ratio, second = {}, {}
     for (a, b), ang1 in zip(pairs, at1.T):
         ratio[a, b] = _sine_rule(ang1, look.angle(others[:, a], v1, others[:, b]),
                                  look.angle(others[:, b], v1, others[:, a]))
+        second[a, b] = np.stack([look.angle_id(others[:, a], v1, others[:, b]),
+                                 look.angle_id(others[:, b], v1, others[:, a])], 1)
+    # records: z angles and angles at vertex 1, the ray-plane angles, the second-vertex angles of the
+    # ratios used: (0, 1) and (1, 2) always (l3, and l4 = l3 * r12, or l3 = l4 / r12), (0, 2) when
+    # l3 * r12 is not finite
+    use02 = ~np.isfinite(ratio[0, 1] * ratio[1, 2])
+    rec = np.concatenate([look.z_id(v1[:, None], others), np.stack([look.angle_id(v1, others[:, a], others[:, b])
+                                                                    for a, b in pairs], 1),
+                          second[0, 1], second[1, 2], np.where(use02[:, None], second[0, 2], -1),
+                          look.orientation_ids(v1, others)], axis=1)
     l3 = ratio[0, 1]
     l4 = np.where(np.isnan(l3 * ratio[1, 2]), ratio[0, 2], l3 * ratio[1, 2])
     l3 = np.where(np.isnan(l3), l4 / ratio[1, 2], l3)
@@ -302,7 +321,7 @@ def tetrahedral_constraints(
         raise DegenerateNeighbourhoodError(f"tetrahedra[{t}] (nodes {[net.labels[v] for v in tet[t]]}): "
                                            f"the four nodes are coplanar")
     keep = np.flatnonzero(~flat)
-    v1, others, za, at1, orient, l3, l4 = (x[keep] for x in (v1, others, za, at1, orient, l3, l4))
+    v1, others, za, at1, orient, l3, l4, rec = (x[keep] for x in (v1, others, za, at1, orient, l3, l4, rec))
     q = similar_tetrahedra(za, at1, np.stack([l3, l4], 1), orient[:, 0])
     blocks, bad = _blocks(q, tol)
     if bad.any() and degenerate == "raise":
@@ -311,13 +330,14 @@ def tetrahedral_constraints(
     nodes = np.concatenate([v1[:, None], others], axis=1)[~bad]
     if not len(nodes):
         return _empty()
-    return ConstraintBatch(nodes, blocks=blocks[~bad], source="tetrahedral", owner=v1[~bad])
+    return ConstraintBatch(nodes, blocks=blocks[~bad], source="tetrahedral", owner=v1[~bad],
+                           records=csr_rows(rec[~bad]))
 
 
 def _empty() -> ConstraintBatch:
     # check=False: ConstraintBatch.validate cannot reshape an empty block array
     return ConstraintBatch(np.empty((0, 4), np.int64), blocks=np.empty((0, 4, 6, 3)), source="tetrahedral",
-                           check=False)
+                           check=False, records=(np.zeros(1, np.int64), np.empty(0, np.int64)))
 
 
 def _sine_rule(ang1: np.ndarray, ang_a: np.ndarray, ang_b: np.ndarray) -> np.ndarray:
@@ -344,40 +364,72 @@ class _Lookups:
         self._ang = self._table(meas, "angle")
         self._z = self._table(meas, "z_angle")
         self._rp: dict = {}
+        self._rp_ids: dict = {}
         t = meas.tables.get("ray_plane_angle")
         if t is not None:
             cos = np.cos(t.value)
+            first = meas.offsets["ray_plane_angle"]
             order = np.argsort(-np.abs(cos), kind="stable")  # the most decisive record of a set wins
             for r in order.tolist():
                 ray, k, m = t.to[r].tolist()
                 trip = (k, m, ray)  # sign of cos = sign det[b_k, b_m, b_ray]
                 key = (int(t.at[r]), *sorted(trip))
                 self._rp.setdefault(key, np.sign(cos[r]) * _parity(trip))
+                self._rp_ids.setdefault(key, []).append(first + r)
 
     def _table(self, meas, kind):
         t = meas.tables.get(kind)
         if t is None:
-            return np.empty(0, np.int64), np.empty(0)
+            return np.empty(0, np.int64), np.empty(0), np.empty(0, np.int64)
         to = t.to if t.to.ndim == 2 else np.stack([t.to, t.to], 1)
         keys = (t.at * self.n + to.min(axis=1)) * self.n + to.max(axis=1)
         order = np.argsort(keys)
-        return keys[order], t.value[order]
+        return keys[order], t.value[order], meas.offsets[kind] + order
 
     @staticmethod
-    def _get(table, keys) -> np.ndarray:
-        k, v = table
+    def _find(table, keys) -> tuple[np.ndarray, np.ndarray]:
+        """Positions in ``table`` of ``keys`` and whether each is there."""
+        k = table[0]
         if not k.size:
-            return np.full(keys.shape, np.nan)
+            return np.zeros(keys.shape, np.int64), np.zeros(keys.shape, bool)
         pos = np.clip(np.searchsorted(k, keys), 0, k.size - 1)
-        return np.where(k[pos] == keys, v[pos], np.nan)
+        return pos, k[pos] == keys
+
+    def _get(self, table, keys) -> np.ndarray:
+        pos, hit = self._find(table, keys)
+        return np.where(hit, table[1][pos], np.nan) if table[0].size else np.full(keys.shape, np.nan)
+
+    def _get_id(self, table, keys) -> np.ndarray:
+        pos, hit = self._find(table, keys)
+        return np.where(hit, table[2][pos], -1) if table[0].size else np.full(keys.shape, -1, np.int64)
+
+    @staticmethod
+    def _angle_key(n, at, a, b):
+        return (at * n + np.minimum(a, b)) * n + np.maximum(a, b)
 
     def angle(self, at, a, b) -> np.ndarray:
         """Interior angle at ``at`` between the rays to ``a`` and ``b``."""
-        return self._get(self._ang, (at * self.n + np.minimum(a, b)) * self.n + np.maximum(a, b))
+        return self._get(self._ang, self._angle_key(self.n, at, a, b))
+
+    def angle_id(self, at, a, b) -> np.ndarray:
+        """Global id of the record behind :meth:`angle` (-1: none)."""
+        return self._get_id(self._ang, self._angle_key(self.n, at, a, b))
 
     def z(self, at, to) -> np.ndarray:
         """Angle between the global Z axis and the ray ``at -> to``."""
         return self._get(self._z, (at * self.n + to) * self.n + to)
+
+    def z_id(self, at, to) -> np.ndarray:
+        """Global id of the record behind :meth:`z` (-1: none)."""
+        return self._get_id(self._z, (at * self.n + to) * self.n + to)
+
+    def orientation_ids(self, at, rays) -> np.ndarray:
+        """Ids of every ray-plane record at ``at`` over the three rays, ``(len(at), w)`` padded with -1."""
+        found = [self._rp_ids.get((i, *sorted(trip)), ()) for i, trip in zip(at.tolist(), rays.tolist())]
+        out = np.full((len(at), max((len(f) for f in found), default=0)), -1, np.int64)
+        for t, f in enumerate(found):
+            out[t, : len(f)] = f
+        return out
 
     def orientation(self, at, rays) -> np.ndarray:
         """Sign of ``det[b_r1, b_r2, b_r3]`` at ``at`` (NaN when no record covers the three rays)."""

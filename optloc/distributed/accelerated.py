@@ -203,7 +203,8 @@ class Chebyshev(IterativeMethod):
         super().__init__(anchored, **options)
         self.op, gersh = _operator(anchored)
         part = self.part
-        self.c = -(part.K_fa @ self.pa if anchored.system.is_scalar else (part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
+        scalar = anchored.system.is_scalar
+        self.c = -(part.K_fa @ self.pa if scalar else (part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
         if bounds is None:
             est = neighbour_spectral_bounds(anchored, seed=seed)
             self.estimate_cost = est.cost

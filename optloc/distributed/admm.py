@@ -11,7 +11,7 @@ and a scaled dual ``u_cj``; node ``j`` keeps its estimate ``x_j``
   ``z = (q - A^T S^{-1} A q) / rho`` with ``q = rho (x_c - u_c) - 2 A^T b_c``
   and the ``r x r`` matrix ``S = rho/2 I + A A^T`` (for scalar weights ``S``
   is ``(rho/2 + |w|^2) I``); vectorized over all constraints of equal
-  ``(k, r)``;
+  ``(k, r)`` (:class:`~optloc.distributed.blocks.ConstraintBlock`);
 * node:   ``x_j = mean over its constraints of (z_cj + u_cj)`` (what owners send);
 * owner:  ``u_c += z_c - x_c``.
 

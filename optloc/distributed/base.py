@@ -353,10 +353,12 @@ class IterativeMethod(ABC):
                 self.callback(it, x, measure)
             if not (np.isfinite(measure) and np.isfinite(x).all()) or \
                     measure > self.divergence_factor * max(measures[0], np.finfo(float).tiny):
-                status, reason = DIVERGED, f"diverged at iteration {it} (measure {measure:.3g}, first {measures[0]:.3g})"
+                status = DIVERGED
+                reason = f"diverged at iteration {it} (measure {measure:.3g}, first {measures[0]:.3g})"
                 break
             if self.converged(measure):
-                status, reason = OPTIMAL, self.info.get("stop_test", f"measure {measure:.3g} <= tolerance {self.tolerance:g}")
+                status = OPTIMAL
+                reason = self.info.get("stop_test", f"measure {measure:.3g} <= tolerance {self.tolerance:g}")
                 break
         if status == DIVERGED:
             msg = f"{self.method}: {reason}; check the step size / penalty and the spectral bounds"

@@ -47,7 +47,8 @@ from ..system import AnchoredSystem
 from .admm import default_rho
 from .blocks import ConstraintBlock
 
-__all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "RankFailure"]
+__all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "mpi_rank",
+           "RankFailure"]
 
 
 def coupling_graph(anchored: AnchoredSystem) -> sp.csr_matrix:
@@ -469,6 +470,13 @@ def _collect(parts, transport, n: int, from_prev: bool) -> np.ndarray:
     return out
 
 
+def mpi_rank() -> int:
+    """This process's rank in ``MPI.COMM_WORLD`` (an :class:`OptlocError` naming the extra without mpi4py)."""
+    from . import _transport_mpi  # imported here: mpi4py is an optional extra
+
+    return int(_transport_mpi.comm_world().Get_rank())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``[mpiexec -n P] python -m optloc.distributed.engine FILE [options]``: solve a problem file."""
     import argparse
@@ -486,7 +494,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--checkpoint-dir", default=None)
     ap.add_argument("--checkpoint-every", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--fail-at", type=int, nargs=2, default=None, metavar=("RANK", "ROUND"))
+    ap.add_argument("--fail-at", type=int, nargs=2, default=None, metavar=("RANK", "ROUND"),
+                    help="test hook: that rank fails at the start of that round")
     ap.add_argument("--out", default=None, help="write positions and rounds (.npz) from rank 0")
     args = ap.parse_args(argv)
     if args.fail_at is not None:  # the test hook of the transport that runs
@@ -500,12 +509,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             tolerance=args.tolerance, max_iterations=args.max_iterations,
                             checkpoint_dir=args.checkpoint_dir, checkpoint_every=args.checkpoint_every,
                             resume=args.resume)
-    rank = 0
-    if args.engine == "mpi":
-        from ._transport_mpi import comm_world
-
-        rank = comm_world().Get_rank()
-    if rank == 0:
+    if args.engine != "mpi" or mpi_rank() == 0:
         print(f"{sol.method}: {sol.status} after {sol.iterations} iterations ({sol.stop_reason}); "
               f"residual {sol.residual_norm:.3g}; resumed from {sol.info['resumed_from']}")
         if args.out:

@@ -43,8 +43,15 @@ from .._utils.checks import as_float_array, choice, positive
 from ..exceptions import InputError, SolverError
 from ..solvers.result import MAX_ITERATIONS, OPTIMAL, Solution
 from ..system import AnchoredSystem
-from ._schedules import (LocalGradient, check_schedule, check_step, cycle_contraction, initial_free,
-                         intervals_array, lemma5_conditions)
+from ._schedules import (
+    LocalGradient,
+    check_schedule,
+    check_step,
+    cycle_contraction,
+    initial_free,
+    intervals_array,
+    lemma5_conditions,
+)
 from .base import IterativeMethod, NeighbourStructure
 from .partial import partial_communication
 from .spectral import SpectralBounds, checked_bounds

@@ -36,7 +36,6 @@ import time
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
-
 from numpy.typing import ArrayLike
 
 from .._utils.checks import as_float_array, choice
@@ -217,14 +216,14 @@ class _Incidence:
                     total += waiting + (0 if self.owner[c] == s else 1)
         return total
 
-    def locate(self, i, pos, localized, rule, tol):
+    def locate(self, i, pos, localized, rule, rtol):
         b = self.b
         cols = np.arange(b * i, b * i + b)
         rows = np.unique(self.a_csc[:, cols].indices)
         if rows.size == 0:
             return None
         if rule == "single":
-            return self._single(i, rows, pos, localized, tol)
+            return self._single(i, rows, pos, localized, rtol)
         sub = self.a[rows]
         used = np.unique(sub.indices // b)
         blk = sub[:, _cols(used, b)].toarray()  # rows of the constraints containing i, their nodes only
@@ -240,20 +239,20 @@ class _Incidence:
         if unknown.any():  # project onto the left null space of W_U (eliminates p_U)
             q, r, _ = la.qr(w_u, mode="economic", pivoting=True)
             d = np.abs(np.diag(r))
-            q = q[:, : int(np.sum(d > tol * max(scale, d.max(initial=0.0))))]
+            q = q[:, : int(np.sum(d > rtol * max(scale, d.max(initial=0.0))))]
         else:
             q = np.zeros((blk.shape[0], 0))
         kn = np.unique(node[known])
         rhs_known = blk[:, known] @ _stack(pos, kn, b)
         a_i = w_i - q @ (q.T @ w_i)
         sv = la.svdvals(a_i)
-        if sv.size < b or sv.min() <= tol * scale:
+        if sv.size < b or sv.min() <= rtol * scale:
             return None
         p = -la.lstsq(a_i, rhs_known - q @ (q.T @ rhs_known))[0]
         return p.reshape(3), (f"least squares over {np.unique(self.row_cid[rows]).size} constraints, "
                               f"{kn.size} localized co-members")
 
-    def _single(self, i, rows, pos, localized, tol):
+    def _single(self, i, rows, pos, localized, rtol):
         b = self.b
         cids = np.unique(self.row_cid[rows])
         own = cids[self.owner[cids] == i]
@@ -268,7 +267,7 @@ class _Incidence:
             w_i = blk[:, b * at:b * at + b]
             scale = np.abs(blk).max()
             sv = la.svdvals(w_i)
-            if sv.size < b or sv.min() <= tol * scale:
+            if sv.size < b or sv.min() <= rtol * scale:
                 continue
             rest = np.ones(blk.shape[1], bool)
             rest[b * at:b * at + b] = False

@@ -109,7 +109,8 @@ def checked_bounds(anchored: AnchoredSystem, *, bounds: SpectralBounds | None = 
     Parameters
     ----------
     anchored : AnchoredSystem
-        The constraints, anchors and anchor positions.
+        The constraints, anchors and anchor positions (the positions are
+        read only by ``check``).
     bounds : SpectralBounds, optional
         From an earlier call: returned as they are (nothing is computed).
     rank_tolerance : float
@@ -133,14 +134,18 @@ def checked_bounds(anchored: AnchoredSystem, *, bounds: SpectralBounds | None = 
     Examples
     --------
     >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.exceptions import NotLocalizableError
     >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     >>> checked_bounds(ConstraintSystem([b], 3).anchored([0, 2])).lam_min
     4.0
-    >>> checked_bounds(ConstraintSystem([b], 4).anchored([0, 2]))
-    Traceback (most recent call last):
-    ...
-    optloc.exceptions.NotLocalizableError: M_ff is numerically singular (lambda_min 0 <= 1e-12 * ||M_ff||_1 = 4): some free nodes cannot be located; free nodes 3 are in no constraint (check=True names every such node)
+    >>> try:                                            # node 3 is in no constraint
+    ...     checked_bounds(ConstraintSystem([b], 4).anchored([0, 2]))
+    ... except NotLocalizableError as exc:
+    ...     for part in str(exc).split("; "):
+    ...         print(part)
+    M_ff is numerically singular (lambda_min 0 <= 1e-12 * ||M_ff||_1 = 4): some free nodes cannot be located
+    free nodes 3 are in no constraint (check=True names every such node)
     """
     if bounds is not None:
         if not isinstance(bounds, SpectralBounds):
@@ -157,9 +162,9 @@ def checked_bounds(anchored: AnchoredSystem, *, bounds: SpectralBounds | None = 
         return out
     if check:  # the reference singularity test: raises, naming the nodes
         solve_closed_form(anchored, rank_tolerance=rank_tolerance)
-    lam = "unknown (singular factorization)" if out is None else f"{out.lam_min:.3g}"
-    msg = (f"M_ff is numerically singular (lambda_min {lam} <= {rank_tolerance:g} * ||M_ff||_1 = {scale:.3g}): "
-           f"some free nodes cannot be located")
+    why = ("its factorization for lambda_min failed" if out is None
+           else f"lambda_min {out.lam_min:.3g} <= {rank_tolerance:g} * ||M_ff||_1 = {scale:.3g}")
+    msg = f"M_ff is numerically singular ({why}): some free nodes cannot be located"
     if check:  # the closed form found M_ff regular: a borderline spectrum
         raise NotLocalizableError(msg + " (the closed form's test, on other estimates, finds it regular)")
     idle = _unconstrained(anchored, a)
