@@ -19,12 +19,13 @@ provenance of each constraint (:class:`~optloc.constraints.base.ConstraintBatch`
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ._utils.checks import as_seed_rng
+from .data_types import ArrayLike, Seed
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
 
@@ -152,7 +153,7 @@ class Measurements:
             return np.empty(0, np.int64)
         return self.offsets[kind] + np.arange(len(self.tables[kind]), dtype=np.int64)
 
-    def locate(self, ids) -> tuple[np.ndarray, np.ndarray]:
+    def locate(self, ids: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Kinds and table rows of global record ids.
 
         Parameters
@@ -187,7 +188,7 @@ class Measurements:
         names = np.array(list(self.tables), dtype=object)
         return (names[which] if ids.size else np.empty(0, object)), ids - self._starts[which]
 
-    def records_of(self, ids) -> list[dict]:
+    def records_of(self, ids: ArrayLike) -> list[dict]:
         """File-style records (as :meth:`to_records` writes them) of global record ids.
 
         ``records_of(ids)[q] == to_records()[ids[q]]``.
@@ -204,7 +205,7 @@ class Measurements:
         kinds, rows = self.locate(ids)
         return [self._record(k, self.tables[k], r) for k, r in zip(kinds.tolist(), rows.tolist())]
 
-    def source_indices(self, ids=None) -> np.ndarray:
+    def source_indices(self, ids: ArrayLike | None = None) -> np.ndarray:
         """Position in the loaded ``records`` list of each record id (-1: not loaded from records).
 
         Parameters
@@ -228,7 +229,7 @@ class Measurements:
             else np.empty(0, np.int64)
         return src if ids is None else src[np.asarray(ids, dtype=np.int64)]
 
-    def with_values(self, ids, values) -> Measurements:
+    def with_values(self, ids: ArrayLike, values: Sequence) -> Measurements:
         """A copy with the values of the records ``ids`` replaced (ids, sigmas, structure unchanged).
 
         The same as editing the records of :meth:`to_records` and reloading
@@ -467,10 +468,8 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
         bad = np.flatnonzero(norms <= 0)
         if bad.size:
             fail(int(bad[0]), "zero gravity vector" if t.kind == "gravity" else "zero vector (collocated nodes?)")
-        if t.kind == "bearing":  # rows already of unit length (to rounding) are kept, so reloading is exact
-            off = np.abs(norms - 1.0) > 4 * np.finfo(float).eps
-            if off.any():
-                t.value = np.where(off[:, None], t.value / norms[:, None], t.value)
+        if t.kind == "bearing":
+            _normalize(t, norms)
     elif t.kind in ("distance", "ratio"):
         bad = np.flatnonzero(t.value <= 0)
         if bad.size:
@@ -479,6 +478,13 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
         bad = np.flatnonzero((t.value < 0) | (t.value > np.pi))
         if bad.size:
             fail(int(bad[0]), f"expected an angle in [0, pi] radians, got {t.value[bad[0]]}")
+
+
+def _normalize(t: MeasurementTable, norms: np.ndarray) -> None:
+    """Unit bearings; rows already of unit length (to rounding) are kept, so a save and reload is exact."""
+    off = np.abs(norms - 1.0) > 4 * np.finfo(float).eps
+    if off.any():
+        t.value = np.where(off[:, None], t.value / norms[:, None], t.value)
 
 
 def _check_sensor(net: Network, t: MeasurementTable, fail) -> None:
@@ -517,7 +523,7 @@ def _pairs_by_node(net: Network, nodes: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.concatenate(ats), np.concatenate(pairs)
 
 
-def simulate(network: Network, noise: Mapping[str, float] | None = None, seed=None) -> Measurements:
+def simulate(network: Network, noise: Mapping[str, float] | None = None, seed: Seed = None) -> Measurements:
     """Simulate every node's measurements in its local frame.
 
     Parameters

@@ -28,6 +28,7 @@ import scipy.sparse as sp
 
 from ._utils.checks import anchor_block, anchor_mask
 from .constraints.base import ConstraintBatch, csr_concatenate, csr_take
+from .data_types import ArrayLike
 from .exceptions import InputError
 
 __all__ = ["ConstraintSystem", "Partition", "AnchoredSystem"]
@@ -89,8 +90,8 @@ class ConstraintSystem:
     ((3, 9), [1.0, -2.0, 1.0])
     """
 
-    def __init__(self, batches: Sequence[ConstraintBatch], n: int, *, labels=None, dedupe: bool = True,
-                 n_records: int | None = None) -> None:
+    def __init__(self, batches: Sequence[ConstraintBatch], n: int, *, labels: Sequence | None = None,
+                 dedupe: bool = True, n_records: int | None = None) -> None:
         self.n = int(n)
         self.labels = list(range(self.n)) if labels is None else list(labels)
         for b in batches:
@@ -181,7 +182,7 @@ class ConstraintSystem:
             self._cache["row_constraint"] = np.concatenate(parts) if parts else np.empty(0, np.int64)
         return self._cache["row_constraint"]
 
-    def rows_of_constraints(self, idx) -> np.ndarray:
+    def rows_of_constraints(self, idx: ArrayLike) -> np.ndarray:
         """Rows of :attr:`R` of the constraints ``idx`` (increasing).
 
         Examples
@@ -228,7 +229,7 @@ class ConstraintSystem:
             self._cache["constraint_records"] = m
         return self._cache["constraint_records"]
 
-    def records_of_constraints(self, idx) -> np.ndarray:
+    def records_of_constraints(self, idx: ArrayLike) -> np.ndarray:
         """Global record ids (increasing, each once) that built any of the constraints ``idx``.
 
         For one id list per constraint, read rows of :attr:`constraint_records`.
@@ -243,7 +244,7 @@ class ConstraintSystem:
         _, ids = csr_take(m.indptr.astype(np.int64), m.indices.astype(np.int64), idx)
         return np.unique(ids)
 
-    def records_of_rows(self, rows) -> np.ndarray:
+    def records_of_rows(self, rows: ArrayLike) -> np.ndarray:
         """Global record ids (increasing, each once) behind the rows ``rows`` of :attr:`R`.
 
         Examples

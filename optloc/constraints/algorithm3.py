@@ -14,10 +14,12 @@ correct assignment (see ``tests/test_algorithm3.py``).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from itertools import product
 
 import numpy as np
 
+from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError
 from ..geometry import (
     DEGENERACY_TOL,
@@ -53,7 +55,7 @@ def _is_flat_area(d2, idx, dmax2, tol) -> bool:
     return 2.0 * np.sqrt(s2) <= tol * dmax2
 
 
-def barycentric_coplanar(d2: np.ndarray, x: int, tri) -> np.ndarray:
+def barycentric_coplanar(d2: np.ndarray, x: int, tri: Sequence[int]) -> np.ndarray:
     """Barycentric coordinates of ``x`` in the plane triangle ``tri`` (Algorithm 2).
 
     The absolute values are area ratios (26) from Cayley-Menger areas (23);
@@ -87,7 +89,7 @@ def barycentric_coplanar(d2: np.ndarray, x: int, tri) -> np.ndarray:
     return best
 
 
-def colinear_weights(d2: np.ndarray, tri) -> tuple[tuple[int, int, int], np.ndarray]:
+def colinear_weights(d2: np.ndarray, tri: Sequence[int]) -> tuple[tuple[int, int, int], np.ndarray]:
     """The colinear constraint (28)-(29) among three colinear points.
 
     With ``b`` the middle point of ``(a, b, c)`` (the one outside the longest
@@ -101,7 +103,7 @@ def colinear_weights(d2: np.ndarray, tri) -> tuple[tuple[int, int, int], np.ndar
     return (a, b, c), np.array([-1.0, 1.0 + rho, -rho])
 
 
-def algorithm3(d2, tol: float = DEGENERACY_TOL, labels=None) -> tuple[np.ndarray, str]:
+def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | None = None) -> tuple[np.ndarray, str]:
     """Displacement constraint of node 0 from the distances among five nodes.
 
     Parameters
@@ -156,7 +158,8 @@ def algorithm3(d2, tol: float = DEGENERACY_TOL, labels=None) -> tuple[np.ndarray
     return w, "colinear"
 
 
-def coplanar_constraint(d2, tol: float = DEGENERACY_TOL, labels=None) -> tuple[np.ndarray | None, str]:
+def coplanar_constraint(d2: ArrayLike, tol: float = DEGENERACY_TOL,
+                        labels: Sequence | None = None) -> tuple[np.ndarray | None, str]:
     """The relaxed 4-node constraint (technical details, section 7).
 
     For nodes ``(i, j, k, h)``: when ``j, k, h`` are colinear, the colinear

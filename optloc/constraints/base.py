@@ -23,11 +23,12 @@ gathers, and because the ids stay exact int64 (no float data array).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..data_types import ArrayLike
 from ..exceptions import ConstraintError
 
 __all__ = ["ConstraintBatch", "LinearConstraint", "constraints_from_dicts", "ZERO_SUM_TOL", "csr_rows",
@@ -114,8 +115,9 @@ class ConstraintBatch:
     ([0, 2, 3], [3, 7, 3], [3, 7])
     """
 
-    def __init__(self, nodes, *, weights=None, blocks=None, source: str = "user", owner=None, check: bool = True,
-                 records=None, user_index=None):
+    def __init__(self, nodes: ArrayLike, *, weights: ArrayLike | None = None, blocks: ArrayLike | None = None,
+                 source: str = "user", owner: ArrayLike | None = None, check: bool = True,
+                 records: tuple | Sequence | None = None, user_index: ArrayLike | None = None) -> None:
         self.nodes = np.asarray(nodes, dtype=np.int64)
         if self.nodes.ndim != 2:
             raise ConstraintError(f"{source}: nodes must have shape (m, k), got {self.nodes.shape}")
@@ -258,7 +260,7 @@ class ConstraintBatch:
             return np.einsum("mk,mkc->mc", self.weights, p)
         return np.einsum("mkrc,mkc->mr", self._blocks, p)
 
-    def select(self, rows) -> ConstraintBatch:
+    def select(self, rows: ArrayLike) -> ConstraintBatch:
         """Sub-batch of the given constraint rows (indices or a boolean mask), provenance included.
 
         Examples
@@ -312,7 +314,8 @@ class ConstraintBatch:
         return out
 
 
-def constraints_from_dicts(items: Sequence[Mapping], index, *, where: str = "constraints") -> list[ConstraintBatch]:
+def constraints_from_dicts(items: Sequence[Mapping], index: Callable[[object], int], *,
+                          where: str = "constraints") -> list[ConstraintBatch]:
     """Batches from file-style ``{"nodes": [...], "weights": [...]}`` entries.
 
     ``weights`` holds either one scalar per node (``sum_j w_j p_j = 0``) or one
@@ -388,7 +391,7 @@ def _as_csr(records, m: int, source: str) -> tuple[np.ndarray | None, np.ndarray
     return ptr, idx
 
 
-def csr_rows(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def csr_rows(ids: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """CSR ``(ptr, idx)`` of the distinct non-negative entries of each row of ``ids`` (-1 pads).
 
     Parameters
@@ -421,7 +424,7 @@ def csr_rows(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ptr, x[keep].astype(np.int64)
 
 
-def csr_take(ptr: np.ndarray, idx: np.ndarray, rows) -> tuple[np.ndarray, np.ndarray]:
+def csr_take(ptr: np.ndarray, idx: np.ndarray, rows: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """The CSR rows ``rows`` (in that order, repeats allowed) of ``(ptr, idx)``.
 
     Examples

@@ -52,7 +52,8 @@ from itertools import combinations
 import numpy as np
 
 from .._utils.checks import choice
-from .._utils.cliques import adjacency_sets as _adjacency_sets, neighbourhood_cliques as _cliques
+from .._utils.cliques import adjacency_sets as _adjacency_sets
+from .._utils.cliques import neighbourhood_cliques as _cliques
 from ..exceptions import InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import PAIR_KINDS, VECTOR_KINDS, Measurements

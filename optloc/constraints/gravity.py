@@ -44,6 +44,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from .._utils.checks import choice
+from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError, InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
@@ -54,7 +55,7 @@ __all__ = ["gravity_constraints", "gravity_alignment", "xy_weights", "z_weights"
 GRAVITY_WEIGHTS = ("nullspace", "paper")
 
 
-def gravity_alignment(gravity) -> np.ndarray:
+def gravity_alignment(gravity: ArrayLike) -> np.ndarray:
     """Rotations ``R^cor`` taking the measured up direction ``-g / |g|`` to ``e_z``.
 
     The minimal rotation (about ``u x e_z``), which is the inverse of the
@@ -101,7 +102,7 @@ def gravity_alignment(gravity) -> np.ndarray:
     return rot @ pre
 
 
-def xy_weights(r, *, mode: str = "nullspace", tol: float = DEGENERACY_TOL) -> tuple[np.ndarray, np.ndarray]:
+def xy_weights(r: ArrayLike, *, mode: str = "nullspace", tol: float = DEGENERACY_TOL) -> tuple[np.ndarray, np.ndarray]:
     """Complex weights with ``sum_j w_j r_j = 0`` for rows ``r`` of shape ``(b, d)``.
 
     Returns ``(w, owner)``: ``w`` of shape ``(q, d)`` and the row of ``r`` each
@@ -122,7 +123,7 @@ def xy_weights(r, *, mode: str = "nullspace", tol: float = DEGENERACY_TOL) -> tu
     return _paper_weights(r, tol)
 
 
-def z_weights(z, *, mode: str = "nullspace", tol: float = DEGENERACY_TOL) -> tuple[np.ndarray, np.ndarray]:
+def z_weights(z: ArrayLike, *, mode: str = "nullspace", tol: float = DEGENERACY_TOL) -> tuple[np.ndarray, np.ndarray]:
     """Real weights with ``sum_j w_j z_j = 0`` for rows ``z`` of shape ``(b, d)`` (see :func:`xy_weights`).
 
     Examples
@@ -169,8 +170,8 @@ def gravity_constraints(
     measurements: Measurements,
     *,
     weights: str = "nullspace",
-    variances=None,
-    variances_z=None,
+    variances: ArrayLike | Mapping | None = None,
+    variances_z: ArrayLike | Mapping | None = None,
     tol: float = DEGENERACY_TOL,
 ) -> list[ConstraintBatch]:
     """x-y and z constraints of every node with a gravity record and relative positions.

@@ -30,6 +30,7 @@ records could bring them back.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from itertools import combinations
 
 import numpy as np
@@ -75,7 +76,7 @@ def _log_ratio(local: dict, b: int, c: int) -> tuple[float | None, tuple]:
     return None, ()
 
 
-def ratio_matrix(measurements: Measurements, nodes, *, return_records: bool = False):
+def ratio_matrix(measurements: Measurements, nodes: Sequence[int], *, return_records: bool = False):
     """Squared-distance matrix of ``nodes`` up to scale, from measurements only.
 
     Parameters

@@ -26,6 +26,7 @@ from itertools import combinations
 import numpy as np
 import scipy.sparse as sp
 
+from ..data_types import ArrayLike
 from ..measurements import Measurements
 from .ratios import MIN_SINE
 
@@ -105,26 +106,26 @@ class LocalFacts:
         """Flat pair table of log-ratio values (NaN: no record)."""
         return self._lr_val[self.lr_row]
 
-    def gpos(self, a, b) -> np.ndarray:
+    def gpos(self, a: ArrayLike, b: ArrayLike) -> np.ndarray:
         """CSR position of the measured pair ``(a, b)`` (must be an edge)."""
         return np.searchsorted(self.keys, np.asarray(a, np.int64) * self.n + b)
 
-    def flat(self, a, b, c) -> np.ndarray:
+    def flat(self, a: ArrayLike, b: ArrayLike, c: ArrayLike) -> np.ndarray:
         """Index of the ``(b, c)`` entry of node ``a``'s pair table."""
         return self._flat(a, self.gpos(a, b), self.gpos(a, c))
 
     def _flat(self, a, gab, gac) -> np.ndarray:
         return self.off2[a] + (gab - self.indptr[a]) * self.deg[a] + (gac - self.indptr[a])
 
-    def angle(self, a, b, c) -> np.ndarray:
+    def angle(self, a: ArrayLike, b: ArrayLike, c: ArrayLike) -> np.ndarray:
         """Angle at ``a`` between the rays to ``b`` and ``c`` (NaN if unknown)."""
         return self.angle_at(a, self.gpos(a, b), self.gpos(a, c))
 
-    def log_ratio(self, a, b, c) -> np.ndarray:
+    def log_ratio(self, a: ArrayLike, b: ArrayLike, c: ArrayLike) -> np.ndarray:
         """``log(d_ab / d_ac)`` as measured at ``a`` (NaN if unknown)."""
         return self.log_ratio_at(a, self.gpos(a, b), self.gpos(a, c))
 
-    def angle_at(self, a, gab, gac, flat=None) -> np.ndarray:
+    def angle_at(self, a: np.ndarray, gab: np.ndarray, gac: np.ndarray, flat: np.ndarray | None = None) -> np.ndarray:
         """:meth:`angle` from CSR positions of ``(a, b)`` and ``(a, c)`` (``flat``: their pair-table index)."""
         cos = np.clip(np.einsum("...k,...k->...", self.unit[gab], self.unit[gac]), -1.0, 1.0)
         th = np.arccos(cos)
@@ -134,7 +135,8 @@ class LocalFacts:
             th[missing] = self._ang_val[self.ang_row[f]]
         return th
 
-    def log_ratio_at(self, a, gab, gac, flat=None) -> np.ndarray:
+    def log_ratio_at(self, a: np.ndarray, gab: np.ndarray, gac: np.ndarray,
+                     flat: np.ndarray | None = None) -> np.ndarray:
         """:meth:`log_ratio` from CSR positions."""
         out = self.logd[gab] - self.logd[gac]
         missing = ~np.isfinite(out)
@@ -143,7 +145,7 @@ class LocalFacts:
             out[missing] = self._lr_val[self.lr_row[f]]
         return out
 
-    def angle_records_at(self, a, gab, gac) -> np.ndarray:
+    def angle_records_at(self, a: np.ndarray, gab: np.ndarray, gac: np.ndarray) -> np.ndarray:
         """Global ids of the records behind :meth:`angle_at`, shape ``(..., 2)`` (-1 pads, ``(-1, -1)``: none)."""
         u1, u2 = self.unit_rec[gab], self.unit_rec[gac]
         vec = (u1 >= 0) & (u2 >= 0)
@@ -154,7 +156,7 @@ class LocalFacts:
             out[miss] = np.stack([np.where(row >= 0, row + self._ang_off, -1), np.full_like(row, -1)], axis=-1)
         return out
 
-    def log_ratio_records_at(self, a, gab, gac) -> np.ndarray:
+    def log_ratio_records_at(self, a: np.ndarray, gab: np.ndarray, gac: np.ndarray) -> np.ndarray:
         """Global ids of the records behind :meth:`log_ratio_at`, shape ``(..., 2)`` (-1 pads)."""
         d1, d2 = self.logd_rec[gab], self.logd_rec[gac]
         dist = (d1 >= 0) & (d2 >= 0)

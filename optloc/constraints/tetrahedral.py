@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._utils.checks import choice
+from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError, InputError, MeasurementError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
@@ -43,7 +44,8 @@ __all__ = ["tetrahedral_constraints", "similar_tetrahedra", "tetrahedral_blocks"
 ZLINE_TOL = 1e-3
 
 
-def similar_tetrahedra(z_angles, angles, scales, orientation) -> np.ndarray:
+def similar_tetrahedra(z_angles: ArrayLike, angles: ArrayLike, scales: ArrayLike,
+                       orientation: ArrayLike) -> np.ndarray:
     """Coordinates ``q1' .. q4'`` of the similar tetrahedra, eqs. (3)-(9).
 
     Parameters
@@ -103,7 +105,7 @@ def similar_tetrahedra(z_angles, angles, scales, orientation) -> np.ndarray:
     return q
 
 
-def s_matrix(q) -> np.ndarray:
+def s_matrix(q: ArrayLike) -> np.ndarray:
     """The ``3 x 9`` matrices ``S`` of (17) for ``q`` of shape ``(m, 4, 3)``.
 
     Examples
@@ -120,7 +122,7 @@ def s_matrix(q) -> np.ndarray:
     return s.reshape(-1, 3, 9)
 
 
-def tetrahedral_blocks(q, *, tol: float = DEGENERACY_TOL) -> np.ndarray:
+def tetrahedral_blocks(q: ArrayLike, *, tol: float = DEGENERACY_TOL) -> np.ndarray:
     """Blocks ``A, B, C, D`` of (19) from similar tetrahedra ``q`` (Algorithm 1, Step 3).
 
     Parameters
