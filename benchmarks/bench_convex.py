@@ -23,8 +23,7 @@ import time
 import cvxpy as cp
 import numpy as np
 
-from optloc import (ConstraintSystem, NotLocalizableError, displacement_constraints,
-                    random_network, simulate)
+from optloc import ConstraintSystem, NotLocalizableError, displacement_constraints, random_network, simulate
 from optloc.exceptions import SolverError
 from optloc.generators import corrupt_constraints
 from optloc.solvers import solve_closed_form

@@ -93,7 +93,7 @@ def case(name, system, anchors, positions, grad_cap, admm_cap):
     for i, f in enumerate(fr):
         if reach[i] is None:
             steps = int(np.ceil(np.log(1 / f) / rate))
-            reach[i] = ("pred. %d" % (setup.rounds + steps * per.rounds), "pred. %.3g" % (setup.messages + steps * per.messages))
+            reach[i] = (f"pred. {setup.rounds + steps * per.rounds:d}", f"pred. {setup.messages + steps * per.messages:.3g}")
     rows.append(("best-step gradient", reach, grad.iterations, time.perf_counter() - t))
     print(f"\n### {name}: n_free={ref.free.size}, constraints={system.n_constraints}, "
           f"lambda_min={lam[0]:.3g}, lambda_max={lam[1]:.3g}, kappa={kappa:.3g}, "

@@ -278,7 +278,7 @@ def _lsq(prob, which, maxiter):
     rhs = -(C_a @ P_a)
     t0 = time.perf_counter()
     X = np.zeros((C_f.shape[1], 3))
-    its, rect = [], []
+    its = []
     for k in range(3):
         if which == "lsqr":
             out = spla.lsqr(C_f, rhs[:, k], atol=1e-14, btol=1e-14, conlim=1e14,
@@ -471,7 +471,7 @@ def _is_direct(name):
     return name.split(":")[-1].startswith(DIRECT)
 
 
-def main(argv=None):
+def main(argv=None):  # noqa: C901 - one flag per factorization option
     global _PROB
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

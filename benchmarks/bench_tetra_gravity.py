@@ -29,8 +29,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from optloc.constraints.gravity import gravity_constraints
-from optloc.exceptions import NotLocalizableError
 from optloc.constraints.tetrahedral import tetrahedral_constraints
+from optloc.exceptions import NotLocalizableError
 from optloc.measurements import Measurements, MeasurementTable, simulate
 from optloc.network import Network
 from optloc.solvers.closed_form import solve_closed_form

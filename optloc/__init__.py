@@ -101,8 +101,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and IDEs
     from .localizability import LocalizabilityReport, check_localizability, generic_localizability
     from .measurements import Measurements, simulate
     from .methods import METHODS, Method
-    from .network import Network, SENSOR_KINDS
-    from .pipeline import Assembly, BUILDER_KINDS, Localization, build_system, check_problem, localize
+    from .network import SENSOR_KINDS, Network
+    from .pipeline import BUILDER_KINDS, Assembly, Localization, build_system, check_problem, localize
     from .solvers import Solution, localize_partial, solve_closed_form
     from .solvers.convex import formulate, solve_cvxpy
     from .solvers.formulation import Formulation

@@ -10,8 +10,6 @@ True
 
 from __future__ import annotations
 
-from typing import Union
-
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -22,8 +20,8 @@ Positions = ArrayLike
 #: An anchor set: a boolean mask of length ``n`` or anchor indices.
 AnchorSpec = ArrayLike
 #: Randomness: None (fresh entropy), an int seed or a ``numpy.random.Generator``.
-Seed = Union[int, np.random.Generator, None]
+Seed = int | np.random.Generator | None
 #: A node label as a problem file writes it.
-NodeLabel = Union[int, str]
+NodeLabel = int | str
 #: Node pairs, ``(e, 2)`` integer indices.
 Edges = ArrayLike

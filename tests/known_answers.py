@@ -9,7 +9,7 @@ meets at least one exact answer (``tests/test_methods_contract.py``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +42,7 @@ class KnownAnswer:
         return float(np.ptp(self.truth, axis=0).max())
 
 
-@lru_cache(maxsize=None)
+@cache
 def known_answer(name: str) -> KnownAnswer:
     """The known answer built from ``problems/<name>.json`` (cached: read-only values)."""
     prob = load_bundled(name)

@@ -40,7 +40,8 @@ def block_system(seed: int = 0, n_free: int = 12):
         w = rng.standard_normal((m, k - 1, r, 3))
         t = -np.einsum("mjrc,mjc->mr", w[:, :-1], d[:, :-1])  # last block must give t on d_last
         dl = d[:, -1]
-        w[:, -1] += np.einsum("mr,mc->mrc", t - np.einsum("mrc,mc->mr", w[:, -1], dl), dl) / (dl**2).sum(1)[:, None, None]
+        w[:, -1] += np.einsum("mr,mc->mrc", t - np.einsum("mrc,mc->mr", w[:, -1], dl), dl) / (dl**2).sum(1)[:, None,
+                                                                                                            None]
         blocks = np.concatenate([-w.sum(axis=1, keepdims=True), w], axis=1)
         batches.append(ConstraintBatch(nodes, blocks=blocks, source=f"test/{r}x3", owner=nodes[:, 0]))
     # scalar constraints on 5 nodes: w spans the null space of [p_j^T; 1] (sum w_j p_j = 0, sum w_j = 0)

@@ -147,7 +147,7 @@ def test_warnings_are_one_line(capsys, monkeypatch):
     real = optloc.solvers.closed_form.solve_closed_form
 
     def warn_then_solve(*args, **kwargs):
-        warnings.warn("step forced\n  past the bound", DivergenceWarning)
+        warnings.warn("step forced\n  past the bound", DivergenceWarning, stacklevel=2)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(optloc.solvers.closed_form, "solve_closed_form", warn_then_solve)

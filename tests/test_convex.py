@@ -6,9 +6,19 @@ import scipy.linalg as la
 import scipy.sparse as sp
 from numpy.testing import assert_allclose
 
-from optloc import (AnchoredSystem, ConstraintBatch, ConstraintSystem, InputError, NotLocalizableError, Problem, SolverError,
-                    build_system, displacement_constraints, load_problem, random_network, simulate,
-                    solve_closed_form)
+from optloc import (
+    AnchoredSystem,
+    ConstraintSystem,
+    InputError,
+    NotLocalizableError,
+    SolverError,
+    build_system,
+    displacement_constraints,
+    load_problem,
+    random_network,
+    simulate,
+    solve_closed_form,
+)
 from optloc.exceptions import ConvergenceError
 from optloc.generators import corrupt_constraints
 from optloc.solvers.convex import SOLVERS, formulate, solve_cvxpy

@@ -6,8 +6,14 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from optloc import (DegenerateNeighbourhoodError, InputError, MeasurementError, Measurements, Network,
-                    NotLocalizableError)
+from optloc import (
+    DegenerateNeighbourhoodError,
+    InputError,
+    MeasurementError,
+    Measurements,
+    Network,
+    NotLocalizableError,
+)
 from optloc.constraints.gravity import gravity_alignment, gravity_constraints, xy_weights, z_weights
 from optloc.measurements import simulate
 from optloc.solvers.closed_form import solve_closed_form

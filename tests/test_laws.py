@@ -311,7 +311,7 @@ def test_primal_dual_converges_whenever_the_bound_holds(seed):
     from optloc.distributed.primal_dual import primal_dual
     sol = primal_dual(system.anchored(anchors, p3), epsilon=eps, max_iterations=40, tolerance=0.0,
                       callback=lambda it, x, m: traj.append(x[:, 0] + 1j * x[:, 1]))
-    x, g = np.zeros(h.shape[0], complex), None
+    x = np.zeros(h.shape[0], complex)
     ba = bmat @ p[:3]
     zeta = h @ x + ba
     for it in range(40):

@@ -141,7 +141,8 @@ def test_free_node_without_constraints_and_cut_off_component(dense_net):
                              [n + 1, n + 3, n + 5]], weights=[[1.0, -2, 1]] * 4, source="cut-off")
     big = ConstraintSystem(s.batches + [extra], n + 6, labels=list(range(n)) + ["iso", "c1", "c2", "c3", "c4", "c5"])
     for dense_limit in (10**6, 0):  # dense eigendecomposition and the pinned sparse path agree
-        rep = check_localizability(big.anchored(np.r_[dense_net.anchors, np.zeros(6, bool)]), tests=["rank"], dense_limit=dense_limit)
+        rep = check_localizability(big.anchored(np.r_[dense_net.anchors, np.zeros(6, bool)]), tests=["rank"],
+                                   dense_limit=dense_limit)
         assert not rep.localizable
         assert rep.unlocalizable_nodes == ["iso", "c1", "c2", "c3", "c4", "c5"]
         assert rep.freedom["iso"] == 3
@@ -188,7 +189,8 @@ def test_block_system_freedom_counts_coordinates():
 # --------------------------------------------------------------- report and input
 def test_report_text_and_json(dense_net):
     s = _system(dense_net)
-    rep = check_localizability(s.anchored(dense_net.anchor_indices[:3]), positions=dense_net.positions, network=dense_net)
+    rep = check_localizability(s.anchored(dense_net.anchor_indices[:3]), positions=dense_net.positions,
+                               network=dense_net)
     text = str(rep)
     assert text.startswith("not localizable by these constraints: rank R_f")
     assert "degree(s) of freedom" in text and "anchor_span: no" in text
@@ -231,5 +233,6 @@ def test_fig4_with_a_constraint_removed_is_not_localizable():
     # dropping f3's constraint (the only one on f3) leaves exactly f3 free
     batches = [b.select(np.flatnonzero((b.nodes != net.index("f3")).all(axis=1))) for b in s.batches]
     batches = [b for b in batches if b.m]  # (an empty batch does not validate: base.py reshape(0, -1))
-    rep = check_localizability(ConstraintSystem(batches, net.n, labels=net.labels).anchored(net.anchors), tests=["rank"])
+    rep = check_localizability(ConstraintSystem(batches, net.n, labels=net.labels).anchored(net.anchors),
+                               tests=["rank"])
     assert rep.unlocalizable_nodes == ["f3"] and rep.nullity == 3

@@ -96,7 +96,8 @@ def test_fig4_plus_a5_is_localizable_but_not_infinitesimally_rigid():
     pos = np.vstack([net.positions, [10.0, 10, 10]])
     anchors = np.r_[net.anchors, True]
     edges = np.r_[net.edges, K4, [(0, a5), (1, a5)]]
-    rep = check_localizability(s5.anchored(anchors), positions=pos, tests=["rank", "rigidity"], triangles=anchor_triangles(edges, anchors))
+    rep = check_localizability(s5.anchored(anchors), positions=pos, tests=["rank", "rigidity"],
+                               triangles=anchor_triangles(edges, anchors))
     assert rep.localizable and rep.rank == rep.expected_rank == 9
     rig = rep.tests["rigidity"]
     assert rig.passed is False
@@ -108,7 +109,8 @@ def test_three_anchors_rigidity_fails_with_the_verdict():
     net, s = _fig4_system()
     anchors = np.array([False, True, True, True, False, False, False])  # a2, a3, a4 (all at z = 0)
     tri = anchor_triangles(K4, np.flatnonzero(anchors))
-    rep = check_localizability(s.anchored(anchors), positions=net.positions, tests=["rank", "rigidity", "anchor_span"], triangles=tri)
+    rep = check_localizability(s.anchored(anchors), positions=net.positions, tests=["rank", "rigidity", "anchor_span"],
+                               triangles=tri)
     assert not rep.localizable
     assert rep.tests["rigidity"].passed is False and rep.tests["anchor_span"].figures["affine_dimension"] == 2
 

@@ -79,6 +79,7 @@ def _exec_cells(name: str, monkeypatch) -> dict:
     return ns
 
 
+@pytest.mark.slow
 def test_compare_methods_in_process(monkeypatch, capsys):
     ns = _exec_cells("compare_methods.ipynb", monkeypatch)
     out = capsys.readouterr().out
@@ -166,6 +167,7 @@ def executed():
     return done
 
 
+@pytest.mark.slow
 def test_compare_methods_in_kernel(executed):
     summary, text = executed["compare_methods.ipynb"]
     assert all(d <= AGREE for d in summary["chen2022_fig2"].values())

@@ -6,12 +6,18 @@ import scipy.sparse as sp
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from optloc import (ConstraintSystem, IllConditionedWarning, NotLocalizableError, displacement_constraints,
-                    random_network, simulate)
+from optloc import (
+    ConstraintSystem,
+    IllConditionedWarning,
+    NotLocalizableError,
+    displacement_constraints,
+    random_network,
+    simulate,
+)
 from optloc.linalg import rf_nullspace
 from optloc.linalg._pivots import pivot_nullspace
-from optloc.solvers import solve_closed_form
 from optloc.linalg.tolerances import RANK_RTOL
+from optloc.solvers import solve_closed_form
 
 
 def _system(n_free, degree, min_degree, seed, sensors="mixed"):
@@ -36,6 +42,7 @@ def _agree(system, anchors, method=None, *, skip_borderline=False):
     return dense, sparse
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None)
 @given(st.integers(40, 250), st.sampled_from([(7, 4), (9, 5), (12, 8)]), st.integers(0, 10**6))
 def test_verdict_matches_dense(n_free, degrees, seed):
@@ -43,6 +50,7 @@ def test_verdict_matches_dense(n_free, degrees, seed):
     _agree(system, net.anchors, skip_borderline=True)
 
 
+@pytest.mark.slow
 def test_spread_modes_are_found():
     # Mean degree 10 leaves null vectors that move most of the network with
     # small amplitudes; their pivots are not tiny (rounding of a long

@@ -7,8 +7,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from optloc import (ConstraintSystem, NotLocalizableError, displacement_constraints, random_network,
-                    simulate, solve_closed_form)
+from optloc import (
+    ConstraintSystem,
+    NotLocalizableError,
+    displacement_constraints,
+    random_network,
+    simulate,
+    solve_closed_form,
+)
 from optloc.network import SENSOR_KINDS
 
 
@@ -36,6 +42,7 @@ def test_exact_recovery_each_kind(kind):
     assert_allclose(sol.positions, net.positions, atol=1e-8 * scale)
 
 
+@pytest.mark.slow
 def test_combinations_mode_agrees():
     net = random_network(30, n_anchors=6, degree=18, sensors="mixed", seed=2)
     s1, sol1 = solve(net, "nullspace")

@@ -310,7 +310,7 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
         return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
     keep = np.arange(alive.size)
     pins, vectors = [], []
-    for rounds in range(1, MAX_ROUNDS + 1):
+    for rounds in range(1, MAX_ROUNDS + 1):  # noqa: B007 - the count is returned
         piv = pivot_nullspace(sub[keep][:, keep], rtol, norm1)
         pins.append(keep[piv["pins"]])
         vectors += [(keep[r], v) for r, v in piv["vectors"]]

@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import networkx as nx
-import numpy as np
 
 from .._utils.checks import as_seed_rng
 from ..constraints.displacement import displacement_constraints

@@ -34,7 +34,7 @@ import scipy.linalg as la
 from .._utils.checks import as_seed_rng
 from ..exceptions import InputError, OptlocWarning
 from ..linalg.tolerances import NODE_TOL, RANK_RTOL
-from ..system import AnchoredSystem, ConstraintSystem
+from ..system import AnchoredSystem
 
 __all__ = ["distributed_check", "DistributedCheck", "RESIDUAL_TOL"]
 

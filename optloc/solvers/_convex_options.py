@@ -58,7 +58,8 @@ def check_weights(weights, system: ConstraintSystem) -> np.ndarray | None:
         raise InputError(f"weights: expected one weight per constraint ({system.n_constraints}), got shape {w.shape}")
     bad = np.flatnonzero(~np.isfinite(w) | (w <= 0))
     if bad.size:
-        raise InputError(f"weights: expected finite positive values, got {float(w[bad[0]])!r} for constraint {int(bad[0])} "
+        raise InputError(f"weights: expected finite positive values, got {float(w[bad[0]])!r} for constraint "
+                         f"{int(bad[0])} "
                          "(drop a constraint instead of giving it weight 0)")
     return w
 
@@ -103,7 +104,8 @@ def bounds_constraints(bounds, lin, movable: np.ndarray) -> list:
     hi = _broadcast_nodes(bounds[1], "bounds upper", n)
     for name, arr in (("lower", lo), ("upper", hi)):
         if np.isnan(arr).any():
-            raise InputError(f"bounds {name}: NaN at node {int(np.argwhere(np.isnan(arr))[0][0])} (use +-inf for no bound)")
+            raise InputError(f"bounds {name}: NaN at node {int(np.argwhere(np.isnan(arr))[0][0])} "
+                             "(use +-inf for no bound)")
     crossed = np.argwhere(lo > hi)
     if crossed.size:
         i, c = crossed[0]
@@ -181,7 +183,8 @@ def range_constraints(range_limits, positions: cp.Expression) -> list:
     i, j = ij[:, 0].astype(np.int64), ij[:, 1].astype(np.int64)
     bad = np.flatnonzero((i == j) | (arr[:, 2] <= 0))
     if bad.size:
-        raise InputError(f"range_limits[{int(bad[0])}]: expected two distinct nodes and r > 0, got {arr[bad[0]].tolist()}")
+        raise InputError(f"range_limits[{int(bad[0])}]: expected two distinct nodes and r > 0, "
+                         f"got {arr[bad[0]].tolist()}")
     k = i.size
     d = sp.csr_matrix((np.r_[np.ones(k), -np.ones(k)], (np.r_[np.arange(k), np.arange(k)], np.r_[i, j])), shape=(k, n))
     return [cp.norm(d @ positions, 2, axis=1) <= arr[:, 2]]
