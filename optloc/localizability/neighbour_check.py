@@ -106,7 +106,7 @@ def distributed_check(anchored: AnchoredSystem, *, block_size: int = 16, degree:
 
     Examples
     --------
-    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc import ConstraintBatch, ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
     >>> d = distributed_check(ConstraintSystem([b], 4).anchored([0, 2]), seed=0)
     >>> d.decisions
