@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optloc import AnchoredSystem, Problem, build_system, load_problem
+from optloc import AnchoredSystem, ConstraintSystem, Network, Problem, build_system, load_problem
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
@@ -23,8 +23,14 @@ FIG2_LINKS = [[(3, 4), (3, 6), (5, 6), (4, 5)], [(3, 5), (4, 6)]]
 
 
 def load_bundled(name: str) -> Problem:
-    """A bundled problem file, ``problems/<name>.json``."""
-    return load_problem(PROBLEMS / f"{name}.json")
+    """A bundled problem file, ``problems/<name>.json`` (the suffix may be given)."""
+    return load_problem(PROBLEMS / (name if name.endswith(".json") else f"{name}.json"))
+
+
+def load_system(name: str) -> tuple[ConstraintSystem, Network]:
+    """The constraint system and the network of a bundled problem."""
+    prob = load_bundled(name)
+    return build_system(prob).system, prob.network
 
 
 @dataclass(frozen=True)

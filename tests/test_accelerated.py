@@ -1,28 +1,20 @@
 """Chebyshev semi-iteration, neighbour-only spectral bounds, and the base's message counting."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.linalg as la
+from known_answers import PROBLEMS, load_system
 
 from optloc.constraints import ConstraintBatch
 from optloc.distributed import IterativeMethod, NeighbourStructure
 from optloc.distributed.accelerated import modified_chebyshev, neighbour_spectral_bounds, solve_chebyshev
 from optloc.exceptions import ConvergenceError, InputError, NotLocalizableError
-from optloc.io import load_problem
-from optloc.pipeline import build_system
 from optloc.solvers import solve_closed_form
 from optloc.system import ConstraintSystem
 
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 BUNDLED = sorted(p.name for p in PROBLEMS.glob("*.json"))
 
-
-def _load(name):
-    prob = load_problem(PROBLEMS / name)
-    system = build_system(prob).system
-    return system, prob.network
 
 
 class BestStepGradient(IterativeMethod):
@@ -72,7 +64,7 @@ def test_modified_chebyshev_matches_stieltjes(seed):
 
 
 def test_spectral_bounds_bracket_the_spectrum():
-    system, net = _load("fang2020_fig5.json")
+    system, net = load_system("fang2020_fig5.json")
     ev = la.eigvalsh(system.partition(net.anchors).K_ff.toarray())
     est = neighbour_spectral_bounds(system.anchored(net.anchors), seed=1)
     assert ev[0] <= est.theta_min * (1 + 1e-9) and est.theta_max <= ev[-1] * (1 + 1e-9)
@@ -84,7 +76,7 @@ def test_spectral_bounds_bracket_the_spectrum():
 
 @pytest.mark.parametrize("name", BUNDLED)
 def test_chebyshev_matches_closed_form(name):
-    system, net = _load(name)
+    system, net = load_system(name)
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     sol = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-12)
     assert sol.status == "optimal"
@@ -94,7 +86,7 @@ def test_chebyshev_matches_closed_form(name):
 
 
 def test_ten_times_fewer_rounds_than_best_step_gradient():
-    system, net = _load("random_mixed_100.json")
+    system, net = load_system("random_mixed_100.json")
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
     cheb = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-9)
     grad = BestStepGradient(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-9,
@@ -105,7 +97,7 @@ def test_ten_times_fewer_rounds_than_best_step_gradient():
 
 
 def test_upper_bound_below_lambda_max_is_reported_not_silent():
-    system, net = _load("fang2020_fig5.json")
+    system, net = load_system("fang2020_fig5.json")
     lam_max = la.eigvalsh(system.partition(net.anchors).K_ff.toarray())[-1]
     with pytest.raises(ConvergenceError, match="chebyshev: diverged at iteration"):
         solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(0.01, 0.3 * lam_max), adaptive=False)
@@ -116,7 +108,7 @@ def test_upper_bound_below_lambda_max_is_reported_not_silent():
 
 
 def test_bad_bounds_and_unlocalizable():
-    system, net = _load("fang2020_fig4.json")
+    system, net = load_system("fang2020_fig4.json")
     with pytest.raises(InputError, match="bounds: expected 0 < a < b"):
         solve_chebyshev(system.anchored(net.anchors, net.positions), bounds=(2.0, 1.0))
     b = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])

@@ -1,9 +1,9 @@
 """Neighbour-only ADMM: agreement with the closed form, block constraints, counting, errors."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 
 from optloc.constraints import ConstraintBatch
 from optloc.distributed import NeighbourStructure
@@ -15,7 +15,6 @@ from optloc.pipeline import build_system
 from optloc.solvers import solve_closed_form
 from optloc.system import ConstraintSystem
 
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 # random_mixed_100 needs ~2e3 iterations of 4e4 copies: benchmarks/bench_distributed.py covers it
 BUNDLED = sorted(p.name for p in PROBLEMS.glob("*.json") if p.name != "random_mixed_100.json")
 

@@ -4,10 +4,10 @@ import os
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from known_answers import PROBLEMS, load_system
 
 from optloc.distributed.admm import solve_admm
 from optloc.distributed.engine import (
@@ -18,17 +18,9 @@ from optloc.distributed.engine import (
     solve_partitioned,
 )
 from optloc.exceptions import InputError
-from optloc.io import load_problem
-from optloc.pipeline import build_system
 
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 REPO = PROBLEMS.parent
 
-
-def _load(name):
-    prob = load_problem(PROBLEMS / name)
-    system = build_system(prob).system
-    return system, prob.network
 
 
 def _cut(system, anchors, labels):
@@ -43,7 +35,7 @@ def _cut(system, anchors, labels):
 def test_partitioned_admm_reproduces_admm(name, n_parts):
     if not (PROBLEMS / name).exists():
         pytest.skip(f"{name} not bundled yet")
-    system, net = _load(name)
+    system, net = load_system(name)
     ref = solve_admm(system.anchored(net.anchors, net.positions), tolerance=1e-9)
     sol = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=n_parts, tolerance=1e-9)
     assert sol.status == "optimal" and sol.iterations == ref.iterations
@@ -52,7 +44,7 @@ def test_partitioned_admm_reproduces_admm(name, n_parts):
 
 
 def test_partitioned_gradient_is_the_gradient_law():
-    system, net = _load("fang2020_fig5.json")
+    system, net = load_system("fang2020_fig5.json")
     part = system.partition(net.anchors)
     pa = net.positions[net.anchors]
     step = 1.0 / abs(part.K_ff).sum(axis=1).max()
@@ -71,7 +63,7 @@ def test_partition_is_balanced_with_few_cuts(metis, monkeypatch):
         pytest.importorskip("pymetis")
     else:
         monkeypatch.setitem(sys.modules, "pymetis", None)  # force the networkx fallback
-    system, net = _load("random_mixed_100.json")
+    system, net = load_system("random_mixed_100.json")
     labels = partition_nodes(system.anchored(net.anchors), 4, seed=0)
     sizes = np.bincount(labels[labels >= 0])
     assert labels[net.anchors].tolist() == [-1] * int(net.anchors.sum())
@@ -83,7 +75,7 @@ def test_partition_is_balanced_with_few_cuts(metis, monkeypatch):
 
 
 def test_restart_after_rank_failure_reaches_same_answer(tmp_path, monkeypatch):
-    system, net = _load("chen2022_fig2.json")
+    system, net = load_system("chen2022_fig2.json")
     clean = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9)
     with monkeypatch.context() as m, pytest.raises(RankFailure, match="partition 1 failed at round 157"):
         m.setattr(InProcessTransport, "_fail_at", (1, 157))  # the transport's test hook
@@ -99,7 +91,7 @@ def test_restart_after_rank_failure_reaches_same_answer(tmp_path, monkeypatch):
 
 
 def test_bad_engine_settings(tmp_path):
-    system, net = _load("fang2020_fig4.json")
+    system, net = load_system("fang2020_fig4.json")
     with pytest.raises(InputError, match="method: expected one of"):
         solve_partitioned(system.anchored(net.anchors, net.positions), method="sgd")
     with pytest.raises(InputError, match="n_parts: expected 1..3"):
@@ -130,7 +122,7 @@ def _mpiexec(args, n=2):
 @pytest.mark.skipif(_mpi_missing() is not None, reason=str(_mpi_missing()))
 def test_mpiexec_two_ranks_match_in_process_and_resume(tmp_path):
     name = PROBLEMS / "chen2022_fig2.json"
-    system, net = _load(name.name)
+    system, net = load_system(name.name)
     local = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, tolerance=1e-9)
     out = tmp_path / "mpi.npz"
     run = _mpiexec([str(name), "--tolerance", "1e-9", "--out", str(out)])

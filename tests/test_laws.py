@@ -1,12 +1,12 @@
 """Gradient laws, their schedule checks and the papers' slips (chen2022 Lemma 5 / Theorem 6, wu)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from known_answers import FIG2_LINKS, PROBLEMS
 
 from optloc import Problem, build_system, load_problem, random_network, solve_closed_form
 from optloc.constraints import ConstraintBatch
@@ -16,9 +16,7 @@ from optloc.distributed.spectral import SpectralBounds, spectral_bounds
 from optloc.exceptions import ConvergenceError, IllConditionedWarning, InputError, NotLocalizableError, OptlocWarning
 from optloc.system import ConstraintSystem
 
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 FIG2_INITIAL = [[3.2, 3.3, -4.5], [1.4, -1.5, -2.1], [-1.8, 0.3, 7.9], [-1.1, -3.2, 3.9]]  # chen2022 section VI
-FIG2_LINKS = [[(3, 4), (3, 6), (5, 6), (4, 5)], [(3, 5), (4, 6)]]  # at 3iT, at (3i+2)T
 
 
 def _load(name):

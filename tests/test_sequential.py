@@ -1,17 +1,15 @@
 """Sequential localization (fang2020 Algorithm 4): exactness, order, modes, unreached nodes."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+from known_answers import PROBLEMS
 
 from optloc import Problem, build_system, load_problem, random_network, solve_closed_form
 from optloc.constraints import ConstraintBatch
 from optloc.distributed.sequential import sequential_localization
 from optloc.exceptions import InputError
 from optloc.system import ConstraintSystem
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,7 @@ from ..data_types import ArrayLike
 from ..exceptions import ConstraintError
 
 __all__ = ["ConstraintBatch", "LinearConstraint", "constraints_from_dicts", "ZERO_SUM_TOL", "csr_rows",
-           "csr_take", "csr_concatenate"]
+           "csr_take", "csr_concatenate", "csr_shared"]
 
 #: Relative tolerance on ``|sum_j W_j|`` against ``max_j |W_j|``.
 ZERO_SUM_TOL = 1e-8
@@ -85,20 +85,23 @@ class ConstraintBatch:
         Provenance, e.g. ``"relative_position/nullspace"``.
     owner : array_like of int, shape (m,), optional
         Node that built each constraint (-1: nobody, e.g. user-given).
-    records : tuple (records_ptr, records_idx) of numpy arrays, or list of m sequences of int, optional
+    records : tuple of numpy arrays, or list of m sequences of int, optional
         Provenance: the global measurement-record ids each constraint was
-        built from (module docstring), either as a tuple of two CSR numpy
-        arrays (``ptr`` of shape ``(m + 1,)``, each row's ids increasing) or
-        a list of one id list per constraint (sorted and deduplicated here).  None (default): unknown,
-        e.g. a batch built by hand.
+        built from (module docstring), as ``(ptr, idx)`` CSR arrays with one
+        row per constraint (``ptr`` of shape ``(m + 1,)``, each row's ids
+        increasing), as ``(ptr, idx, row)`` with rows shared (``row`` of
+        shape ``(m,)``), or as a list of one id list per constraint (sorted
+        and deduplicated here).  None (default): unknown, e.g. a batch built
+        by hand.
     user_index : array_like of int, shape (m,), optional
         Position of each constraint in the problem file's ``constraints``
         list; -1 (default) for constraints built from measurements.
 
     Attributes
     ----------
-    records_ptr, records_idx : numpy.ndarray or None
-        The CSR provenance arrays (int64), None when unknown.
+    records_ptr, records_idx, records_row : numpy.ndarray or None
+        The provenance (int64): shared CSR rows and each constraint's row
+        (module docstring); None when unknown.
     user_index : numpy.ndarray
         ``(m,)`` int64.
 
@@ -111,8 +114,11 @@ class ConstraintBatch:
     >>> b.residuals(p).tolist()
     [[0.0, 0.0, 0.0]]
     >>> b2 = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]], records=[[7, 3], [3]])
-    >>> b2.records_ptr.tolist(), b2.records_idx.tolist(), b2.records_of(0).tolist()
-    ([0, 2, 3], [3, 7, 3], [3, 7])
+    >>> b2.records_ptr.tolist(), b2.records_idx.tolist(), b2.records_row.tolist(), b2.records_of(0).tolist()
+    ([0, 2, 3], [3, 7, 3], [0, 1], [3, 7])
+    >>> shared = (np.array([0, 2]), np.array([1, 4]), np.array([0, 0]))  # both built from records 1 and 4
+    >>> ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]], records=shared).records_of(1).tolist()
+    [1, 4]
     """
 
     def __init__(self, nodes: ArrayLike, *, weights: ArrayLike | None = None, blocks: ArrayLike | None = None,
@@ -140,7 +146,7 @@ class ConstraintBatch:
                            else np.asarray(user_index, dtype=np.int64).reshape(-1))
         if self.user_index.shape != (m,):
             raise ConstraintError(f"{source}: user_index must have shape ({m},), got {self.user_index.shape}")
-        self.records_ptr, self.records_idx = _as_csr(records, m, source)
+        self.records_ptr, self.records_idx, self.records_row = _as_csr(records, m, source)
         if check:
             self.validate()
 
@@ -191,7 +197,22 @@ class ConstraintBatch:
         """
         if self.records_ptr is None:
             return np.empty(0, np.int64)
-        return self.records_idx[self.records_ptr[c] : self.records_ptr[c + 1]]
+        g = self.records_row[c]
+        return self.records_idx[self.records_ptr[g] : self.records_ptr[g + 1]]
+
+    def records_csr(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """One id list per constraint, ``(ptr, idx)`` with ``ptr`` of shape ``(m + 1,)`` (None when unknown).
+
+        Examples
+        --------
+        >>> shared = (np.array([0, 2]), np.array([1, 4]), np.array([0, 0]))
+        >>> b = ConstraintBatch([[0, 1], [1, 2]], weights=[[1.0, -1], [1, -1]], records=shared)
+        >>> [a.tolist() for a in b.records_csr()]
+        [[0, 2, 4], [1, 4, 1, 4]]
+        """
+        if self.records_ptr is None:
+            return None
+        return csr_take(self.records_ptr, self.records_idx, self.records_row)
 
     def __iter__(self):
         blocks = self.blocks
@@ -235,19 +256,28 @@ class ConstraintBatch:
             )
 
         if self.records_ptr is not None:
-            ptr, idx = self.records_ptr, self.records_idx
-            if ptr[0] != 0 or ptr[-1] != idx.size or (np.diff(ptr) < 0).any():
-                raise ConstraintError(f"{self.source}: records_ptr must start at 0, not decrease and end at "
-                                      f"len(records_idx) = {idx.size}")
-            if idx.size and idx.min() < 0:
-                raise ConstraintError(f"{self._where(_row_of(ptr, np.argmax(idx < 0)))}: negative record id")
-            same_row = np.ones(idx.size, bool)
-            starts = ptr[1:-1]
-            same_row[starts[starts < idx.size]] = False  # a row's first entry may be below the previous row's last
-            bad = np.flatnonzero(same_row[1:] & (np.diff(idx) <= 0))
-            if bad.size:
-                raise ConstraintError(f"{self._where(_row_of(ptr, bad[0] + 1))}: record ids must increase "
-                                      f"within a constraint")
+            self._validate_records()
+
+    def _validate_records(self) -> None:
+        ptr, idx, row = self.records_ptr, self.records_idx, self.records_row
+        if ptr[0] != 0 or ptr[-1] != idx.size or (np.diff(ptr) < 0).any():
+            raise ConstraintError(f"{self.source}: records_ptr must start at 0, not decrease and end at "
+                                  f"len(records_idx) = {idx.size}")
+        bad = np.flatnonzero((row < 0) | (row >= ptr.size - 1))
+        if bad.size:
+            raise ConstraintError(f"{self._where(bad[0])}: records_row {int(row[bad[0]])} out of range "
+                                  f"0..{ptr.size - 2}")
+        who = np.zeros(ptr.size - 1, np.int64)  # a constraint of each row, for messages
+        who[row[::-1]] = np.arange(row.size - 1, -1, -1)
+        if idx.size and idx.min() < 0:
+            raise ConstraintError(f"{self._where(who[_row_of(ptr, np.argmax(idx < 0))])}: negative record id")
+        same_row = np.ones(idx.size, bool)
+        starts = ptr[1:-1]
+        same_row[starts[starts < idx.size]] = False  # a row's first entry may be below the previous row's last
+        bad = np.flatnonzero(same_row[1:] & (np.diff(idx) <= 0))
+        if bad.size:
+            raise ConstraintError(f"{self._where(who[_row_of(ptr, bad[0] + 1)])}: record ids must increase "
+                                  f"within a constraint")
 
     def _where(self, c: int) -> str:
         return f"constraint {int(c)} of {self.source!r} on nodes {self.nodes[c].tolist()}"
@@ -274,7 +304,8 @@ class ConstraintBatch:
         if rows.dtype == bool:
             rows = np.flatnonzero(rows)
         rows = rows.astype(np.int64, copy=False).reshape(-1)
-        records = None if self.records_ptr is None else csr_take(self.records_ptr, self.records_idx, rows)
+        records = None if self.records_ptr is None else csr_shared(self.records_ptr, self.records_idx,
+                                                                   self.records_row[rows])
         common = dict(source=self.source, owner=self.owner[rows], check=False, records=records,
                       user_index=self.user_index[rows])
         if self.is_scalar:
@@ -294,8 +325,8 @@ class ConstraintBatch:
         >>> a = ConstraintBatch([[0, 1]], weights=[[1.0, -1]], records=[[0]])
         >>> b = ConstraintBatch([[1, 2]], weights=[[1.0, -1]], records=[[1, 2]])
         >>> (m,) = ConstraintBatch.concatenate([a, b])
-        >>> m.m, m.records_ptr.tolist(), m.records_idx.tolist()
-        (2, [0, 1, 3], [0, 1, 2])
+        >>> m.m, m.records_ptr.tolist(), m.records_idx.tolist(), m.records_row.tolist()
+        (2, [0, 1, 3], [0, 1, 2], [0, 1])
         """
         groups: dict = {}
         for b in batches:
@@ -306,7 +337,7 @@ class ConstraintBatch:
             nodes = np.concatenate([b.nodes for b in bs])
             common = dict(source=source, owner=np.concatenate([b.owner for b in bs]), check=False,
                           user_index=np.concatenate([b.user_index for b in bs]),
-                          records=csr_concatenate([(b.records_ptr, b.records_idx) for b in bs]) if known else None)
+                          records=_stack_shared(bs) if known else None)
             if scalar:
                 out.append(cls(nodes, weights=np.concatenate([b.weights for b in bs]), **common))
             else:
@@ -370,10 +401,18 @@ def _row_of(ptr: np.ndarray, pos: int) -> int:
     return int(np.searchsorted(ptr, pos, side="right") - 1)
 
 
-def _as_csr(records, m: int, source: str) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """``(ptr, idx)`` int64 arrays from the ``records`` argument of :class:`ConstraintBatch`."""
+def _as_csr(records, m: int, source: str) -> tuple:
+    """``(ptr, idx, row)`` int64 arrays from the ``records`` argument of :class:`ConstraintBatch`."""
     if records is None:
-        return None, None
+        return None, None, None
+    if isinstance(records, tuple) and len(records) == 3 and isinstance(records[0], np.ndarray):
+        ptr = np.asarray(records[0], dtype=np.int64)
+        idx = np.asarray(records[1], dtype=np.int64).reshape(-1)
+        row = np.asarray(records[2], dtype=np.int64).reshape(-1)
+        if row.shape != (m,) or ptr.ndim != 1 or ptr.size < 1 or ptr[0] != 0 or ptr[-1] != idx.size:
+            raise ConstraintError(f"{source}: records (ptr, idx, row) need row of shape ({m},) and ptr starting "
+                                  f"at 0 and ending at len(idx) = {idx.size}")
+        return ptr, idx, row
     if isinstance(records, tuple) and len(records) == 2 and isinstance(records[0], np.ndarray):
         ptr = np.asarray(records[0], dtype=np.int64)
         idx = np.asarray(records[1], dtype=np.int64).reshape(-1)
@@ -388,7 +427,43 @@ def _as_csr(records, m: int, source: str) -> tuple[np.ndarray | None, np.ndarray
     if ptr.shape != (m + 1,) or ptr[0] != 0 or ptr[-1] != idx.size:
         raise ConstraintError(f"{source}: records_ptr must have shape ({m + 1},), start at 0 and end at "
                               f"len(records_idx) = {idx.size}")
-    return ptr, idx
+    return ptr, idx, np.arange(m, dtype=np.int64)
+
+
+def _stack_shared(batches: Sequence[ConstraintBatch]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The shared-row provenance of ``batches`` one after the other."""
+    ptr, idx = csr_concatenate([(b.records_ptr, b.records_idx) for b in batches])
+    shift = np.cumsum([0] + [b.records_ptr.size - 1 for b in batches[:-1]])
+    row = np.concatenate([b.records_row + s for b, s in zip(batches, shift)]) if batches else np.empty(0, np.int64)
+    return ptr, idx, row.astype(np.int64)
+
+
+def csr_shared(ptr: np.ndarray, idx: np.ndarray, row: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shared-row provenance ``(ptr, idx, row)`` that keeps only the CSR rows ``row`` uses.
+
+    Parameters
+    ----------
+    ptr, idx : numpy.ndarray
+        CSR id lists.
+    row : array_like of int
+        The list of each constraint.
+
+    Returns
+    -------
+    tuple
+        ``(ptr, idx, row)`` for :class:`ConstraintBatch` (``records=``): the
+        used lists, in increasing order of their old index, and ``row``
+        renumbered.
+
+    Examples
+    --------
+    >>> p, i, r = csr_shared(np.array([0, 1, 3, 4]), np.array([5, 6, 7, 8]), [2, 2, 0])
+    >>> p.tolist(), i.tolist(), r.tolist()
+    ([0, 1, 2], [5, 8], [1, 1, 0])
+    """
+    used, inv = np.unique(np.asarray(row, dtype=np.int64).reshape(-1), return_inverse=True)
+    p, i = csr_take(ptr, idx, used)
+    return p, i, inv.reshape(-1).astype(np.int64)
 
 
 def csr_rows(ids: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
