@@ -76,7 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("file", help="problem file (JSON, format optloc-problem)")
     c.add_argument("--json", action="store_true", help="print a JSON document instead of text")
     c.add_argument("--mode", choices=["nullspace", "combinations"], default="nullspace")
-    c.add_argument("--tolerance", type=float, help="relative eigenvalue tolerance of the rank decision")
+    c.add_argument("--rank-tolerance", "--tolerance", dest="rank_tolerance", type=float,
+                   help="relative eigenvalue tolerance of the rank decision (default 1e-12)")
     c.add_argument("--node-tolerance", type=float, help="null-space norm above which a node is unlocalizable")
     return p
 
@@ -86,7 +87,7 @@ def _check(args) -> int:
     from .pipeline import check_problem
 
     report = check_problem(args.file, displacement={"mode": args.mode},
-                           rank_tolerance=RANK_RTOL if args.tolerance is None else args.tolerance,
+                           rank_tolerance=RANK_RTOL if args.rank_tolerance is None else args.rank_tolerance,
                            node_tolerance=NODE_TOL if args.node_tolerance is None else args.node_tolerance)
     print(json.dumps(report.to_dict()) if args.json else report)
     return 0 if report.localizable else 1

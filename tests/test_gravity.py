@@ -5,6 +5,7 @@ import pytest
 import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from known_answers import load_bundled
 
 from optloc import (
     DegenerateNeighbourhoodError,
@@ -256,11 +257,10 @@ def test_bad_gravity_records_and_options():
 
 
 def test_bundled_gravity_problem():
-    from pathlib import Path
 
-    from optloc import load_problem, localize
+    from optloc import localize
 
-    prob = load_problem(Path(__file__).resolve().parent.parent / "problems" / "wu_gravity_20.json")
+    prob = load_bundled("wu_gravity_20")
     assert prob.network.directed and prob.network.knows_gravity.sum() == 20
     loc = localize(prob)
     assert {b.source for b in loc.system.batches} >= {"gravity_xy", "gravity_z"}
