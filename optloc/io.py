@@ -95,7 +95,7 @@ def _node_ids(value, where: str, width: int, expected: str, index: Mapping, repr
             _fail(where, f"unknown node id {v!r}")
 
 
-def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
+def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # noqa: C901 - split by issue 14
     """Build a :class:`Problem` from the parsed JSON object.
 
     Raises

@@ -463,6 +463,11 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
     _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
     if (counts > 1).any():
         fail(int(first[np.argmax(counts > 1)]), "duplicate measurement (give one record per pair)")
+    _check_values(t, fail)
+
+
+def _check_values(t: MeasurementTable, fail) -> None:
+    """Value ranges per kind (and unit bearings)."""
     if t.kind in VECTOR_KINDS or t.kind == "gravity":
         norms = np.linalg.norm(t.value, axis=1)
         bad = np.flatnonzero(norms <= 0)

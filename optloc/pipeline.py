@@ -155,7 +155,8 @@ def build_system(problem: Problem, *, kinds: Sequence[str] | None = None, displa
     if have and "gravity" in kinds and "gravity" in meas.tables:
         batches += gravity_constraints(meas, **opts["gravity"])
     batches = [b for b in batches if b.m]  # an empty batch does not pass ConstraintSystem's validation
-    return Assembly(net, meas, disp, ConstraintSystem(batches, net.n, labels=net.labels))
+    n_records = meas.n_records if meas is not None else None
+    return Assembly(net, meas, disp, ConstraintSystem(batches, net.n, labels=net.labels, n_records=n_records))
 
 
 def localize(problem: Problem, *, kinds: Sequence[str] | None = None, displacement: Mapping | None = None,

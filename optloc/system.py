@@ -27,8 +27,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._utils.checks import anchor_block, anchor_mask
-from .constraints.base import ConstraintBatch, csr_concatenate, csr_take
-from .data_types import ArrayLike
+from .constraints.base import ConstraintBatch, csr_concatenate, csr_shared, csr_take
+from .data_types import AnchorSpec, ArrayLike, Positions
 from .exceptions import InputError
 
 __all__ = ["ConstraintSystem", "Partition", "AnchoredSystem"]
@@ -221,13 +221,30 @@ class ConstraintSystem:
         [[1, 0, 1], [0, 1, 0]]
         """
         if "constraint_records" not in self._cache:
-            ptr, idx = csr_concatenate([(b.records_ptr, b.records_idx) if b.has_records
-                                        else (np.zeros(b.m + 1, np.int64), np.empty(0, np.int64))
-                                        for b in self.batches])
+            gptr, gidx, cgroup = self._record_groups()
+            ptr, idx = csr_take(gptr, gidx, cgroup)
             m = sp.csr_matrix((np.ones(idx.size, bool), idx, ptr), shape=(self.n_constraints, self.n_records))
             m.has_sorted_indices = True  # batches keep each row's ids increasing
             self._cache["constraint_records"] = m
         return self._cache["constraint_records"]
+
+    def _record_groups(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The batches' shared record lists stacked, and each constraint's list (unknown: an empty one)."""
+        if "record_groups" not in self._cache:
+            parts, rows, shift = [], [], 0
+            for b in self.batches:
+                if b.has_records:
+                    parts.append((b.records_ptr, b.records_idx))
+                    rows.append(b.records_row + shift)
+                    shift += b.records_ptr.size - 1
+                else:
+                    parts.append((np.zeros(b.m + 1, np.int64), np.empty(0, np.int64)))
+                    rows.append(np.arange(shift, shift + b.m))
+                    shift += b.m
+            gptr, gidx = csr_concatenate(parts)
+            cgroup = np.concatenate(rows).astype(np.int64) if rows else np.empty(0, np.int64)
+            self._cache["record_groups"] = (gptr, gidx, cgroup)
+        return self._cache["record_groups"]
 
     def records_of_constraints(self, idx: ArrayLike) -> np.ndarray:
         """Global record ids (increasing, each once) that built any of the constraints ``idx``.
@@ -240,8 +257,8 @@ class ConstraintSystem:
         >>> ConstraintSystem([b], 3).records_of_constraints([0, 1]).tolist()
         [0, 1, 2]
         """
-        m = self.constraint_records
-        _, ids = csr_take(m.indptr.astype(np.int64), m.indices.astype(np.int64), idx)
+        gptr, gidx, cgroup = self._record_groups()
+        _, ids = csr_take(gptr, gidx, np.unique(cgroup[np.asarray(idx, dtype=np.int64)]))
         return np.unique(ids)
 
     def records_of_rows(self, rows: ArrayLike) -> np.ndarray:
@@ -274,7 +291,8 @@ class ConstraintSystem:
         return sum(b.m * b.r for b in self.batches)
 
     def __repr__(self) -> str:
-        return f"ConstraintSystem(n={self.n}, constraints={self.n_constraints}, rows={self.n_rows}, scalar={self.is_scalar})"
+        return (f"ConstraintSystem(n={self.n}, constraints={self.n_constraints}, rows={self.n_rows}, "
+                f"scalar={self.is_scalar})")
 
     # ------------------------------------------------------------ assembly
     @property
@@ -299,7 +317,7 @@ class ConstraintSystem:
             for b in self.batches:
                 if b.is_scalar:
                     continue
-                m, k, r = b.m, b.k, b.r
+                m, r = b.m, b.r
                 rr = off + np.arange(m)[:, None, None, None] * r + np.arange(r)[None, None, :, None]
                 cc = 3 * b.nodes[:, :, None, None] + np.arange(3)[None, None, None, :]
                 rows.append(np.broadcast_to(rr, b.blocks.shape).ravel())
@@ -337,7 +355,7 @@ class ConstraintSystem:
             self._cache["M"] = m
         return self._cache["M"]
 
-    def anchored(self, anchors, positions=None) -> AnchoredSystem:
+    def anchored(self, anchors: AnchorSpec, positions: Positions | None = None) -> AnchoredSystem:
         """This system with its anchors (and their positions): what solvers and checks take.
 
         Parameters
@@ -358,7 +376,7 @@ class ConstraintSystem:
         """
         return AnchoredSystem(self, anchors, positions)
 
-    def partition(self, anchors) -> Partition:
+    def partition(self, anchors: AnchorSpec) -> Partition:
         """Split by an anchor set (boolean mask or indices).
 
         Examples
@@ -496,7 +514,7 @@ class AnchoredSystem:
             raise InputError(f"{what}: the anchor positions are needed (give them to ConstraintSystem.anchored)")
         return self.anchor_positions
 
-    def full_positions(self, free_positions=None) -> np.ndarray:
+    def full_positions(self, free_positions: ArrayLike | None = None) -> np.ndarray:
         """``(n, 3)`` positions: anchors at their positions, free nodes from ``free_positions`` (or NaN)."""
         out = np.full((self.n, 3), np.nan)
         if self.anchor_positions is not None:
@@ -505,7 +523,7 @@ class AnchoredSystem:
             out[self.free] = np.asarray(free_positions, float).reshape(self.n_free, 3)
         return out
 
-    def with_positions(self, positions) -> AnchoredSystem:
+    def with_positions(self, positions: Positions | None) -> AnchoredSystem:
         """The same system and anchors with other anchor positions."""
         return AnchoredSystem(self.system, self.anchors, positions)
 
@@ -518,12 +536,25 @@ def _union_provenance(batches: list, keys: list, inv: np.ndarray, n_groups: int)
     its own ``user_index`` or else the group's largest.
     """
     sizes = [b.m for b in batches]
-    ptr, idx = csr_concatenate([(b.records_ptr, b.records_idx) if b.has_records
-                                else (np.zeros(b.m + 1, np.int64), np.empty(0, np.int64)) for b in batches])
+    known = [b for b in batches if b.has_records]
+    # (copy group x record list) incidence times (record list x record) incidence: the union per group,
+    # without expanding the shared lists to one per constraint
+    ptr, idx = csr_concatenate([(b.records_ptr, b.records_idx) for b in known])
+    shift = np.cumsum([0] + [b.records_ptr.size - 1 for b in known])
+    starts = np.cumsum([0] + sizes)
+    pair_g, pair_l = [], []
+    for bi, b in enumerate(batches):
+        if b.has_records:
+            pair_g.append(inv[starts[bi] : starts[bi + 1]])
+            pair_l.append(b.records_row + shift[known.index(b)])
+    n_lists = ptr.size - 1
     width = int(idx.max()) + 1 if idx.size else 0
-    union = sp.csr_matrix((np.ones(idx.size, np.int32), (np.repeat(inv, np.diff(ptr)), idx)),
-                          shape=(n_groups, width))
-    union.sum_duplicates()  # also sorts each row's ids
+    g_to_l = sp.csr_matrix((np.ones(sum(a.size for a in pair_g), np.int32),
+                            (np.concatenate(pair_g or [np.empty(0, np.int64)]),
+                             np.concatenate(pair_l or [np.empty(0, np.int64)]))), shape=(n_groups, n_lists))
+    lists = sp.csr_matrix((np.ones(idx.size, np.int32), idx, ptr), shape=(n_lists, width))
+    union = (g_to_l @ lists).tocsr()
+    union.sort_indices()
     uptr, uidx = union.indptr.astype(np.int64), union.indices.astype(np.int64)
     user = np.concatenate([b.user_index for b in batches])
     group_user = np.full(n_groups, -1, np.int64)
@@ -532,7 +563,7 @@ def _union_provenance(batches: list, keys: list, inv: np.ndarray, n_groups: int)
     for key, b, m in zip(keys, batches, sizes):
         g = inv[start : start + m]
         mine = user[start : start + m]
-        out[key] = (csr_take(uptr, uidx, g) if b.has_records else None, np.where(mine >= 0, mine, group_user[g]))
+        out[key] = (csr_shared(uptr, uidx, g) if b.has_records else None, np.where(mine >= 0, mine, group_user[g]))
         start += m
     return out
 

@@ -23,7 +23,7 @@ from optloc.constraints import (
 from optloc.constraints.displacement import _adjacency_sets, _cliques
 from optloc.constraints.ratios import ratio_matrix
 from optloc.constraints.ratios_batch import LocalFacts, ratio_matrices
-from optloc.exceptions import ConstraintError
+from optloc.exceptions import ConstraintError, InputError
 from optloc.generators import random_network
 from optloc.io import Problem, load_problem, save_problem
 from optloc.measurements import Measurements, simulate
@@ -156,6 +156,17 @@ def test_every_built_constraint_has_records_random_mixed(seed):
         assert (np.diff(b.records_ptr) > 0).all()
         assert (b.user_index == -1).all()
         b.validate(meas.network.n)
+
+
+def test_constraints_of_one_null_space_share_one_record_list():
+    meas = mixed_meas(4)
+    for b in displacement_constraints(meas).batches:
+        if b.source == "relative_position/nullspace":  # one list per node
+            assert b.records_ptr.size - 1 == np.unique(b.owner).size
+        assert_array_equal(np.unique(b.records_row), np.arange(b.records_ptr.size - 1))  # no unused list
+        ptr, idx = b.records_csr()
+        for c in range(b.m):
+            assert_array_equal(idx[ptr[c] : ptr[c + 1]], b.records_of(c))
 
 
 def test_records_name_the_right_measurements():
@@ -306,6 +317,13 @@ def test_ids_survive_to_records_from_records(tmp_path):
     r1 = [(b.source, b.records_ptr.tolist(), b.records_idx.tolist()) for b in displacement_constraints(meas).batches]
     r2 = [(b.source, b.records_ptr.tolist(), b.records_idx.tolist()) for b in displacement_constraints(again).batches]
     assert r1 == r2
+    # with_values is the same edit without the round trip
+    rng = np.random.default_rng(3)
+    recs = meas.to_records()
+    for q in sample_ids(meas, 1).tolist():
+        changed = perturbed(recs, q, rng)
+        assert meas.with_values([q], [changed[q]["value"]]).to_records() == \
+            Measurements.from_records(net, changed).to_records()
     # through a problem file
     path = tmp_path / "p.json"
     save_problem(Problem(net, meas), path)
@@ -397,3 +415,21 @@ def test_dedupe_keeps_every_record_on_a_real_build():
     kept = table(sys_.batches)
     for (key, _), (_, rec) in table(res.batches).items():
         assert any(rec <= r for (k2, _), (_, r) in kept.items() if set(k2[1]) == set(key[1]))
+
+
+def test_system_with_unknown_and_shared_provenance():
+    shared = ConstraintBatch([[0, 1], [1, 2], [2, 3]], weights=[[1.0, -1], [1, -1], [1, -1]], source="s",
+                             records=(np.array([0, 2, 3]), np.array([4, 6, 1]), np.array([1, 0, 1])))
+    unknown = ConstraintBatch([[0, 2], [0, 1]], weights=[[1.0, -1], [3, -3]], source="u")  # (0, 1) again
+    sys_ = ConstraintSystem([shared, unknown], 4, n_records=8)
+    assert sys_.n_duplicates == 1
+    assert sys_.constraint_records.shape == (4, 8)
+    known = sys_.provenance_known
+    rec = sys_.constraint_records.toarray()
+    for c in range(sys_.n_constraints):
+        assert_array_equal(np.flatnonzero(rec[c]), sys_.records_of_constraints([c]))
+    assert sorted(known.tolist()) == [False, True, True, True]
+    assert not rec[~known].any()
+    assert sys_.records_of_constraints(np.arange(4)).tolist() == [1, 4, 6]
+    with pytest.raises(InputError):
+        ConstraintSystem([shared], 4, n_records=3)  # record 6 needs at least 7

@@ -10,13 +10,21 @@ Provenance.  Each constraint of a batch may carry the global ids of the
 measurement records it was built from (see
 :meth:`optloc.measurements.Measurements.record_ids`) and, for a constraint
 given in a problem file, its position in that file's ``constraints`` list
-(``user_index``).  The records are stored CSR-style, ``records_ptr`` of
-shape ``(m + 1,)`` and ``records_idx`` (int64): constraint ``c`` was built
-from ``records_idx[records_ptr[c]:records_ptr[c + 1]]`` (increasing, no
-repeats).  Two flat arrays rather than a ``scipy.sparse`` matrix because a
-batch does not know how many records its measurements have (a matrix needs
-that width), because ``select`` and ``concatenate`` are then plain numpy
-gathers, and because the ids stay exact int64 (no float data array).
+(``user_index``).  The records are stored as CSR rows that constraints
+share: ``records_ptr`` ``(g + 1,)`` and ``records_idx`` (int64) hold ``g``
+id lists (each increasing, no repeats) and ``records_row`` ``(m,)`` says
+which list is each constraint's, so constraint ``c`` was built from
+``records_idx[records_ptr[records_row[c]] : records_ptr[records_row[c] + 1]]``
+(:meth:`ConstraintBatch.records_of`).  Shared rows because the constraints
+of one null space come from the same records (a Case 1 node's ``d - 3``
+constraints, a Case 2.2 set's ``s - 4``): on a mixed network of 5,000
+nodes (57,000 displacement constraints) this stores 1.1 million ids (9 MB)
+instead of 3.1 million (25 MB) with one list per constraint.  Flat numpy
+arrays rather than a ``scipy.sparse`` matrix because a batch does not know
+how many records its measurements have (a matrix needs that width),
+because ``select`` and ``concatenate`` are then plain numpy gathers, and
+because the ids stay exact int64 (no data array).
+:meth:`ConstraintBatch.records_csr` gives one list per constraint, and
 :class:`~optloc.system.ConstraintSystem` stacks them into a sparse
 ``(n_constraints, n_records)`` matrix once the width is known.
 """

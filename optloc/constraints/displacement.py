@@ -58,7 +58,7 @@ from ..exceptions import InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import PAIR_KINDS, VECTOR_KINDS, Measurements
 from .algorithm3 import algorithm3, coplanar_constraint
-from .base import ConstraintBatch, csr_take
+from .base import ConstraintBatch, csr_shared
 from .ratios import ratio_matrix
 from .ratios_batch import LocalFacts, embed_batch, ratio_matrices
 
@@ -168,7 +168,7 @@ def displacement_constraints(
             built = sum(len(v) for v in rows.values()) - n_before
             if i not in out.routes:
                 out.routes[i] = "case 2.2" if built else f"none: {reason}"
-    for (src, k), items in rows.items():
+    for (src, _), items in rows.items():
         nodes = np.array([t[0] for t in items])
         weights = np.array([t[1] for t in items])
         owner = np.array([t[2] for t in items])
@@ -238,11 +238,12 @@ def _case1(meas: Measurements, nodes: np.ndarray, mode: str, tol: float, coplana
             w = np.concatenate([-mu.sum(axis=1, keepdims=True), mu], axis=1)
             all_nodes = np.concatenate([owner[node_rows][:, None], nb], axis=1)
             src = "relative_position/" + ("nullspace" if mode == "nullspace" else f"combination{size}")
-            # the records that formed each matrix: rows_at gives a node's rows increasing, subsets are increasing
-            rec = np.sort(first_id + rows[node_rows[:, None], idx[sub_rows]], axis=1)
+            # the records that formed each matrix (one list per matrix, shared by its null vectors)
+            mat, row = np.unique(which, return_inverse=True)
+            rec = np.sort(first_id + rows[(mat // len(subs))[:, None], idx[mat % len(subs)]], axis=1)
             ptr = np.arange(rec.shape[0] + 1, dtype=np.int64) * size
             batches.append(ConstraintBatch(all_nodes, weights=w, source=src, owner=owner[node_rows],
-                                           records=(ptr, rec.ravel().astype(np.int64))))
+                                           records=(ptr, rec.ravel().astype(np.int64), row.reshape(-1))))
     return batches
 
 
@@ -308,7 +309,8 @@ def _case22_batched(meas, nodes, tol, routes) -> list:
         if i in built:
             routes[i] = f"{routes[i]} and case 2.2" if i in routes else "case 2.2"
         elif i not in routes:
-            routes[i] = "none: " + (reasons[i] or "measurements do not fix the neighbourhood's ratio-of-distance matrix")
+            routes[i] = "none: " + (reasons[i]
+                                    or "measurements do not fix the neighbourhood's ratio-of-distance matrix")
     return batches
 
 
@@ -335,7 +337,8 @@ def _nullspace_sets(facts, sets_by_size: dict, tol: float) -> tuple[list, list]:
             mu = basis[which, :, col]
             w = np.concatenate([-mu.sum(axis=1, keepdims=True), mu], axis=1)
             batches.append(ConstraintBatch(good[which], weights=w, source="mixed/nullspace",
-                                           owner=good[which, 0], records=csr_take(rptr, ridx, good_rows[which])))
+                                           owner=good[which, 0],
+                                           records=csr_shared(rptr, ridx, good_rows[which])))
     return batches, failed
 
 

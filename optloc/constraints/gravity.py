@@ -48,7 +48,7 @@ from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError, InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
-from .base import ConstraintBatch, csr_rows, csr_take
+from .base import ConstraintBatch, csr_rows, csr_shared
 
 __all__ = ["gravity_constraints", "gravity_alignment", "xy_weights", "z_weights", "GRAVITY_WEIGHTS"]
 
@@ -267,11 +267,11 @@ def gravity_constraints(
         blk = np.zeros((w.shape[0], d, 2, 3))
         blk[:, :, 0, 0] = blk[:, :, 1, 1] = w.real
         blk[:, :, 0, 1], blk[:, :, 1, 0] = -w.imag, w.imag
-        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_xy", csr_take(*rec, own)))
+        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_xy", csr_shared(*rec, own)))
         wz, own = z_weights(qp[..., 2], mode=weights, tol=tol)
         blk = np.zeros((wz.shape[0], d, 1, 3))
         blk[:, :, 0, 2] = wz / np.sqrt(var_z[grp[own]])[:, None]
-        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_z", csr_take(*rec, own)))
+        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_z", csr_shared(*rec, own)))
     return ConstraintBatch.concatenate(out)
 
 

@@ -20,7 +20,7 @@ returns the records each set's estimate read (the rule of
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from itertools import combinations
 
 import numpy as np
@@ -145,31 +145,8 @@ class LocalFacts:
             out[missing] = self._lr_val[self.lr_row[f]]
         return out
 
-    def angle_records_at(self, a: np.ndarray, gab: np.ndarray, gac: np.ndarray) -> np.ndarray:
-        """Global ids of the records behind :meth:`angle_at`, shape ``(..., 2)`` (-1 pads, ``(-1, -1)``: none)."""
-        u1, u2 = self.unit_rec[gab], self.unit_rec[gac]
-        vec = (u1 >= 0) & (u2 >= 0)
-        out = np.stack([u1, u2], axis=-1)
-        if not vec.all():
-            miss = ~vec
-            row = self.ang_row[self._flat(a[miss], gab[miss], gac[miss])]
-            out[miss] = np.stack([np.where(row >= 0, row + self._ang_off, -1), np.full_like(row, -1)], axis=-1)
-        return out
 
-    def log_ratio_records_at(self, a: np.ndarray, gab: np.ndarray, gac: np.ndarray) -> np.ndarray:
-        """Global ids of the records behind :meth:`log_ratio_at`, shape ``(..., 2)`` (-1 pads)."""
-        d1, d2 = self.logd_rec[gab], self.logd_rec[gac]
-        dist = (d1 >= 0) & (d2 >= 0)
-        out = np.stack([d1, d2], axis=-1)
-        if not dist.all():
-            miss = ~dist
-            code = self.lr_row[self._flat(a[miss], gab[miss], gac[miss])]
-            out[miss] = np.stack([np.where(code >= 0, code // 2 + self._lr_off, -1), np.full_like(code, -1)],
-                                 axis=-1)
-        return out
-
-
-@lru_cache(maxsize=None)
+@cache
 def _template(s: int):
     """Slots of the log-length equations for sets of size ``s``."""
     pairs = list(combinations(range(s), 2))
