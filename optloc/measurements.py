@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._utils.checks import as_seed_rng
+from ._utils.checks import as_float_array, as_seed_rng, check_finite
 from .data_types import ArrayLike, Seed
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
@@ -258,6 +258,56 @@ class Measurements:
             tables[k].value[r] = v
         return Measurements(self.network, tables)
 
+    def replay(self, positions: ArrayLike, frames: ArrayLike | None = None) -> Measurements:
+        """The same records, with exact values at another placement.
+
+        Tables, kinds, ``at``/``to``, row order, ``sigma`` and
+        ``source_index`` are kept, so global record ids are the same; the
+        values are the noise-free ones of :func:`simulate`'s measurement
+        model at ``positions`` and ``frames``.  The new :attr:`network` is
+        this one's (same graph, labels, anchors, sensors, ``knows_z``,
+        ``knows_gravity``, tetrahedra) with these positions and frames.
+
+        Parameters
+        ----------
+        positions : array_like, shape (n, 3)
+            Global positions of every node (anchors included; they are not
+            forced to the network's anchor positions).
+        frames : array_like, shape (n, 3, 3), optional
+            Local-to-global rotations ``Q_i``; default the network's frames
+            (a :class:`~optloc.network.Network` always has one per node:
+            given, or drawn at random when omitted).
+
+        Returns
+        -------
+        Measurements
+
+        Raises
+        ------
+        InputError
+            For a wrong shape, a NaN position or a frame that is not a rotation.
+        CollocatedNodesError
+            For two nodes at one position.
+
+        Examples
+        --------
+        >>> from optloc.generators import random_network
+        >>> net = random_network(20, sensors="distance", seed=0)
+        >>> meas = simulate(net, {"distance": 0.1}, seed=0)
+        >>> exact = meas.replay(net.positions)
+        >>> bool(np.allclose(exact.tables["distance"].value, simulate(net).tables["distance"].value))
+        True
+        """
+        net = self.network
+        pos = as_float_array(positions, "positions", (net.n, 3))
+        check_finite(pos, "positions", net.labels)
+        q = net.frames if frames is None else frames
+        other = _with_placement(net, pos, q)
+        tables = {k: MeasurementTable(k, t.at, t.to, _exact_values(k, t.at, t.to, other.positions, other.frames),
+                                      t.sigma.copy(), t.source_index.copy())
+                  for k, t in self.tables.items()}
+        return Measurements(other, tables)
+
     # -------------------------------------------------------------- lookups
     def local(self, i: int) -> dict:
         """What node ``i`` measured, as small dictionaries (cached).
@@ -392,6 +442,15 @@ class Measurements:
         if np.isfinite(t.sigma[r]):
             rec["sigma"] = float(t.sigma[r])
         return rec
+
+
+def _with_placement(net: Network, positions: np.ndarray, frames: ArrayLike) -> Network:
+    """``net`` with other positions and frames (validated like any network's)."""
+    lab = net.labels
+    return Network(positions, [(lab[i], lab[j]) for i, j in net.edges.tolist()], anchors=net.anchors,
+                   sensors=net.sensors, frames=frames, knows_z=net.knows_z, knows_gravity=net.knows_gravity,
+                   tetrahedra=[[lab[v] for v in t] for t in net.tetrahedra.tolist()], labels=lab,
+                   directed=net.directed)
 
 
 _RECORD_FIELDS = {
@@ -538,11 +597,20 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed: S
     noise : mapping, optional
         Standard deviation per kind: ``relative_position`` (length units per
         component, Gaussian), ``distance`` (length, Gaussian), ``bearing``
-        (radians, a rotation about a random axis perpendicular to the ray),
-        ``angle`` (radians, Gaussian, clipped to [0, pi]), ``ratio``
+        (radians: an isotropic Gaussian in the tangent plane of the true
+        direction, ``sigma^2 / 2`` per tangent direction, mapped onto the
+        sphere by the exponential map, so ``sigma`` is the RMS angular
+        error), ``angle`` (radians, Gaussian, clipped to [0, pi]), ``ratio``
         (relative, ``r (1 + N(0, s^2))``), ``z_angle`` and
         ``ray_plane_angle`` (radians, Gaussian, clipped to [0, pi]) and
         ``gravity`` (radians, like ``bearing``).  Missing kinds are noise-free.
+    seed : None, int or numpy.random.Generator
+        Source of the noise.
+
+    Returns
+    -------
+    Measurements
+        Every record with ``sigma`` set to its kind's noise (0 when noise-free).
 
     Notes
     -----
@@ -553,12 +621,16 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed: S
     which fixes the orientation of the tetrahedron, chen2022 section II-B);
     a ``knows_gravity`` node measures the gravity direction ``-Q_i^T e_z``
     in its frame (unit length).
-    seed : None, int or numpy.random.Generator
-        Source of the noise.
 
-    Returns
-    -------
-    Measurements
+    ``simulate`` is three steps: enumerate the records, evaluate their exact
+    values (the one measurement model, shared with :meth:`Measurements.replay`
+    and the Jacobians of :mod:`optloc.accuracy`) and add noise.  The noise
+    is drawn kind by kind in table order (the sensor kinds, then ``z_angle``,
+    ``ray_plane_angle``, ``gravity``).  The tangent-plane bearing noise
+    replaces a rotation by ``N(0, sigma^2)`` about a random perpendicular
+    axis, whose density is singular at zero error (issue 12): its Fisher
+    information is unbounded, the Gaussian's is ``2 / sigma^2`` per tangent
+    direction.
 
     Examples
     --------
@@ -577,81 +649,127 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed: S
     if not network.has_positions():
         raise InputError("simulate: every node needs a known position")
     rng = as_seed_rng(seed)
-    p, q = network.positions, network.frames
-    adj = network.adjacency
-    sensors = np.array([s or "" for s in network.sensors])
     tables = {}
-    for kind in SENSOR_KINDS:
-        nodes = np.flatnonzero(sensors == kind)
+    for kind, (at, to) in _enumerate_records(network).items():
         sigma = float(noise.get(kind, 0.0))
-        if not nodes.size:
-            continue
-        if kind in PAIR_KINDS:
-            at, to = _pairs_by_node(network, nodes)
-            e1 = p[to[:, 0]] - p[at]
-            e2 = p[to[:, 1]] - p[at]
-            d1, d2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
-            if kind == "angle":
-                cos = np.clip(np.einsum("ij,ij->i", e1, e2) / (d1 * d2), -1.0, 1.0)
-                value = np.clip(np.arccos(cos) + sigma * rng.standard_normal(at.size), 0.0, np.pi)
-            else:
-                value = d1 / d2 * (1.0 + sigma * rng.standard_normal(at.size))
-                value = np.abs(value)
-        else:
-            deg = np.diff(adj.indptr)[nodes]
-            at = np.repeat(nodes, deg)
-            to = np.concatenate([adj.indices[adj.indptr[i] : adj.indptr[i + 1]] for i in nodes]) if at.size else at
-            e_local = np.einsum("nji,nj->ni", q[at], p[to] - p[at])  # Q_i^T e_ij
-            d = np.linalg.norm(e_local, axis=1)
-            if kind == "relative_position":
-                value = e_local + sigma * rng.standard_normal(e_local.shape)
-            elif kind == "distance":
-                value = np.abs(d + sigma * rng.standard_normal(d.size))
-            else:
-                g = e_local / d[:, None]
-                value = _perturb_directions(g, sigma, rng)
+        value = _add_noise(kind, _exact_values(kind, at, to, network.positions, network.frames), sigma, rng)
         tables[kind] = MeasurementTable(kind, at, to, value, np.full(at.size, sigma))
-    for kind, (at, to, value) in _simulate_extra(network, noise, rng).items():
-        tables[kind] = MeasurementTable(kind, at, to, value, np.full(at.size, float(noise.get(kind, 0.0))))
     return Measurements(network, tables)
 
 
-def _simulate_extra(net: Network, noise: Mapping[str, float], rng: np.random.Generator) -> dict:
-    """``z_angle``, ``ray_plane_angle`` and ``gravity`` records (drawn after the sensor kinds)."""
-    p, adj, out = net.positions, net.adjacency, {}
+def _enumerate_records(net: Network) -> dict:
+    """Kind -> ``(at, to)`` of every record :func:`simulate` makes, in table order."""
+    adj = net.adjacency
+    sensors = np.array([s or "" for s in net.sensors])
+    out = {}
 
-    def angles(cos: np.ndarray, kind: str) -> np.ndarray:
-        s = float(noise.get(kind, 0.0))
-        return np.clip(np.arccos(np.clip(cos, -1.0, 1.0)) + s * rng.standard_normal(cos.size), 0.0, np.pi)
+    def rays(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        deg = np.diff(adj.indptr)[nodes]
+        at = np.repeat(nodes, deg)
+        to = np.concatenate([adj.indices[adj.indptr[i] : adj.indptr[i + 1]] for i in nodes]) if at.size else at
+        return at, to.astype(np.int64)
 
+    for kind in SENSOR_KINDS:
+        nodes = np.flatnonzero(sensors == kind)
+        if nodes.size:
+            out[kind] = _pairs_by_node(net, nodes) if kind in PAIR_KINDS else rays(nodes)
     zn = np.flatnonzero(net.knows_z)
-    deg = np.diff(adj.indptr)[zn]
-    if deg.sum():
-        at = np.repeat(zn, deg)
-        to = np.concatenate([adj.indices[adj.indptr[i] : adj.indptr[i + 1]] for i in zn])
-        e = p[to] - p[at]
-        out["z_angle"] = (at, to, angles(e[:, 2] / np.linalg.norm(e, axis=1), "z_angle"))
+    if np.diff(adj.indptr)[zn].sum():
+        out["z_angle"] = rays(zn)
     if len(net.tetrahedra):
         tet = np.unique(net.tetrahedra, axis=0)
-        e = p[tet[:, 1:]] - p[tet[:, :1]]
-        b = e / np.linalg.norm(e, axis=2, keepdims=True)
-        nrm = np.cross(b[:, 0], b[:, 1])
-        cos = np.einsum("ij,ij->i", b[:, 2], nrm) / np.linalg.norm(nrm, axis=1)
-        out["ray_plane_angle"] = (tet[:, 0], tet[:, [3, 1, 2]], angles(cos, "ray_plane_angle"))
+        out["ray_plane_angle"] = (tet[:, 0], tet[:, [3, 1, 2]])
     gn = np.flatnonzero(net.knows_gravity)
     if gn.size:
-        down = -net.frames[gn][:, 2, :]  # Q_i^T (0, 0, -1): minus the third row of Q_i
-        out["gravity"] = (gn, np.empty((gn.size, 0), np.int64),
-                          _perturb_directions(down, float(noise.get("gravity", 0.0)), rng))
+        out["gravity"] = (gn, np.empty((gn.size, 0), np.int64))
     return out
 
 
+def _exact_values(kind: str, at: np.ndarray, to: np.ndarray, positions: np.ndarray,
+                 frames: np.ndarray) -> np.ndarray:
+    """Noise-free values of records of one kind: the measurement model.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`NOISE_KINDS`.
+    at, to : numpy.ndarray
+        As in :class:`MeasurementTable`.
+    positions : numpy.ndarray, shape (n, 3)
+        Global positions.
+    frames : numpy.ndarray, shape (n, 3, 3)
+        Local-to-global rotations ``Q_i``; only ``relative_position``,
+        ``bearing`` and ``gravity`` read them (the other kinds are invariant
+        under a rotation of the measuring node's frame, or, for ``z_angle``
+        and ``ray_plane_angle``, are expressed in the global Z).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(m, 3)`` for ``relative_position``, ``bearing`` and ``gravity``,
+        ``(m,)`` otherwise.
+
+    Examples
+    --------
+    >>> p = np.array([[0.0, 0, 0], [3, 0, 0], [0, 4, 0]])
+    >>> q = np.broadcast_to(np.eye(3), (3, 3, 3))
+    >>> _exact_values("ratio", np.array([0]), np.array([[1, 2]]), p, q).tolist()
+    [0.75]
+    """
+    p, q = positions, frames
+    if kind == "gravity":
+        return -q[at][:, 2, :].copy()  # Q_i^T (0, 0, -1): minus the third row of Q_i
+    if kind in PAIR_KINDS:
+        e1, e2 = p[to[:, 0]] - p[at], p[to[:, 1]] - p[at]
+        d1, d2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
+        if kind == "ratio":
+            return d1 / d2
+        return np.arccos(np.clip(np.einsum("ij,ij->i", e1, e2) / (d1 * d2), -1.0, 1.0))
+    if kind == "ray_plane_angle":
+        e = p[to] - p[at][:, None, :]
+        b = e / np.linalg.norm(e, axis=2, keepdims=True)
+        nrm = np.cross(b[:, 1], b[:, 2])
+        return np.arccos(np.clip(np.einsum("ij,ij->i", b[:, 0], nrm) / np.linalg.norm(nrm, axis=1), -1.0, 1.0))
+    e = p[to] - p[at]
+    if kind == "z_angle":
+        return np.arccos(np.clip(e[:, 2] / np.linalg.norm(e, axis=1), -1.0, 1.0))
+    e_local = np.einsum("nji,nj->ni", q[at], e)  # Q_i^T e_ij
+    if kind == "relative_position":
+        return e_local
+    d = np.linalg.norm(e_local, axis=1)
+    if kind == "distance":
+        return d
+    if kind == "bearing":
+        return e_local / d[:, None]
+    raise MeasurementError(f"unknown measurement kind {kind!r}; expected one of {list(NOISE_KINDS)}")
+
+
+def _add_noise(kind: str, value: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """The noise model of :func:`simulate` for one kind (draws in a fixed order)."""
+    if kind in ("bearing", "gravity"):
+        return _perturb_directions(value, sigma, rng)
+    if kind == "relative_position":
+        return value + sigma * rng.standard_normal(value.shape)
+    if kind == "distance":
+        return np.abs(value + sigma * rng.standard_normal(value.size))
+    if kind == "ratio":
+        return np.abs(value * (1.0 + sigma * rng.standard_normal(value.size)))
+    return np.clip(value + sigma * rng.standard_normal(value.size), 0.0, np.pi)  # the angle kinds
+
+
 def _perturb_directions(g: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Rotate unit vectors by N(0, sigma^2) radians about random perpendicular axes."""
+    """Unit vectors moved by an isotropic Gaussian tangent vector (``sigma^2 / 2`` per direction).
+
+    ``v = sigma / sqrt(2) * (I - g g^T) z`` with ``z ~ N(0, I_3)`` is the
+    isotropic Gaussian of the tangent plane at ``g``; the result is
+    ``exp_g(v) = cos|v| g + sin|v| v / |v|``, at angle ``|v|`` from ``g``,
+    so ``E[angle^2] = sigma^2``.
+    """
     if sigma == 0 or not g.size:
         return g.copy()
-    r = rng.standard_normal(g.shape)
-    u = r - np.einsum("ij,ij->i", r, g)[:, None] * g
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    a = sigma * rng.standard_normal(g.shape[0])[:, None]
-    return np.cos(a) * g + np.sin(a) * u
+    z = rng.standard_normal(g.shape)
+    v = (sigma / np.sqrt(2.0)) * (z - np.einsum("ij,ij->i", z, g)[:, None] * g)
+    a = np.linalg.norm(v, axis=1, keepdims=True)
+    sinc = np.sinc(a / np.pi)  # sin(a) / a, 1 at a = 0
+    out = np.cos(a) * g + sinc * v
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
