@@ -16,6 +16,7 @@ __all__ = [
     "ProblemFileError",
     "CollocatedNodesError",
     "DegenerateNeighbourhoodError",
+    "DegenerateGeometryError",
     "MeasurementError",
     "ConstraintError",
     "NotLocalizableError",
@@ -25,6 +26,7 @@ __all__ = [
     "OptlocWarning",
     "IllConditionedWarning",
     "DivergenceWarning",
+    "DegenerateGeometryWarning",
 ]
 
 
@@ -51,6 +53,29 @@ class CollocatedNodesError(InputError):
 
 class DegenerateNeighbourhoodError(InputError):
     """A neighbourhood is too degenerate to build a constraint from."""
+
+
+class DegenerateGeometryError(DegenerateNeighbourhoodError):
+    """A builder's element (neighbourhood, tetrahedron, gravity node) is too close to degenerate.
+
+    Raised by the constraint builders with ``degenerate="raise"``; the message
+    names the element by the file's node labels.
+
+    Attributes
+    ----------
+    element : tuple
+        The builder's element key (the one ``skip=`` takes).
+    nodes : list
+        Labels of the element's nodes.
+    measure : float
+        Its scale-free degeneracy measure (0: degenerate, 1: regular).
+    """
+
+    def __init__(self, message: str, element: tuple = (), nodes: Sequence = (), measure: float = float("nan")) -> None:
+        super().__init__(message)
+        self.element = tuple(element)
+        self.nodes = list(nodes)
+        self.measure = float(measure)
 
 
 class MeasurementError(InputError):
@@ -102,3 +127,7 @@ class IllConditionedWarning(OptlocWarning):
 
 class DivergenceWarning(OptlocWarning):
     """An iteration was forced past its stability bound or its schedule diverges."""
+
+
+class DegenerateGeometryWarning(OptlocWarning):
+    """A builder skipped (or could not use) near-degenerate or invalid elements; the message counts them."""

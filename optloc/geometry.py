@@ -20,6 +20,8 @@ __all__ = [
     "cayley_menger_area_sq",
     "signed_volume",
     "affine_distance_sq",
+    "normalized_volume",
+    "normalized_area",
 ]
 
 #: Default relative thickness below which a point set counts as coplanar or
@@ -169,3 +171,47 @@ def affine_distance_sq(d2: np.ndarray, weights: np.ndarray, idx: ArrayLike, x: i
     idx = np.asarray(idx)
     w = np.asarray(weights, float)
     return float(w @ d2[x, idx] - 0.5 * w @ d2[np.ix_(idx, idx)] @ w)
+
+
+def normalized_volume(d2: np.ndarray, idx=(0, 1, 2, 3)) -> float:
+    """Scale-free thickness of the tetrahedron ``idx``: its volume over that of a regular one.
+
+    ``nu = 6 sqrt(2) |V| / l^3`` with ``l^2`` the mean of the six squared
+    edges, so ``nu = 1`` for a regular tetrahedron (the largest volume for a
+    given ``l``), ``0`` for a coplanar one.  Noisy distances can give a
+    Cayley-Menger ``V^2 < 0`` (no tetrahedron has them); ``|V^2|`` is used, so
+    the measure then reads the size of the inconsistency (about
+    ``0.75 sqrt(sigma)`` for a flat set under relative distance noise
+    ``sigma``) instead of claiming exact flatness.
+
+    Examples
+    --------
+    >>> p = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 3 ** 0.5 / 2, 0], [0.5, 3 ** 0.5 / 6, (2 / 3) ** 0.5]])
+    >>> round(normalized_volume(((p[:, None] - p[None]) ** 2).sum(-1)), 12)
+    1.0
+    """
+    idx = list(idx)
+    v2 = abs(cayley_menger_volume_sq(d2, *idx))
+    sub = np.asarray(d2, float)[np.ix_(idx, idx)]
+    l2 = sub[np.triu_indices(4, 1)].mean()
+    return float(6.0 * np.sqrt(2.0) * np.sqrt(v2) / l2**1.5) if l2 > 0 else 0.0
+
+
+def normalized_area(d2: np.ndarray, idx=(0, 1, 2)) -> float:
+    """Scale-free thickness of the triangle ``idx``: its area over that of an equilateral one.
+
+    ``4 |S| / (sqrt(3) l^2)`` with ``l^2`` the mean squared side (1 for an
+    equilateral triangle, 0 for a colinear one; ``|S^2|`` as in
+    :func:`normalized_volume`).
+
+    Examples
+    --------
+    >>> p = np.array([[0.0, 0, 0], [2, 0, 0], [1, 3 ** 0.5, 0]])
+    >>> round(normalized_area(((p[:, None] - p[None]) ** 2).sum(-1)), 12)
+    1.0
+    """
+    idx = list(idx)
+    s2 = abs(cayley_menger_area_sq(d2, *idx))
+    sub = np.asarray(d2, float)[np.ix_(idx, idx)]
+    l2 = sub[np.triu_indices(3, 1)].mean()
+    return float(4.0 * np.sqrt(s2) / (np.sqrt(3.0) * l2)) if l2 > 0 else 0.0

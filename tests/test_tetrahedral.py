@@ -20,6 +20,7 @@ from optloc import (
     localize,
 )
 from optloc.constraints.tetrahedral import similar_tetrahedra, tetrahedral_blocks, tetrahedral_constraints
+from optloc.exceptions import DegenerateGeometryWarning
 from optloc.io import problem_from_dict
 from optloc.measurements import simulate
 from optloc.solvers.closed_form import solve_closed_form
@@ -257,10 +258,13 @@ def test_coplanar_tetrahedron():
     net = Network(p, [], anchors=[0, 1], sensors="angle", knows_z=[True, False, False, False],
                   tetrahedra=[[0, 1, 2, 3]], seed=0)
     with pytest.raises(DegenerateNeighbourhoodError, match=r"tetrahedra\[0\].*coplanar"):
-        tetrahedral_constraints(simulate(net, seed=0))
-    assert tetrahedral_constraints(simulate(net, seed=0), degenerate="skip").m == 0
+        tetrahedral_constraints(simulate(net, seed=0), degenerate="raise")
+    for policy in ("skip", "weight"):  # no constraint exists: both leave it out, with a counted warning
+        with pytest.warns(DegenerateGeometryWarning, match="1 degenerate"):
+            out = tetrahedral_constraints(simulate(net, seed=0), degenerate=policy)
+        assert out.m == 0 and out.skipped == [("tetrahedron", 0)]
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]])  # one horizontal plane: Rank(S) < 3
     net = Network(flat, [], anchors=[0, 1], sensors="angle", knows_z=[True, False, False, False],
                   tetrahedra=[[0, 1, 2, 3]], seed=0)
     with pytest.raises(DegenerateNeighbourhoodError, match=r"tetrahedra\[0\].*coplanar"):
-        tetrahedral_constraints(simulate(net, seed=0))
+        tetrahedral_constraints(simulate(net, seed=0), degenerate="raise")

@@ -25,8 +25,9 @@ from ..geometry import (
     DEGENERACY_TOL,
     affine_distance_sq,
     cayley_menger_area_sq,
-    cayley_menger_volume_sq,
     classical_mds,
+    normalized_area,
+    normalized_volume,
     signed_volume,
 )
 
@@ -46,13 +47,12 @@ def _check(d2: np.ndarray, labels=None) -> float:
 
 
 def _is_flat_volume(d2, idx, dmax2, tol) -> bool:
-    v2 = max(cayley_menger_volume_sq(d2, *idx), 0.0)
-    return 6.0 * np.sqrt(v2) <= tol * dmax2 ** 1.5
+    # scale-free, and |V^2|: noisy distances can give V^2 < 0, which is noise, not exact flatness
+    return normalized_volume(d2, idx) <= tol
 
 
 def _is_flat_area(d2, idx, dmax2, tol) -> bool:
-    s2 = max(cayley_menger_area_sq(d2, *idx), 0.0)
-    return 2.0 * np.sqrt(s2) <= tol * dmax2
+    return normalized_area(d2, idx) <= tol
 
 
 def barycentric_coplanar(d2: np.ndarray, x: int, tri: Sequence[int]) -> np.ndarray:
@@ -61,7 +61,9 @@ def barycentric_coplanar(d2: np.ndarray, x: int, tri: Sequence[int]) -> np.ndarr
     The absolute values are area ratios (26) from Cayley-Menger areas (23);
     the signs (27) are the ones whose affine combination reproduces the
     measured distances from ``x`` to the triangle's vertices (the distance-only
-    sign test of Diao et al.), with ``sum mu = 1``.
+    sign test of Diao et al.), with ``sum mu = 1``.  Noisy area ratios do not
+    sum to 1 exactly; the result is projected onto ``sum mu = 1`` (the
+    nearest barycentric vector), so the constraint is translation invariant.
 
     Returns
     -------
@@ -86,7 +88,7 @@ def barycentric_coplanar(d2: np.ndarray, x: int, tri: Sequence[int]) -> np.ndarr
         ) / scale
         if score < best_score - 1e-12:
             best, best_score = mu, score
-    return best
+    return best + (1.0 - best.sum()) / 3.0
 
 
 def colinear_weights(d2: np.ndarray, tri: Sequence[int]) -> tuple[tuple[int, int, int], np.ndarray]:
@@ -111,7 +113,9 @@ def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | No
     d2 : array_like, shape (5, 5)
         Squared (ratio-of-)distances among ``(i, j, k, h, l)``.
     tol : float
-        Relative flatness below which volumes and areas count as zero.
+        Scale-free flatness (:func:`~optloc.geometry.normalized_volume`,
+        :func:`~optloc.geometry.normalized_area` of ``j, k, h, l`` and ``j, k,
+        h``) at or below which the set counts as exactly coplanar or colinear.
     labels : sequence, optional
         Node names for error messages.
 

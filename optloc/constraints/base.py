@@ -234,8 +234,22 @@ class ConstraintBatch:
         return f"ConstraintBatch({self.source!r}, m={self.m}, k={self.k}, {kind})"
 
     # ----------------------------------------------------------- checks
-    def validate(self, n: int | None = None) -> None:
-        """Check finiteness, distinct nodes, zero-sum blocks and node range."""
+    def validate(self, n: int | None = None, labels: Sequence | Mapping | None = None) -> None:
+        """Check finiteness, distinct nodes, zero-sum blocks and node range.
+
+        ``labels`` (node index -> label, a sequence or a mapping) makes the
+        messages name the file's node ids instead of internal indices.
+
+        Examples
+        --------
+        >>> b = ConstraintBatch([[0, 1]], weights=[[1.0, -0.5]], check=False)
+        >>> try:
+        ...     b.validate(labels=["a", "b"])
+        ... except ConstraintError as exc:
+        ...     print(str(exc)[:42])
+        constraint 0 of 'user' on nodes ['a', 'b']
+        """
+        self._labels = labels
         vals = self.weights if self.is_scalar else self._blocks
         if self.m == 0:  # nothing to check (reshape(0, -1) is undefined)
             return
@@ -288,7 +302,11 @@ class ConstraintBatch:
                                   f"within a constraint")
 
     def _where(self, c: int) -> str:
-        return f"constraint {int(c)} of {self.source!r} on nodes {self.nodes[c].tolist()}"
+        lab = getattr(self, "_labels", None)
+        nodes = self.nodes[c].tolist()
+        if lab is not None:
+            nodes = [lab[v] if _has(lab, v) else v for v in nodes]
+        return f"constraint {int(c)} of {self.source!r} on nodes {nodes}"
 
     # ----------------------------------------------------------- algebra
     def residuals(self, positions: np.ndarray) -> np.ndarray:
@@ -392,12 +410,18 @@ def constraints_from_dicts(items: Sequence[Mapping], index: Callable[[object], i
         prov = dict(source=src, owner=own, records=(_EMPTY_PTR1, _EMPTY_IDX), user_index=[c])
         try:
             if w.ndim == 1:
-                batches.append(ConstraintBatch([nodes], weights=[w], **prov))
+                b = ConstraintBatch([nodes], weights=[w], check=False, **prov)
             else:
-                batches.append(ConstraintBatch([nodes], blocks=[w], **prov))
+                b = ConstraintBatch([nodes], blocks=[w], check=False, **prov)
+            b.validate(labels=dict(zip(nodes, item["nodes"])))  # messages name the file's ids
+            batches.append(b)
         except ConstraintError as exc:
             raise ConstraintError(f"{at}: {exc}") from None
     return ConstraintBatch.concatenate(batches)
+
+
+def _has(labels, v: int) -> bool:
+    return v in labels if isinstance(labels, Mapping) else 0 <= v < len(labels)
 
 
 _EMPTY_PTR1 = np.zeros(2, np.int64)

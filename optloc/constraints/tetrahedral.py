@@ -28,16 +28,19 @@ a_jZ) / sin a_2Z``.
 
 from __future__ import annotations
 
+from collections.abc import Collection
+
 import numpy as np
 
-from .._utils.checks import choice
 from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError, InputError, MeasurementError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
 from .base import ConstraintBatch, csr_rows
+from .degeneracy import DEFAULT_POLICY, NEAR_DEGENERACY_TOL, Degeneracy, noise_floor, relative_sigma, repair_blocks
 
-__all__ = ["tetrahedral_constraints", "similar_tetrahedra", "tetrahedral_blocks", "s_matrix", "ZLINE_TOL"]
+__all__ = ["tetrahedral_constraints", "similar_tetrahedra", "tetrahedral_blocks", "s_matrix", "ZLINE_TOL",
+           "TetrahedralBatch"]
 
 #: Vertex 2 counts as on the Z line through vertex 1 when the sine of its Z
 #: angle is below this; another vertex then takes its place (Step 1).
@@ -45,7 +48,7 @@ ZLINE_TOL = 1e-3
 
 
 def similar_tetrahedra(z_angles: ArrayLike, angles: ArrayLike, scales: ArrayLike,
-                       orientation: ArrayLike) -> np.ndarray:
+                       orientation: ArrayLike, volume: ArrayLike | None = None, robust: bool = True) -> np.ndarray:
     """Coordinates ``q1' .. q4'`` of the similar tetrahedra, eqs. (3)-(9).
 
     Parameters
@@ -58,6 +61,18 @@ def similar_tetrahedra(z_angles: ArrayLike, angles: ArrayLike, scales: ArrayLike
         ``l_13 / l_12`` and ``l_14 / l_12`` (law of sines).
     orientation : array_like, shape (m,)
         Sign of ``det[b_12, b_13, b_14]`` (from a ray-plane angle at vertex 1).
+    volume : array_like, shape (m,), optional
+        ``|det[b_12, b_13, b_14]|`` if known otherwise (the builder takes it
+        from the ray-plane angle); default ``sqrt(|det G|)`` from the
+        interior angles.  Either way ``w V`` of the sign rules is computed as
+        ``adj(G) c_z / V`` (no ``G^-1``, whose noise a flat tetrahedron
+        amplifies by ``1 / V^2``).
+    robust : bool
+        True (default): ``|x_j| = sqrt(1 - (b_1j.Z)^2 - (b_1j.Y0)^2)`` with the
+        sign of (5), (8), and ``y_j`` from ``b_1j . Y0`` directly; False: the
+        printed order, ``x`` from (5), (8) (divided by the volume) and ``y``
+        from the norm.  Equal without noise; at 0.01 rad on chen2022 Fig. 2
+        the robust order gives a median RMSE of 0.19 instead of 0.76 (40 seeds).
 
     Returns
     -------
@@ -92,15 +107,27 @@ def similar_tetrahedra(z_angles: ArrayLike, angles: ArrayLike, scales: ArrayLike
     gram[:, 0, 1] = gram[:, 1, 0] = c23
     gram[:, 0, 2] = gram[:, 2, 0] = c24
     gram[:, 1, 2] = gram[:, 2, 1] = c34
-    vol = sgn * np.sqrt(np.clip(np.linalg.det(gram), 0.0, None))
-    w = np.linalg.solve(gram, cz[:, :, None])[:, :, 0]
-    sin_plane = np.stack([-w[:, 2], w[:, 1]], axis=1) * (vol / sz[:, 0])[:, None]  # b_1j.(b_12 x Z)/sin a_2Z
+    det_g = np.linalg.det(gram)
+    absvol = np.sqrt(np.abs(det_g)) if volume is None else np.abs(np.asarray(volume, float).reshape(-1))
+    vol = sgn * absvol
+    # w V with w = G^-1 c_z = adj(G) c_z / det G and det G = V^2: adj(G) c_z / V, so a noisy (even
+    # negative) det G of a flat tetrahedron does not enter; the adjugate is smooth in the angles
+    adj = np.cross(gram[:, [1, 2, 0], :], gram[:, [2, 0, 1], :])  # rows: cofactors of the symmetric G
+    adj_cz = np.einsum("mij,mj->mi", adj, cz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # b_1j . (b_12 x Z) / sin a_2Z
+        sin_plane = np.stack([-adj_cz[:, 2], adj_cz[:, 1]], axis=1) / (vol * sz[:, 0])[:, None]
     y_dir = (np.stack([c23, c24], 1) - cz[:, :1] * cz[:, 1:]) / sz[:, :1]  # b_1j . Y0
     q = np.zeros((m, 4, 3))
     q[:, 1] = np.stack([np.zeros(m), sz[:, 0], cz[:, 0]], 1)  # (3)
     z = sc * cz[:, 1:]  # (4), (7)
-    x = sc * np.abs(sin_plane) * np.where(sin_plane > 0, 1.0, -1.0)  # (5), (8)
-    y = np.where(y_dir > 0, 1.0, -1.0) * np.sqrt(np.clip(sc**2 - z**2 - x**2, 0.0, None))  # (6), (9)
+    if robust:
+        # |x| from the unit norm of b_1j (no division by the volume), its sign from (5), (8); y direct
+        x = sc * np.sqrt(np.clip(1.0 - cz[:, 1:] ** 2 - y_dir**2, 0.0, None)) * np.where(sin_plane > 0, 1.0, -1.0)
+        y = sc * y_dir
+    else:  # as printed
+        x = sc * np.abs(sin_plane) * np.where(sin_plane > 0, 1.0, -1.0)  # (5), (8)
+        y = np.where(y_dir > 0, 1.0, -1.0) * np.sqrt(np.clip(sc**2 - z**2 - x**2, 0.0, None))  # (6), (9)
     q[:, 2:] = np.stack([x, y, z], axis=-1)
     return q
 
@@ -197,8 +224,10 @@ def tetrahedral_constraints(
     *,
     tol: float = DEGENERACY_TOL,
     zline_tol: float = ZLINE_TOL,
-    degenerate: str = "raise",
-) -> ConstraintBatch:
+    degenerate: str = DEFAULT_POLICY,
+    near_tol: float = NEAR_DEGENERACY_TOL,
+    skip: Collection | None = None,
+) -> TetrahedralBatch:
     """One angle-induced constraint per tetrahedron of the network (Algorithm 1).
 
     Vertex 1 is the tetrahedron's first (Z-aware) node; vertex 2 its second
@@ -216,17 +245,37 @@ def tetrahedral_constraints(
     measurements : Measurements
         Its network's ``tetrahedra`` are the tetrahedral angle sets.
     tol : float
-        Relative thickness (``|det|`` of the unit rays from vertex 1, and the
-        rank tolerance of ``S``) below which a tetrahedron is coplanar.
+        Degeneracy measure (below) and rank tolerance of ``S`` at or below
+        which a tetrahedron is exactly coplanar.
     zline_tol : float
         See above.
-    degenerate : {"raise", "skip"}
-        What to do with a coplanar tetrahedron: raise, or leave it out (its
-        index is then missing from the batch; compare ``owner`` and nodes).
+    degenerate : {"weight", "skip", "raise"}
+        What to do with a degenerate or near-degenerate tetrahedron
+        (:mod:`~optloc.constraints.degeneracy`).  The measure is ``nu =
+        sqrt(2) |det[b_12, b_13, b_14]|`` (1 for a regular tetrahedron, 0
+        for a coplanar one), with ``|det|`` taken from the most decisive
+        ray-plane angle, ``|cos| sin(alpha_km)`` (linear in the angle errors;
+        the Gram determinant of the interior angles is quadratic in ``det``,
+        and at 0.01 rad noise it is negative half the time for chen2022
+        Fig. 2's flat tetrahedron 6234, ``nu = 0.086``).  Near degenerate:
+        ``nu < max(near_tol, 3 sqrt(2) s)``, ``s`` the largest sigma (rad) of
+        its records; ``"weight"`` (default) scales its rows by ``nu / that``.
+        Exactly degenerate (``nu <= tol``, all vertices on the Z line,
+        ``Rank(S) < 3``): no constraint exists; ``"raise"`` raises, the
+        others skip it.
+    near_tol : float
+        Near-degeneracy threshold before the noise floor (default 0.02).
+    skip : collection of keys, optional
+        Tetrahedra ``("tetrahedron", t)`` (``t`` indexes ``network.tetrahedra``)
+        to leave out whatever the data (not even their records are read).
 
     Returns
     -------
-    ConstraintBatch
+    TetrahedralBatch
+        A :class:`ConstraintBatch` with ``skipped`` (keys ``("tetrahedron",
+        t)``), ``weighted`` and ``degenerate`` (see
+        :class:`~optloc.constraints.degeneracy.BuilderResult`); ``batches``
+        is ``[self]`` (empty when no constraint was built).
         ``source="tetrahedral"``, nodes ``(m, 4)`` in vertex order ``1..4``
         (Z-aware node first), blocks ``(m, 4, 6, 3)`` = ``A, B, C, D``, owner
         the Z-aware node (Algorithm 2, step 3).  Provenance (``records``):
@@ -241,8 +290,8 @@ def tetrahedral_constraints(
     ------
     MeasurementError
         A needed angle is missing (the message names the tetrahedron and the angle).
-    DegenerateNeighbourhoodError
-        A coplanar tetrahedron.
+    DegenerateGeometryError
+        With ``degenerate="raise"``: a (near-)coplanar tetrahedron, named by labels.
 
     References
     ----------
@@ -264,11 +313,15 @@ def tetrahedral_constraints(
     """
     if not (0 < tol < 1) or not (0 < zline_tol < 1):
         raise InputError(f"tol, zline_tol: expected values in (0, 1), got {tol!r}, {zline_tol!r}")
-    choice(degenerate, "degenerate", ("raise", "skip"))
     net = measurements.network
-    tet = net.tetrahedra
+    deg = Degeneracy(degenerate, near_tol, skip=skip, labels=net.labels, builder="tetrahedral_constraints")
+    all_tet = net.tetrahedra
+    if not len(all_tet):
+        return deg.finish(_empty())
+    index = np.flatnonzero(~deg.forced_mask([("tetrahedron", t) for t in range(len(all_tet))]))
+    tet = all_tet[index]
     if not len(tet):
-        return _empty()
+        return deg.finish(_empty())
     look = _Lookups(measurements)
     rows = np.arange(len(tet))
 
@@ -276,7 +329,8 @@ def tetrahedral_constraints(
         miss = np.argwhere(np.isnan(vals))
         if miss.size:
             t, c = (int(v) for v in miss[0])
-            raise MeasurementError(f"tetrahedra[{t}] (nodes {[net.labels[v] for v in tet[t]]}): missing {what(t, c)}")
+            raise MeasurementError(f"tetrahedra[{int(index[t])}] (nodes {[net.labels[v] for v in tet[t]]}): "
+                                   f"missing {what(t, c)}")
         return vals
 
     v1, others = tet[:, 0], tet[:, 1:].copy()
@@ -284,10 +338,7 @@ def tetrahedral_constraints(
                                                           f"{net.labels[others[t, c]]!r}")
     sz = np.sin(za)
     pick = np.where(sz[:, 0] >= zline_tol, 0, np.argmax(sz, axis=1))
-    flat = sz[rows, pick] < zline_tol
-    if flat.any() and degenerate == "raise":
-        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(np.argmax(flat))}]: all vertices lie on the Z line "
-                                           f"through the Z-aware node (coplanar tetrahedron)")
+    on_zline = sz[rows, pick] < zline_tol
     order = np.array([[0, 1, 2], [1, 0, 2], [2, 0, 1]])[pick]
     others = np.take_along_axis(others, order, 1)
     za = np.take_along_axis(za, order, 1)
@@ -317,28 +368,72 @@ def tetrahedral_constraints(
     need(np.stack([l3, l4], 1), lambda t, c: f"an angle at a second vertex of triangle "
                                              f"({net.labels[v1[t]]!r}, {net.labels[others[t, 0]]!r}, "
                                              f"{net.labels[others[t, c + 1]]!r}) (law of sines)")
-    flat |= np.sqrt(np.clip(_gram_det(np.cos(at1)), 0, None)) < tol
-    if flat.any() and degenerate == "raise":
-        t = int(np.argmax(flat))
-        raise DegenerateNeighbourhoodError(f"tetrahedra[{t}] (nodes {[net.labels[v] for v in tet[t]]}): "
-                                           f"the four nodes are coplanar")
-    keep = np.flatnonzero(~flat)
-    v1, others, za, at1, orient, l3, l4, rec = (x[keep] for x in (v1, others, za, at1, orient, l3, l4, rec))
-    q = similar_tetrahedra(za, at1, np.stack([l3, l4], 1), orient[:, 0])
-    blocks, bad = _blocks(q, tol)
-    if bad.any() and degenerate == "raise":
-        raise DegenerateNeighbourhoodError(f"tetrahedra[{int(keep[np.argmax(bad)])}]: Rank(S) < 3 (coplanar "
-                                           f"tetrahedron: the vertices are in one horizontal plane)")
-    nodes = np.concatenate([v1[:, None], others], axis=1)[~bad]
+    # |det[b_12, b_13, b_14]| from the decisive ray-plane angle, |cos| sin(alpha_km) (parameter docs)
+    cos_rp, plane = look.orientation_volume(v1, others)
+    sin_km = np.sin(look.angle(v1, plane[:, 0], plane[:, 1]))
+    absvol = np.where(np.isfinite(sin_km), cos_rp * sin_km, np.sqrt(np.abs(_gram_det(np.cos(at1)))))
+    nu = np.sqrt(2.0) * absvol
+    sig = np.where(rec >= 0, relative_sigma(measurements)[np.maximum(rec, 0)], 0.0).max(axis=1)
+    threshold = np.maximum(near_tol, noise_floor(np.sqrt(2.0) * sig, "linear"))
+    q = similar_tetrahedra(za, at1, np.stack([l3, l4], 1), orient[:, 0], volume=np.maximum(absvol, 1e-300))
+    blocks, bad_s = _blocks(q, tol)
+    exact = on_zline | (nu <= tol) | bad_s | ~np.isfinite(blocks).all(axis=(1, 2, 3))
+    factor = np.ones(len(tet))
+    for t in np.flatnonzero(exact | (nu < threshold)).tolist():
+        why = ("all vertices on the Z line through the Z-aware node" if on_zline[t] else
+               "Rank(S) < 3 (the vertices are in one horizontal plane)" if bad_s[t] and nu[t] > tol else
+               "coplanar")
+        f = deg.judge(("tetrahedron", int(index[t])), float(nu[t]), float(threshold[t]), tet[t].tolist(),
+                      f"tetrahedra[{int(index[t])}] ({why})", exact=bool(exact[t]))
+        factor[t] = np.nan if f is None else f
+    keep = np.isfinite(factor)
+    blocks = blocks * factor[:, None, None, None]
+    nodes = np.concatenate([v1[:, None], others], axis=1)[keep]
     if not len(nodes):
-        return _empty()
-    return ConstraintBatch(nodes, blocks=blocks[~bad], source="tetrahedral", owner=v1[~bad],
-                           records=csr_rows(rec[~bad]))
+        return deg.finish(_empty())
+    blocks, bad = repair_blocks(blocks[keep])
+    if bad.any():
+        deg.invalid([("tetrahedron", int(t)) for t in index[keep][bad]])
+    out = TetrahedralBatch(nodes[~bad], blocks=blocks[~bad], source="tetrahedral", owner=v1[keep][~bad],
+                           records=csr_rows(rec[keep][~bad]), check=False)
+    out.validate(labels=net.labels)
+    return deg.finish(out)
 
 
-def _empty() -> ConstraintBatch:
+class TetrahedralBatch(ConstraintBatch):
+    """The tetrahedral builder's :class:`ConstraintBatch`, with what it skipped, down-weighted and found degenerate.
+
+    Attributes
+    ----------
+    skipped : list
+        Keys ``("tetrahedron", t)`` left out.
+    weighted : dict
+        Key -> row factor (``degenerate="weight"``).
+    degenerate : list
+        Always empty (a coplanar tetrahedron has no degenerate branch); kept
+        for the builders' common interface.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.skipped: list = []
+        self.weighted: dict = {}
+        self.degenerate: list = []
+
+    @property
+    def batches(self) -> list:
+        """``[self]``, or ``[]`` without constraints (the common interface of builder results)."""
+        return [self] if self.m else []
+
+    @property
+    def n_constraints(self) -> int:
+        """Number of constraints."""
+        return self.m
+
+
+def _empty() -> TetrahedralBatch:
     # check=False: ConstraintBatch.validate cannot reshape an empty block array
-    return ConstraintBatch(np.empty((0, 4), np.int64), blocks=np.empty((0, 4, 6, 3)), source="tetrahedral",
+    return TetrahedralBatch(np.empty((0, 4), np.int64), blocks=np.empty((0, 4, 6, 3)), source="tetrahedral",
                            check=False, records=(np.zeros(1, np.int64), np.empty(0, np.int64)))
 
 
@@ -366,6 +461,7 @@ class _Lookups:
         self._ang = self._table(meas, "angle")
         self._z = self._table(meas, "z_angle")
         self._rp: dict = {}
+        self._rp_vol: dict = {}  # key -> (|cos|, k, m) of the decisive record
         self._rp_ids: dict = {}
         t = meas.tables.get("ray_plane_angle")
         if t is not None:
@@ -377,6 +473,7 @@ class _Lookups:
                 trip = (k, m, ray)  # sign of cos = sign det[b_k, b_m, b_ray]
                 key = (int(t.at[r]), *sorted(trip))
                 self._rp.setdefault(key, np.sign(cos[r]) * _parity(trip))
+                self._rp_vol.setdefault(key, (abs(float(cos[r])), k, m))
                 self._rp_ids.setdefault(key, []).append(first + r)
 
     def _table(self, meas, kind):
@@ -432,6 +529,19 @@ class _Lookups:
         for t, f in enumerate(found):
             out[t, : len(f)] = f
         return out
+
+    def orientation_volume(self, at, rays) -> tuple[np.ndarray, np.ndarray]:
+        """``|cos|`` of the decisive ray-plane record over the three rays and its plane pair ``(k, m)``.
+
+        ``|det[b_1, b_2, b_3]| = |cos| sin(angle between b_k and b_m)``; NaN and ``(-1, -1)`` without a record.
+        """
+        cos = np.full(len(at), np.nan)
+        plane = np.full((len(at), 2), -1, np.int64)
+        for t, (i, trip) in enumerate(zip(at.tolist(), rays.tolist())):
+            v = self._rp_vol.get((i, *sorted(trip)))
+            if v is not None:
+                cos[t], plane[t] = v[0], v[1:]
+        return cos, plane
 
     def orientation(self, at, rays) -> np.ndarray:
         """Sign of ``det[b_r1, b_r2, b_r3]`` at ``at`` (NaN when no record covers the three rays)."""
