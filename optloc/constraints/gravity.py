@@ -39,7 +39,7 @@ builds the same minimal rotation without them.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 
 import numpy as np
 
@@ -49,6 +49,15 @@ from ..exceptions import DegenerateNeighbourhoodError, InputError
 from ..geometry import DEGENERACY_TOL, null_space_batch
 from ..measurements import Measurements
 from .base import ConstraintBatch, csr_rows, csr_shared
+from .degeneracy import (
+    DEFAULT_POLICY,
+    NEAR_DEGENERACY_TOL,
+    BuilderResult,
+    Degeneracy,
+    noise_floor,
+    relative_sigma,
+    repair_blocks,
+)
 
 __all__ = ["gravity_constraints", "gravity_alignment", "xy_weights", "z_weights", "GRAVITY_WEIGHTS"]
 
@@ -173,7 +182,10 @@ def gravity_constraints(
     variances: ArrayLike | Mapping | None = None,
     variances_z: ArrayLike | Mapping | None = None,
     tol: float = DEGENERACY_TOL,
-) -> list[ConstraintBatch]:
+    degenerate: str = DEFAULT_POLICY,
+    near_tol: float = NEAR_DEGENERACY_TOL,
+    skip: Collection | None = None,
+) -> BuilderResult:
     """x-y and z constraints of every node with a gravity record and relative positions.
 
     Parameters
@@ -190,12 +202,32 @@ def gravity_constraints(
         form on the system is the weighted least squares ``p = Phi^{-1}
         theta`` with ``Phi = H^* Sigma^{-1} H``.
     tol : float
-        Relative tolerance of the null spaces.
+        Relative tolerance of the null spaces, and of the exact degenerate
+        branches: a node's x-y part is degenerate when ``||r|| <= tol
+        max_j ||q'_ij||`` (every in-neighbour on the vertical through it:
+        constraints ``x_j = x_i, y_j = y_i``), its z part when ``max |z'| <=
+        tol max ||q'||`` (all at its height: ``z_j = z_i``); both listed in
+        ``degenerate``.
+    degenerate : {"weight", "skip", "raise"}
+        Near-degenerate parts (:mod:`~optloc.constraints.degeneracy`); only
+        ``weights="paper"`` has any, whose weights divide by ``r`` (``z'``):
+        measure ``min_j |r_j| / max ||q'||`` for two in-neighbours (unless
+        one is at rounding level: the division-free pair is exact), ``max_j
+        |r_j| / max ||q'||`` for more (the division), against ``max(near_tol,
+        3 s)``, ``s`` the largest relative sigma of the node's records.  The
+        null-space weights are orthonormal and never near degenerate.
+    near_tol : float
+        Near-degeneracy threshold before the noise floor (default 0.02).
+    skip : collection of keys, optional
+        ``("gravity", i, "xy")``, ``("gravity", i, "z")`` or ``("gravity", i)``
+        (both parts) to leave out whatever the data.
 
     Returns
     -------
-    list of ConstraintBatch
-        ``source="gravity_xy"`` (blocks ``(m, k, 2, 3)``) and
+    BuilderResult
+        Iterates over its batches (``list(result)`` is the old list);
+        ``skipped``, ``weighted`` and ``degenerate`` hold keys ``("gravity",
+        i, "xy" | "z")``.  Batches: ``source="gravity_xy"`` (blocks ``(m, k, 2, 3)``) and
         ``source="gravity_z"`` (``(m, k, 1, 3)``), nodes ``[i, j_1 .. j_d]``,
         owner ``i``; provenance (``records``): the gravity record of ``i``
         and its ``d`` relative-position records, which together fixed the
@@ -231,24 +263,27 @@ def gravity_constraints(
     """
     choice(weights, "weights", GRAVITY_WEIGHTS)
     net = measurements.network
+    deg = Degeneracy(degenerate, near_tol, skip=skip, labels=net.labels, builder="gravity_constraints")
+    result = BuilderResult()
     gt, rp = measurements.tables.get("gravity"), measurements.tables.get("relative_position")
     if gt is None:
-        return []
+        return deg.finish(result)
     var_xy = _variances(variances, net, "variances")
     var_z = var_xy if variances_z is None else _variances(variances_z, net, "variances_z")
     n = net.n
-    deg = np.bincount(rp.at, minlength=n) if rp is not None else np.zeros(n, np.int64)
+    deg_in = np.bincount(rp.at, minlength=n) if rp is not None else np.zeros(n, np.int64)
     nodes = gt.at
     sensors = np.array([s == "relative_position" for s in net.sensors])
-    bad = nodes[~net.anchors[nodes] & (deg[nodes] < 2) & ((deg[nodes] > 0) | sensors[nodes])]
+    forced_both = deg.forced_mask([("gravity", int(i)) for i in nodes]) if deg.skip else np.zeros(nodes.size, bool)
+    bad = nodes[~net.anchors[nodes] & (deg_in[nodes] < 2) & ((deg_in[nodes] > 0) | sensors[nodes]) & ~forced_both]
     if bad.size:
         i = int(bad[0])
         raise DegenerateNeighbourhoodError(
-            f"node {net.labels[i]!r} knows gravity but measures {int(deg[i])} in-neighbour(s) by relative "
+            f"node {net.labels[i]!r} knows gravity but measures {int(deg_in[i])} in-neighbour(s) by relative "
             f"position; the gravity constraints need at least 2 (wu-gravity-relative-position Theorem 1)")
-    use = nodes[deg[nodes] >= 2]
+    use = nodes[deg_in[nodes] >= 2]
     if not use.size:
-        return []
+        return deg.finish(result)
     gvec = np.zeros((n, 3))
     gvec[gt.at] = gt.value
     gid = np.full(n, -1, np.int64)
@@ -256,29 +291,64 @@ def gravity_constraints(
     rp_first = measurements.offsets["relative_position"]
     order = np.argsort(rp.at, kind="stable")
     ptr = np.searchsorted(rp.at[order], np.arange(n + 1))
+    rel = relative_sigma(measurements)
     out = []
-    for d in np.unique(deg[use]).tolist():
-        grp = use[deg[use] == d]
+    for d in np.unique(deg_in[use]).tolist():
+        grp = use[deg_in[use] == d]
         rows = order[ptr[grp][:, None] + np.arange(d)[None, :]]
-        rec = csr_rows(np.concatenate([rp_first + rows, gid[grp][:, None]], axis=1))  # one row per node
+        ids = np.concatenate([rp_first + rows, gid[grp][:, None]], axis=1)
+        rec = csr_rows(ids)  # one row per node
         qp = np.einsum("bij,bdj->bdi", gravity_alignment(gvec[grp]), rp.value[rows])
-        w, own = xy_weights(qp[..., 0] + 1j * qp[..., 1], mode=weights, tol=tol)
-        w = w / np.sqrt(var_xy[grp[own]])[:, None]
-        blk = np.zeros((w.shape[0], d, 2, 3))
-        blk[:, :, 0, 0] = blk[:, :, 1, 1] = w.real
-        blk[:, :, 0, 1], blk[:, :, 1, 0] = -w.imag, w.imag
-        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_xy", csr_shared(*rec, own)))
-        wz, own = z_weights(qp[..., 2], mode=weights, tol=tol)
-        blk = np.zeros((wz.shape[0], d, 1, 3))
-        blk[:, :, 0, 2] = wz / np.sqrt(var_z[grp[own]])[:, None]
-        out.append(_batch(grp[own], rp.to[rows][own], blk, "gravity_z", csr_shared(*rec, own)))
-    return ConstraintBatch.concatenate(out)
+        scale = np.linalg.norm(qp, axis=2).max(axis=1)  # the in-neighbourhood's extent
+        threshold = np.maximum(near_tol, noise_floor(rel[ids].max(axis=1), "linear"))
+        r, z = qp[..., 0] + 1j * qp[..., 1], qp[..., 2].copy()
+        for part, vals in (("xy", r), ("z", z)):
+            size = np.linalg.norm(vals, axis=1)
+            exact = size <= tol * scale  # every in-neighbour on the vertical (xy) / at the node's height (z)
+            vals[exact] = 0.0  # the exact branch: the whole null space (paper mode: p_j = p_i per coordinate)
+            keys = [("gravity", int(i), part) for i in grp]
+            deg.degenerate += [k for k, e in zip(keys, exact) if e]
+            live = ~deg.forced_mask(keys) if deg.skip else np.ones(len(grp), bool)
+            factor = np.ones(len(grp))
+            if weights == "paper":
+                mag = np.abs(vals)
+                measure = (mag.min(axis=1) if d == 2 else mag.max(axis=1)) / scale
+                # two in-neighbours, one at rounding level: the division-free pair, an exact branch
+                divides = mag.min(axis=1) > tol * mag.max(axis=1) if d == 2 else np.ones(len(grp), bool)
+                for b in np.flatnonzero(live & ~exact & divides & (measure < threshold)).tolist():
+                    f = deg.judge(keys[b], float(measure[b]), float(threshold[b]), [int(grp[b]), *rp.to[rows[b]]],
+                                  f"gravity node {net.labels[grp[b]]!r} ({part} part, paper weights)")
+                    live[b], factor[b] = f is not None, f or 0.0
+            sel = np.flatnonzero(live)
+            if not sel.size:
+                continue
+            if part == "xy":
+                w, own = xy_weights(vals[sel], mode=weights, tol=tol)
+                own = sel[own]
+                w = w * (factor[own] / np.sqrt(var_xy[grp[own]]))[:, None]
+                blk = np.zeros((w.shape[0], d, 2, 3))
+                blk[:, :, 0, 0] = blk[:, :, 1, 1] = w.real
+                blk[:, :, 0, 1], blk[:, :, 1, 0] = -w.imag, w.imag
+            else:
+                wz, own = z_weights(vals[sel], mode=weights, tol=tol)
+                own = sel[own]
+                blk = np.zeros((wz.shape[0], d, 1, 3))
+                blk[:, :, 0, 2] = wz * (factor[own] / np.sqrt(var_z[grp[own]]))[:, None]
+            out.append(_batch(grp[own], rp.to[rows][own], blk, f"gravity_{part}", csr_shared(*rec, own), deg, part))
+    result.batches = [b for b in ConstraintBatch.concatenate(out) if b.m]
+    return deg.finish(result)
 
 
-def _batch(owner: np.ndarray, nbrs: np.ndarray, blocks: np.ndarray, source: str, records) -> ConstraintBatch:
-    full = np.concatenate([-blocks.sum(axis=1, keepdims=True), blocks], axis=1)
-    return ConstraintBatch(np.concatenate([owner[:, None], nbrs], 1), blocks=full, source=source, owner=owner,
-                           records=records)
+def _batch(owner: np.ndarray, nbrs: np.ndarray, blocks: np.ndarray, source: str, records, deg: Degeneracy,
+           part: str) -> ConstraintBatch:
+    full, bad = repair_blocks(np.concatenate([-blocks.sum(axis=1, keepdims=True), blocks], axis=1))
+    out = ConstraintBatch(np.concatenate([owner[:, None], nbrs], 1), blocks=full, source=source, owner=owner,
+                          records=records, check=False)
+    if bad.any():
+        deg.invalid(sorted({("gravity", int(i), part) for i in owner[bad]}))
+        out = out.select(~bad)
+    out.validate(labels=deg.labels)
+    return out
 
 
 def _variances(value, net, name: str) -> np.ndarray:
