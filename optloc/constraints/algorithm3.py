@@ -105,7 +105,8 @@ def colinear_weights(d2: np.ndarray, tri: Sequence[int]) -> tuple[tuple[int, int
     return (a, b, c), np.array([-1.0, 1.0 + rho, -rho])
 
 
-def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | None = None) -> tuple[np.ndarray, str]:
+def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | None = None, *,
+               return_measure: bool = False) -> tuple:
     """Displacement constraint of node 0 from the distances among five nodes.
 
     Parameters
@@ -118,6 +119,10 @@ def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | No
         h``) at or below which the set counts as exactly coplanar or colinear.
     labels : sequence, optional
         Node names for error messages.
+    return_measure : bool
+        Also return the branch's degeneracy measure: the normalized volume
+        of the MDS-embedded ``j, k, h, l`` (non-coplanar), the normalized
+        area of ``j, k, h`` (coplanar), 0 (colinear).
 
     Returns
     -------
@@ -125,6 +130,8 @@ def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | No
         ``(5,)`` weights ``w`` with ``sum_x w_x p_x = 0`` and ``sum w = 0``.
     branch : str
         ``"non-coplanar"`` (20)-(22), ``"coplanar"`` (24)-(27) or ``"colinear"`` (28)-(29).
+    measure : float
+        Only with ``return_measure``.
 
     Raises
     ------
@@ -146,20 +153,30 @@ def algorithm3(d2: ArrayLike, tol: float = DEGENERACY_TOL, labels: Sequence | No
     if not _is_flat_volume(d2, (j, k, h, l), dmax2, tol):
         q, _ = classical_mds(d2)
         verts = [j, k, h, l]
-        v_all = signed_volume(q[verts])
-        mu = []
-        for slot in range(4):
-            swapped = list(verts)
-            swapped[slot] = i
-            mu.append(signed_volume(q[swapped]) / v_all)
-        return np.concatenate([[-1.0], mu]), "non-coplanar"
+        # the weights are ratios of embedded volumes, so the embedded one is the measure (noisy,
+        # inconsistent distances can embed flatter than their Cayley-Menger |V^2| says)
+        e2 = ((q[verts][:, None] - q[verts][None]) ** 2).sum(-1)
+        nu = normalized_volume(e2)
+        if nu > tol:
+            v_all = signed_volume(q[verts])
+            mu = []
+            for slot in range(4):
+                swapped = list(verts)
+                swapped[slot] = i
+                mu.append(signed_volume(q[swapped]) / v_all)
+            return _out(np.concatenate([[-1.0], mu]), "non-coplanar", nu, return_measure)
     if not _is_flat_area(d2, (j, k, h), dmax2, tol):
         mu_l = barycentric_coplanar(d2, l, (j, k, h))
-        return np.concatenate([[0.0], -mu_l, [1.0]]), "coplanar"
+        return _out(np.concatenate([[0.0], -mu_l, [1.0]]), "coplanar", normalized_area(d2, (j, k, h)),
+                    return_measure)
     (a, b, c), w3 = colinear_weights(d2, (j, k, h))
     w = np.zeros(5)
     w[[a, b, c]] = w3
-    return w, "colinear"
+    return _out(w, "colinear", 0.0, return_measure)
+
+
+def _out(w: np.ndarray, branch: str, measure: float, return_measure: bool) -> tuple:
+    return (w, branch, measure) if return_measure else (w, branch)
 
 
 def coplanar_constraint(d2: ArrayLike, tol: float = DEGENERACY_TOL,

@@ -43,7 +43,7 @@ is at most the measurement error); their thickness only sets the null-space
 dimension, and a dimension above the generic one (a coplanar or colinear
 neighbourhood) lists the element in ``degenerate``.  In ``"combinations"``
 mode Algorithm 3's weights are volume (area) ratios: the measure is
-:func:`~optloc.geometry.normalized_volume` of ``j, k, h, l`` (non-coplanar
+:func:`~optloc.geometry.normalized_volume` of the MDS-embedded ``j, k, h, l`` (non-coplanar
 branch) or :func:`~optloc.geometry.normalized_area` of ``j, k, h``
 (coplanar branches), against ``max(near_tol, 1.5 sqrt(s))`` with ``s`` the
 largest relative sigma of the set's records.
@@ -69,7 +69,7 @@ from .._utils.checks import choice
 from .._utils.cliques import adjacency_sets as _adjacency_sets
 from .._utils.cliques import neighbourhood_cliques as _cliques
 from ..exceptions import InputError
-from ..geometry import DEGENERACY_TOL, normalized_area, normalized_volume, null_space_batch
+from ..geometry import DEGENERACY_TOL, normalized_area, null_space_batch
 from ..measurements import PAIR_KINDS, VECTOR_KINDS, Measurements
 from .algorithm3 import algorithm3, coplanar_constraint
 from .base import ConstraintBatch, csr_shared
@@ -455,14 +455,13 @@ def _clique_combinations(meas, i, clique, tol, near_tol, coplanar, rows, branche
         d2, recs = ratio_matrix(meas, nodes, return_records=True)
         if d2 is None:
             continue
-        w, branch = algorithm3(d2, tol, labels=deg.name(nodes))
+        w, branch, nu = algorithm3(d2, tol, labels=deg.name(nodes), return_measure=True)
         if branch == "colinear":
             deg.degenerate.append(key)
         else:
             if branch == "coplanar":
                 deg.degenerate.append(key)
             # weights are volume (non-coplanar) or area (coplanar) ratios: amplified by 1 / measure
-            nu = normalized_volume(d2, (1, 2, 3, 4)) if branch == "non-coplanar" else normalized_area(d2, (1, 2, 3))
             factor = deg.judge(key, nu, _set_threshold(meas, recs, near_tol), nodes,
                                f"Algorithm 3 set of node {meas.network.labels[i]!r} ({branch} branch)")
             if factor is None:

@@ -68,11 +68,13 @@ def similar_tetrahedra(z_angles: ArrayLike, angles: ArrayLike, scales: ArrayLike
         ``adj(G) c_z / V`` (no ``G^-1``, whose noise a flat tetrahedron
         amplifies by ``1 / V^2``).
     robust : bool
-        True (default): ``|x_j| = sqrt(1 - (b_1j.Z)^2 - (b_1j.Y0)^2)`` with the
-        sign of (5), (8), and ``y_j`` from ``b_1j . Y0`` directly; False: the
-        printed order, ``x`` from (5), (8) (divided by the volume) and ``y``
-        from the norm.  Equal without noise; at 0.01 rad on chen2022 Fig. 2
-        the robust order gives a median RMSE of 0.19 instead of 0.76 (40 seeds).
+        True (default): ``x_j`` is the inverse-variance mean of ``sqrt(1 -
+        (b_1j.Z)^2 - (b_1j.Y0)^2)`` (with the sign of (5), (8); error about
+        noise / ``|x_j|``) and of (5), (8) (error about noise / ``V``), weights
+        ``x_j^2`` and ``V^2``; ``y_j`` from ``b_1j . Y0`` directly.  False:
+        the printed order, ``x`` from (5), (8) and ``y`` from the norm.  Equal
+        without noise; at 0.01 rad on chen2022 Fig. 2 the printed order gives
+        a median RMSE of 0.76, the robust one 0.15 (40 seeds).
 
     Returns
     -------
@@ -122,8 +124,14 @@ def similar_tetrahedra(z_angles: ArrayLike, angles: ArrayLike, scales: ArrayLike
     q[:, 1] = np.stack([np.zeros(m), sz[:, 0], cz[:, 0]], 1)  # (3)
     z = sc * cz[:, 1:]  # (4), (7)
     if robust:
-        # |x| from the unit norm of b_1j (no division by the volume), its sign from (5), (8); y direct
-        x = sc * np.sqrt(np.clip(1.0 - cz[:, 1:] ** 2 - y_dir**2, 0.0, None)) * np.where(sin_plane > 0, 1.0, -1.0)
+        # x_j two ways: from the unit norm of b_1j (error ~ noise / |x_j|) with the sign of (5), (8), and
+        # (5), (8) themselves (error ~ noise / V); combined by inverse variances x_j^2 and V^2; y direct
+        xs = np.sqrt(np.clip(1.0 - cz[:, 1:] ** 2 - y_dir**2, 0.0, None)) * np.where(sin_plane > 0, 1.0, -1.0)
+        ok = np.isfinite(sin_plane)
+        xp = np.where(ok, sin_plane, 0.0)
+        a, b = xs**2, np.where(ok, (vol**2)[:, None], 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = sc * np.where(a + b > 0, (a * xs + b * xp) / (a + b), xs)
         y = sc * y_dir
     else:  # as printed
         x = sc * np.abs(sin_plane) * np.where(sin_plane > 0, 1.0, -1.0)  # (5), (8)
