@@ -27,7 +27,7 @@ from optloc.solvers import localize_partial
 
 
 def run(n_free: int, degree: float, min_degree: int, seed: int, compare_dense: int) -> dict:
-    net = random_network(n_free, n_anchors=8, degree=degree, min_degree=min_degree, seed=seed)
+    net = random_network(n_free, n_anchors=8, degree=degree, min_degree=min_degree, seed=seed, localizable=False)
     t0 = time.perf_counter()
     system = ConstraintSystem(displacement_constraints(simulate(net, seed=seed + 1)).batches, net.n)
     system.partition(net.anchors)

@@ -25,7 +25,7 @@ from optloc.solvers import solve_closed_form
 def run(n_free: int, degree: float, min_degree: int, seed: int) -> dict:
     t = {}
     t0 = time.perf_counter()
-    net = random_network(n_free, n_anchors=8, degree=degree, min_degree=min_degree, seed=seed)
+    net = random_network(n_free, n_anchors=8, degree=degree, min_degree=min_degree, seed=seed, localizable=False)
     t["network"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     meas = simulate(net, seed=seed + 1)

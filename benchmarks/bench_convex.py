@@ -39,7 +39,7 @@ def localizable_network(n_free: int, min_degree: int, seed: int, tries: int = 4)
     constraints; they are made anchors (at their true positions) so that the
     problem is localizable and both methods solve the same problem.
     """
-    net = random_network(n_free, n_anchors=8, min_degree=min_degree, seed=seed)
+    net = random_network(n_free, n_anchors=8, min_degree=min_degree, seed=seed, localizable=False)
     system = ConstraintSystem(displacement_constraints(simulate(net, seed=seed)).batches, net.n)
     anchors = net.anchors.copy()
     for _ in range(tries):
@@ -79,7 +79,7 @@ def robust_table(seeds=(0, 1)) -> None:
     print("| seed | clean LS | corrupted LS | Huber M=0.05 | Huber M=auto (M) | L1 | L1 time s (clarabel) |")
     print("|---|---|---|---|---|---|---|")
     for seed in seeds:
-        net = random_network(60, n_anchors=6, degree=14, seed=seed)
+        net = random_network(60, n_anchors=6, degree=14, seed=seed, localizable=False)
         clean = ConstraintSystem(displacement_constraints(simulate(net, NOISE, seed=seed)).batches, net.n)
         bad = corrupt_constraints(clean, 0.05, seed=seed)
         a, pa, truth = net.anchors, net.positions[net.anchors], net.positions

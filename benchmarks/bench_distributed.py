@@ -118,7 +118,7 @@ def main() -> None:
         system = build_system(prob).system
         case("chen2022 Fig. 2", system, prob.network.anchors, prob.network.positions, args.grad_cap, args.admm_cap)
     for n in args.sizes:
-        net = random_network(n, n_anchors=8, min_degree=12, seed=0)
+        net = random_network(n, n_anchors=8, min_degree=12, seed=0, localizable=False)
         system = build_system(Problem(net)).system
         anchors = net.anchors.copy()
         part = solve_closed_form(system.anchored(anchors, net.positions[anchors]), partial=True)

@@ -4,7 +4,7 @@
 
 Problems: chen2022 Fig. 2 (problems/chen2022_fig2.json, the paper's initial
 estimates) and random mixed networks (``random_network(n, n_anchors=8,
-degree=14, min_degree=8, seed=0)``, initial estimate zero).  Free nodes that
+degree=14, min_degree=8, seed=0, localizable=False)``, initial estimate zero).  Free nodes that
 no constraint couples to an anchor (a few in the random networks) are set
 aside exactly as ``solve_closed_form(partial=True)`` does: their constraints
 touch only each other, so dropping them leaves the rest unchanged.
@@ -136,7 +136,7 @@ def run_fig2(budget: int) -> list[str]:
 
 def run_random(n_free: int, budget: int) -> list[str]:
     t0 = time.perf_counter()
-    problem = Problem(random_network(n_free, n_anchors=8, degree=14, min_degree=8, seed=0))
+    problem = Problem(random_network(n_free, n_anchors=8, degree=14, min_degree=8, seed=0, localizable=False))
     system = build_system(problem).system
     net = problem.network
     system, anchors, dead = localizable_part(system, net)

@@ -39,7 +39,7 @@ def main() -> None:
         n = int(rng.integers(40, args.max_free))
         degree, min_degree = DEGREES[rng.integers(len(DEGREES))]
         seed = int(rng.integers(10**6))
-        net = random_network(n, n_anchors=8, degree=degree, min_degree=min_degree, seed=seed)
+        net = random_network(n, n_anchors=8, degree=degree, min_degree=min_degree, seed=seed, localizable=False)
         system = ConstraintSystem(displacement_constraints(simulate(net, seed=seed + 1)).batches, net.n)
         k = system.partition(net.anchors).K_ff.toarray()
         w = np.linalg.eigvalsh(k) / np.abs(k).sum(axis=0).max()

@@ -17,6 +17,9 @@ Exit status
     estimates are shown.  This is apart from 1 because it says nothing
     about the network: more iterations, a looser ``--tol`` or another
     ``--method`` may locate every node.
+141
+    Standard output was closed early (``optloc check FILE | head -1``):
+    the command stops quietly, as a tool killed by SIGPIPE would.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import contextlib
 import io
 import json
 import math
+import os
 import sys
 import warnings
 
@@ -242,6 +246,9 @@ def main(argv: list[str] | None = None) -> int:
         except (_UsageError, OptlocError) as exc:
             print(f"optloc: error: {' '.join(str(exc).split())}", file=sys.stderr)
             return 2
+        except BrokenPipeError:  # e.g. `optloc check FILE | head -1`: stop quietly, as a SIGPIPE'd tool would
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at interpreter exit
+            return 128 + 13
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,10 +10,15 @@ from scipy.spatial import cKDTree
 from ._utils.checks import as_seed_rng
 from .data_types import Seed
 from .exceptions import InputError
+from .geometry import random_rotations
+from .measurements import simulate
 from .network import SENSOR_KINDS, Network
 from .system import ConstraintSystem
 
-__all__ = ["random_network", "random_geometric_edges", "corrupt_constraints"]
+__all__ = ["random_network", "random_geometric_edges", "corrupt_constraints", "DENSIFY_ATTEMPTS"]
+
+#: Densifications :func:`random_network` tries before it gives up on a localizable network.
+DENSIFY_ATTEMPTS = 6
 
 
 def random_geometric_edges(points: np.ndarray, degree: float, min_degree: int = 0) -> np.ndarray:
@@ -52,8 +57,18 @@ def random_network(
     sensors: str | Mapping[str, float] = "mixed",
     seed: Seed = None,
     size: float = 100.0,
+    localizable: bool = True,
 ) -> Network:
     """A random geometric network in a cube with random local frames.
+
+    By default the network is one that its own checker calls localizable:
+    when the displacement constraints of its noise-free measurements leave a
+    free node unlocated, the graph is densified (``degree`` times 1.25 and
+    ``min_degree + 2``, same positions, anchors, sensor kinds and frames)
+    and checked again, up to :data:`DENSIFY_ATTEMPTS` times; the mean degree
+    of the result can therefore exceed ``degree``.  Pass
+    ``localizable=False`` for the plain random geometric graph (e.g. to
+    study unlocalizable networks).
 
     Parameters
     ----------
@@ -75,16 +90,27 @@ def random_network(
         Source of positions, sensor kinds and frames.
     size : float
         Edge length of the cube.
+    localizable : bool
+        Densify until every free node is localizable (see above).
 
     Returns
     -------
     Network
+
+    Raises
+    ------
+    InputError
+        Bad sizes or shares, or ``localizable`` set and no densification
+        within :data:`DENSIFY_ATTEMPTS` gave a localizable network.
 
     Examples
     --------
     >>> net = random_network(50, seed=0)
     >>> net.n, int(net.anchors.sum())
     (54, 4)
+    >>> sparse = random_network(100, seed=0, localizable=False)  # the plain geometric graph
+    >>> len(sparse.edges) < len(random_network(100, seed=0).edges)
+    True
     """
     if n_free < 1:
         raise InputError(f"n_free: expected at least 1, got {n_free}")
@@ -102,11 +128,33 @@ def random_network(
         d = np.linalg.norm(pos - t, axis=1)
         d[anchors] = np.inf
         anchors[int(np.argmin(d))] = True
-    edges = random_geometric_edges(pos, degree, min_degree)
     kinds = _sensor_kinds(sensors, n, rng)
-    return Network(pos, edges, anchors=anchors, sensors=kinds, seed=rng)
+    frames = random_rotations(n, rng)
+    for attempt in range(DENSIFY_ATTEMPTS + 1):
+        edges = random_geometric_edges(pos, degree * 1.25**attempt, min_degree + 2 * attempt)
+        net = Network(pos, edges, anchors=anchors, sensors=kinds, frames=frames)
+        if not localizable or _localizable(net):
+            return net
+    raise InputError(f"random_network: no localizable network within {DENSIFY_ATTEMPTS} densifications "
+                     f"(mean degree up to {degree * 1.25**DENSIFY_ATTEMPTS:.0f}); pass more anchors, a larger "
+                     f"degree, or localizable=False")
 
 
+def _localizable(net: Network) -> bool:
+    """Do the noise-free displacement constraints of ``net`` pass the closed form's nonsingularity test?
+
+    One sparse factorization of ``M_ff`` (a suspect factor counts as
+    unlocalizable: the cost of a false alarm is one more densification).
+    """
+    from .constraints.displacement import displacement_constraints
+    from .linalg.factor import factor_spd
+    from .linalg.tolerances import RANK_RTOL
+
+    batches = [b for b in displacement_constraints(simulate(net)).batches if b.m]
+    if not batches:
+        return False
+    part = ConstraintSystem(batches, net.n).anchored(net.anchors).partition
+    return not factor_spd(part.M_ff if part.K_ff is None else part.K_ff).suspect(RANK_RTOL)
 def _sensor_kinds(sensors, n: int, rng: np.random.Generator) -> list:
     if isinstance(sensors, str) and sensors != "mixed":
         if sensors not in SENSOR_KINDS:

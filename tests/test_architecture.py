@@ -79,7 +79,7 @@ LAYERS = [
     ("optloc.constraints", "optloc.system"),
     ("optloc.linalg",),
     ("optloc.solvers",),
-    ("optloc.localizability", "optloc.distributed", "optloc.generators", "optloc.io"),
+    ("optloc.accuracy", "optloc.localizability", "optloc.distributed", "optloc.generators", "optloc.io"),
     ("optloc.pipeline", "optloc.methods"),
     ("optloc.cli", "optloc._cli_methods", "optloc"),
 ]

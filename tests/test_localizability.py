@@ -41,7 +41,8 @@ def _with_anchors(net, anchors, positions=None):
 @pytest.fixture(scope="module")
 def dense_net():
     # 40 free nodes, relative-position sensors, many neighbours: well constrained
-    return random_network(40, n_anchors=8, degree=14, min_degree=10, sensors="relative_position", seed=3)
+    return random_network(40, n_anchors=8, degree=14, min_degree=10, sensors="relative_position", seed=3,
+                          localizable=False)
 
 
 # --------------------------------------------------------------- bundled problems
@@ -166,7 +167,7 @@ def test_removing_an_edge_flips_exactly_when_a_constraint_is_lost():
 
 # --------------------------------------------------------------- dense vs sparse, partial solve
 def test_sparse_path_matches_dense_on_a_sparse_network():
-    net = random_network(300, n_anchors=8, degree=10, min_degree=6, seed=0)
+    net = random_network(300, n_anchors=8, degree=10, min_degree=6, seed=0, localizable=False)
     s = _system(net)
     dense = rf_nullspace(s.anchored(net.anchors), dense_limit=10**6)
     pinned = rf_nullspace(s.anchored(net.anchors), dense_limit=0)

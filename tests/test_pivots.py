@@ -21,7 +21,8 @@ from optloc.solvers import solve_closed_form
 
 
 def _system(n_free, degree, min_degree, seed, sensors="mixed"):
-    net = random_network(n_free, n_anchors=8, degree=degree, min_degree=min_degree, sensors=sensors, seed=seed)
+    net = random_network(n_free, n_anchors=8, degree=degree, min_degree=min_degree, sensors=sensors, seed=seed,
+                         localizable=False)
     meas = simulate(net, seed=seed + 1)
     return net, ConstraintSystem(displacement_constraints(meas).batches, net.n)
 
