@@ -71,12 +71,13 @@ def barycentric_coplanar(d2: np.ndarray, x: int, tri: Sequence[int]) -> np.ndarr
         ``(3,)`` weights ``mu`` with ``p_x = sum mu_t p_t``.
     """
     a, b, c = tri
-    area = np.sqrt(max(cayley_menger_area_sq(d2, a, b, c), 0.0))
+    # |S^2|: noisy distances can give S^2 < 0 (the measure of normalized_area reads the same)
+    area = np.sqrt(abs(cayley_menger_area_sq(d2, a, b, c)))
     mags = np.array(
         [
-            np.sqrt(max(cayley_menger_area_sq(d2, x, b, c), 0.0)),
-            np.sqrt(max(cayley_menger_area_sq(d2, x, c, a), 0.0)),
-            np.sqrt(max(cayley_menger_area_sq(d2, x, a, b), 0.0)),
+            np.sqrt(abs(cayley_menger_area_sq(d2, x, b, c))),
+            np.sqrt(abs(cayley_menger_area_sq(d2, x, c, a))),
+            np.sqrt(abs(cayley_menger_area_sq(d2, x, a, b))),
         ]
     ) / area
     scale = d2[np.ix_(list(tri) + [x], list(tri) + [x])].max()
