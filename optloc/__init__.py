@@ -29,6 +29,8 @@ _NAMES = {
     "ConvergenceError": "optloc.exceptions",
     "RankFailure": "optloc.exceptions",
     "DegenerateNeighbourhoodError": "optloc.exceptions",
+    "DegenerateGeometryError": "optloc.exceptions",
+    "DegenerateGeometryWarning": "optloc.exceptions",
     "DivergenceWarning": "optloc.exceptions",
     "IllConditionedWarning": "optloc.exceptions",
     "InputError": "optloc.exceptions",
@@ -58,6 +60,13 @@ _NAMES = {
     "Localization": "optloc.pipeline",
     "build_system": "optloc.pipeline",
     "check_problem": "optloc.pipeline",
+    "placement_check": "optloc.pipeline",
+    "placement_verdict": "optloc.localizability",
+    "identifiability": "optloc.accuracy",
+    "crb": "optloc.accuracy",
+    "fisher_information": "optloc.accuracy",
+    "measurement_jacobian": "optloc.accuracy",
+    "estimate_frames": "optloc.accuracy",
     "localize": "optloc.pipeline",
     "Solution": "optloc.solvers",
     "localize_partial": "optloc.solvers",
@@ -72,6 +81,7 @@ _NAMES = {
 __getattr__, __dir__ = attach(__name__, _NAMES)
 
 if TYPE_CHECKING:  # the same names, for type checkers and IDEs
+    from .accuracy import crb, estimate_frames, fisher_information, identifiability, measurement_jacobian
     from .constraints import (
         ConstraintBatch,
         LinearConstraint,
@@ -84,6 +94,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and IDEs
         CollocatedNodesError,
         ConstraintError,
         ConvergenceError,
+        DegenerateGeometryError,
+        DegenerateGeometryWarning,
         DegenerateNeighbourhoodError,
         DivergenceWarning,
         IllConditionedWarning,
@@ -98,11 +110,19 @@ if TYPE_CHECKING:  # the same names, for type checkers and IDEs
     )
     from .generators import random_network
     from .io import Problem, from_networkx, load_problem, save_problem, to_networkx
-    from .localizability import LocalizabilityReport, check_localizability, generic_localizability
+    from .localizability import LocalizabilityReport, check_localizability, generic_localizability, placement_verdict
     from .measurements import Measurements, simulate
     from .methods import METHODS, Method
     from .network import SENSOR_KINDS, Network
-    from .pipeline import BUILDER_KINDS, Assembly, Localization, build_system, check_problem, localize
+    from .pipeline import (
+        BUILDER_KINDS,
+        Assembly,
+        Localization,
+        build_system,
+        check_problem,
+        localize,
+        placement_check,
+    )
     from .solvers import Solution, localize_partial, solve_closed_form
     from .solvers.convex import formulate, solve_cvxpy
     from .solvers.formulation import Formulation
@@ -140,6 +160,13 @@ __all__ = [
     "BUILDER_KINDS",
     "check_localizability",
     "check_problem",
+    "placement_check",
+    "placement_verdict",
+    "identifiability",
+    "crb",
+    "fisher_information",
+    "measurement_jacobian",
+    "estimate_frames",
     "localize_partial",
     "generic_localizability",
     "LocalizabilityReport",
@@ -149,6 +176,8 @@ __all__ = [
     "ProblemFileError",
     "CollocatedNodesError",
     "DegenerateNeighbourhoodError",
+    "DegenerateGeometryError",
+    "DegenerateGeometryWarning",
     "MeasurementError",
     "ConstraintError",
     "NotLocalizableError",

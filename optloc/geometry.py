@@ -173,7 +173,7 @@ def affine_distance_sq(d2: np.ndarray, weights: np.ndarray, idx: ArrayLike, x: i
     return float(w @ d2[x, idx] - 0.5 * w @ d2[np.ix_(idx, idx)] @ w)
 
 
-def normalized_volume(d2: np.ndarray, idx=(0, 1, 2, 3)) -> float:
+def normalized_volume(d2: np.ndarray, idx: tuple[int, ...] = (0, 1, 2, 3)) -> float:
     """Scale-free thickness of the tetrahedron ``idx``: its volume over that of a regular one.
 
     ``nu = 6 sqrt(2) |V| / l^3`` with ``l^2`` the mean of the six squared
@@ -197,7 +197,7 @@ def normalized_volume(d2: np.ndarray, idx=(0, 1, 2, 3)) -> float:
     return float(6.0 * np.sqrt(2.0) * np.sqrt(v2) / l2**1.5) if l2 > 0 else 0.0
 
 
-def normalized_area(d2: np.ndarray, idx=(0, 1, 2)) -> float:
+def normalized_area(d2: np.ndarray, idx: tuple[int, ...] = (0, 1, 2)) -> float:
     """Scale-free thickness of the triangle ``idx``: its area over that of an equilateral one.
 
     ``4 |S| / (sqrt(3) l^2)`` with ``l^2`` the mean squared side (1 for an

@@ -29,7 +29,7 @@ from .data_types import ArrayLike, Seed
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
 
-__all__ = ["Measurements", "MeasurementTable", "simulate", "VECTOR_KINDS", "PAIR_KINDS", "EXTRA_KINDS",
+__all__ = ["Measurements", "MeasurementTable", "simulate", "exact_values", "VECTOR_KINDS", "PAIR_KINDS", "EXTRA_KINDS",
            "NOISE_KINDS"]
 
 VECTOR_KINDS = ("relative_position", "bearing")
@@ -303,7 +303,7 @@ class Measurements:
         check_finite(pos, "positions", net.labels)
         q = net.frames if frames is None else frames
         other = _with_placement(net, pos, q)
-        tables = {k: MeasurementTable(k, t.at, t.to, _exact_values(k, t.at, t.to, other.positions, other.frames),
+        tables = {k: MeasurementTable(k, t.at, t.to, exact_values(k, t.at, t.to, other.positions, other.frames),
                                       t.sigma.copy(), t.source_index.copy())
                   for k, t in self.tables.items()}
         return Measurements(other, tables)
@@ -652,7 +652,7 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed: S
     tables = {}
     for kind, (at, to) in _enumerate_records(network).items():
         sigma = float(noise.get(kind, 0.0))
-        value = _add_noise(kind, _exact_values(kind, at, to, network.positions, network.frames), sigma, rng)
+        value = _add_noise(kind, exact_values(kind, at, to, network.positions, network.frames), sigma, rng)
         tables[kind] = MeasurementTable(kind, at, to, value, np.full(at.size, sigma))
     return Measurements(network, tables)
 
@@ -685,7 +685,7 @@ def _enumerate_records(net: Network) -> dict:
     return out
 
 
-def _exact_values(kind: str, at: np.ndarray, to: np.ndarray, positions: np.ndarray,
+def exact_values(kind: str, at: np.ndarray, to: np.ndarray, positions: np.ndarray,
                  frames: np.ndarray) -> np.ndarray:
     """Noise-free values of records of one kind: the measurement model.
 
@@ -713,7 +713,7 @@ def _exact_values(kind: str, at: np.ndarray, to: np.ndarray, positions: np.ndarr
     --------
     >>> p = np.array([[0.0, 0, 0], [3, 0, 0], [0, 4, 0]])
     >>> q = np.broadcast_to(np.eye(3), (3, 3, 3))
-    >>> _exact_values("ratio", np.array([0]), np.array([[1, 2]]), p, q).tolist()
+    >>> exact_values("ratio", np.array([0]), np.array([[1, 2]]), p, q).tolist()
     [0.75]
     """
     p, q = positions, frames

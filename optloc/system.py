@@ -97,7 +97,7 @@ class ConstraintSystem:
         for b in batches:
             if not isinstance(b, ConstraintBatch):
                 raise TypeError(f"batches: expected ConstraintBatch objects, got {type(b).__name__}")
-            b.validate(self.n)
+            b.validate(self.n, labels=self.labels)
         self.n_duplicates = 0
         batches = ConstraintBatch.concatenate(list(batches))
         if dedupe:

@@ -13,7 +13,7 @@ from optloc.accuracy.jacobian import measurement_jacobian
 from optloc.exceptions import MeasurementError
 from optloc.generators import random_network
 from optloc.geometry import random_rotations
-from optloc.measurements import NOISE_KINDS, Measurements, _exact_values, simulate
+from optloc.measurements import NOISE_KINDS, Measurements, exact_values, simulate
 from optloc.network import Network
 
 NOISE = {"relative_position": 0.05, "distance": 0.05, "bearing": 0.01, "angle": 0.01, "ratio": 0.005,
@@ -218,4 +218,4 @@ def test_every_kind_has_information():
         bound = crb(meas)
         assert np.isfinite(bound.covariance[bound.determined]).all()
     assert set(NOISE) == set(NOISE_KINDS)
-    assert _exact_values is not None and random_rotations is not None
+    assert exact_values is not None and random_rotations is not None

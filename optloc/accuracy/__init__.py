@@ -10,3 +10,12 @@
   bound (selected inversion of the sparse information);
 * :mod:`~optloc.accuracy.frames` -- per-node least-squares frames from given positions.
 """
+
+from .crb import CramerRaoBound, crb
+from .fisher import FisherInformation, fisher_information
+from .frames import estimate_frames
+from .identifiability import Identifiability, identifiability
+from .jacobian import MeasurementJacobian, measurement_jacobian
+
+__all__ = ["measurement_jacobian", "MeasurementJacobian", "identifiability", "Identifiability", "fisher_information",
+           "FisherInformation", "crb", "CramerRaoBound", "estimate_frames"]

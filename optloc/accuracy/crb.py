@@ -38,9 +38,10 @@ import scipy.linalg as la
 import scipy.sparse as sp
 
 from .._utils.checks import matrix_norm1
+from ..data_types import ArrayLike
 from ..exceptions import SolverError
 from ..linalg.factor import splu_spd
-from ..linalg.nullspace import NullSpace, _qr_pins, psd_null
+from ..linalg.nullspace import NullSpace, psd_null, qr_pins
 from ..linalg.tolerances import NODE_TOL, RANK_RTOL
 from ..measurements import Measurements
 from .fisher import EXACT_WEIGHT, FisherInformation, fisher_information
@@ -220,7 +221,8 @@ def selected_inverse_blocks(a: sp.spmatrix, groups: np.ndarray) -> tuple[np.ndar
                  "peak_front_entries": int(peak)}
 
 
-def crb(measurements: Measurements, positions=None, frames=None, *, sigma: Mapping[str, float] | None = None,
+def crb(measurements: Measurements, positions: ArrayLike | None = None, frames: ArrayLike | None = None, *,
+        sigma: Mapping[str, float] | None = None,
         exact_weight: float = EXACT_WEIGHT, rank_tolerance: float = RANK_RTOL,
         node_tolerance: float = NODE_TOL) -> CramerRaoBound:
     """Cramér-Rao bound of the free positions (module docstring), each node's frame a nuisance.
@@ -288,7 +290,7 @@ def crb(measurements: Measurements, positions=None, frames=None, *, sigma: Mappi
         return CramerRaoBound(info.free, cov, determined, True, info, stats)
     keep = np.ones(3 * nf, bool)
     if v.shape[1]:
-        keep[_qr_pins(v)] = False  # gauge: one coordinate per null direction
+        keep[qr_pins(v)] = False  # gauge: one coordinate per null direction
     nodes = np.flatnonzero(determined & keep.reshape(nf, 3).all(axis=1))
     t2 = time.perf_counter()
     if nodes.size:

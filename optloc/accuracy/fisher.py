@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..data_types import ArrayLike
 from ..exceptions import MeasurementError
 from ..linalg.tolerances import RANK_RTOL
 from ..measurements import Measurements
@@ -204,7 +205,8 @@ def eliminate_frames(full: sp.spmatrix, n_position: int,
     return s.tocsc(), keep.sum(axis=1).astype(np.int64)
 
 
-def fisher_information(measurements: Measurements, positions=None, frames=None, *,
+def fisher_information(measurements: Measurements, positions: ArrayLike | None = None,
+                       frames: ArrayLike | None = None, *,
                        sigma: Mapping[str, float] | None = None, exact_weight: float = EXACT_WEIGHT,
                        rank_tolerance: float = RANK_RTOL) -> FisherInformation:
     """Fisher information of the measurements at a placement (module docstring), frames eliminated.

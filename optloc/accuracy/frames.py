@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._utils.checks import as_float_array, check_finite
+from ..data_types import ArrayLike
 from ..measurements import Measurements
 
 __all__ = ["estimate_frames"]
@@ -14,7 +15,7 @@ __all__ = ["estimate_frames"]
 FRAME_RANK_RTOL = 1e-9
 
 
-def estimate_frames(measurements: Measurements, positions) -> tuple[np.ndarray, np.ndarray]:
+def estimate_frames(measurements: Measurements, positions: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Per node, the rotation ``Q_i`` that best maps its local vectors onto the global ones.
 
     Minimizes ``sum_k w_k ||Q_i a_k - b_k||^2`` over rotations, where each

@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .._utils.checks import matrix_norm1
+from ..data_types import ArrayLike
 from ..linalg.nullspace import NullSpace, psd_null
 from ..linalg.tolerances import NODE_TOL, RANK_RTOL
 from ..measurements import Measurements
@@ -98,7 +99,7 @@ def _unit_free(meas: Measurements, jac: MeasurementJacobian, p: np.ndarray) -> s
     return (sp.diags(rs) @ jac.matrix @ sp.diags(cs)).tocsr()
 
 
-def identifiability(measurements: Measurements, positions=None, frames=None, *,
+def identifiability(measurements: Measurements, positions: ArrayLike | None = None, frames: ArrayLike | None = None, *,
                     rank_tolerance: float = RANK_RTOL, node_tolerance: float = NODE_TOL) -> Identifiability:
     """Per free node: is it determined by the measurements to first order? (module docstring)
 

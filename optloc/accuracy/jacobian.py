@@ -1,6 +1,6 @@
 """Sparse Jacobian of every measurement record with respect to the free positions and the local frames.
 
-The measurement model is :func:`optloc.measurements._exact_values` (the one
+The measurement model is :func:`optloc.measurements.exact_values` (the one
 :func:`~optloc.measurements.simulate` and
 :meth:`~optloc.measurements.Measurements.replay` use).  Unknowns, in column
 order:
@@ -36,8 +36,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .._utils.checks import as_float_array, check_finite
+from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError, InputError
-from ..measurements import Measurements, MeasurementTable, _exact_values
+from ..measurements import Measurements, MeasurementTable, exact_values
 
 __all__ = ["MeasurementJacobian", "measurement_jacobian", "FRAME_KINDS", "FRAME_FREE_KINDS", "VALUE_DIM",
            "DEGENERATE_SIN", "skew"]
@@ -147,7 +148,7 @@ def _kind_blocks(t: MeasurementTable, p: np.ndarray, q: np.ndarray, net) -> tupl
     at, to, kind = t.at, t.to, t.kind
     eye = np.eye(3)
     if kind == "gravity":
-        return [], skew(_exact_values(kind, at, to, p, q))
+        return [], skew(exact_values(kind, at, to, p, q))
     if kind in ("relative_position", "bearing"):
         qt = q[at].transpose(0, 2, 1)  # Q_i^T
         v = np.einsum("nij,nj->ni", qt, p[to] - p[at])
@@ -201,7 +202,8 @@ def _kind_blocks(t: MeasurementTable, p: np.ndarray, q: np.ndarray, net) -> tupl
     raise InputError(f"measurement_jacobian: unknown kind {kind!r}")
 
 
-def measurement_jacobian(measurements: Measurements, positions=None, frames=None) -> MeasurementJacobian:
+def measurement_jacobian(measurements: Measurements, positions: ArrayLike | None = None,
+                         frames: ArrayLike | None = None) -> MeasurementJacobian:
     """Sparse Jacobian of every record's value at a placement (module docstring for the layout).
 
     Parameters
@@ -264,7 +266,7 @@ def measurement_jacobian(measurements: Measurements, positions=None, frames=None
             cols.append(np.broadcast_to(c, c.shape[:1] + (dim, 3)).ravel())
             vals.append(blk[keep].ravel())
         row_record.append(np.repeat(off + np.arange(m), dim))
-        values.append(_exact_values(kind, t.at, t.to, p, q).reshape(-1))
+        values.append(exact_values(kind, t.at, t.to, p, q).reshape(-1))
         counts.append(np.full(m, dim))
         r0 += dim * m
     mat = sp.csr_matrix((_cat(vals, float), (_cat(rows, np.int64), _cat(cols, np.int64))), shape=(r0, ncol))

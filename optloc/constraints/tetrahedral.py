@@ -29,6 +29,7 @@ a_jZ) / sin a_2Z``.
 from __future__ import annotations
 
 from collections.abc import Collection
+from typing import Any
 
 import numpy as np
 
@@ -422,7 +423,7 @@ class TetrahedralBatch(ConstraintBatch):
         for the builders' common interface.
     """
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.skipped: list = []
         self.weighted: dict = {}

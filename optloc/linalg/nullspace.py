@@ -51,7 +51,7 @@ from .dense import gram_nullspace, psd_nullspace
 from .factor import Factorization, factor_spd, unanchored
 from .tolerances import BORDERLINE, DENSE_RF_ENTRIES, DENSE_UNKNOWNS, NODE_TOL, NULL_ACCURACY, PIN_TOL, RANK_RTOL
 
-__all__ = ["NullSpace", "rf_nullspace", "psd_null"]
+__all__ = ["NullSpace", "rf_nullspace", "psd_null", "qr_pins"]
 
 #: Refactorizations before giving up (the null space is then flagged incomplete).
 MAX_ROUNDS = 8
@@ -196,7 +196,7 @@ def rf_nullspace(anchored: AnchoredSystem, *, rank_tolerance: float = RANK_RTOL,
         stats["null_eigenvalue_max"] = float(w.max()) if w.size else 0.0
         pieces = [(np.arange(n_unk), v)] if v.shape[1] else []
         alive = np.arange(n_unk)
-        schur, ok = _schur(a, _qr_pins(v), rtol, norm1), True
+        schur, ok = _schur(a, qr_pins(v), rtol, norm1), True
         method = "dense"
     else:
         dead = unanchored(a, fa)
@@ -264,7 +264,7 @@ def psd_null(a: sp.spmatrix, *, rank_tolerance: float = RANK_RTOL, dense_limit: 
     return v, ok
 
 
-def _qr_pins(v: np.ndarray) -> np.ndarray:
+def qr_pins(v: np.ndarray) -> np.ndarray:
     """Rows of ``v`` (one per column) forming a well-conditioned square block."""
     if not v.shape[1]:
         return np.zeros(0, np.int64)
@@ -324,7 +324,7 @@ def _regularize(a, alive, rtol, norm1, pin_tol):
             v = _small_eigvecs(f, keep.size, rtol * norm1)
             if not v.shape[1]:
                 return _pin_until_regular(a, alive, rtol, norm1, pin_tol)
-            rows = _qr_pins(v)
+            rows = qr_pins(v)
             pins.append(keep[rows])
             vectors += [(keep, v[:, c] / np.linalg.norm(v[:, c])) for c in range(v.shape[1])]
             keep = np.setdiff1d(keep, pins[-1])
@@ -381,7 +381,7 @@ def _pin_until_regular(a, alive, rtol, norm1, pin_tol):
             # near-null directions the pivots do not show (spread-out soft modes): find them by
             # Lanczos on the inverse with this factorization and pin where they are largest
             v = _small_eigvecs(f, keep.size, rtol * norm1)
-            tiny = np.union1d(tiny, keep[_qr_pins(v)])
+            tiny = np.union1d(tiny, keep[qr_pins(v)])
         if not tiny.size:
             tiny = keep[where[np.argsort(f.pivots)[:8]]]
         p = np.union1d(p, tiny)

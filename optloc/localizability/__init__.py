@@ -11,6 +11,9 @@ Main entry points
 -----------------
 check_localizability(anchored, *, positions=None, ...)
     The full check, a :class:`LocalizabilityReport`.
+placement_verdict(measurements, rebuild, positions, anchors, ...)
+    The verdict noise cannot flip: exact rank tests of the same records and
+    construction at random placements (what noisy data are judged by).
 generic_localizability(network_or_graph, sensors, anchors, *, realizations=5, seed=None)
     Graph-only verdict from random realizations.
 distributed_check(anchored, *, ...)
@@ -32,11 +35,17 @@ from .generic import GenericReport, generic_localizability
 from .neighbour_check import DistributedCheck, distributed_check
 from .reachability import gravity_graph, h_test, ns1_test, ns2_test, two_reachable
 from .report import VERDICT_NO, VERDICT_YES, LocalizabilityReport, TestResult
+from .structural import PlacementVerdict, apply_placement_verdict, is_exact, placement_verdict, random_placement
 from .theorems import anchor_span_test, rigidity_test, tetrahedral_test
 from .verdicts import DEFAULT_TESTS, TESTS, check_localizability
 
 __all__ = [
     "check_localizability",
+    "placement_verdict",
+    "PlacementVerdict",
+    "apply_placement_verdict",
+    "random_placement",
+    "is_exact",
     "generic_localizability",
     "GenericReport",
     "distributed_check",

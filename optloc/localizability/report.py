@@ -85,6 +85,22 @@ class LocalizabilityReport:
         False when the null-space search was capped (more nodes may be unlocalizable).
     solution : object or None
         Partial solution (:class:`~optloc.solvers.result.Solution`) if requested.
+    basis : str
+        What the verdict rests on: ``"data"`` (the rank test at the data:
+        exact measurements, or constraints given directly) or
+        ``"random placements"`` (noisy data: the same records and
+        construction at random placements,
+        :func:`~optloc.localizability.placement_verdict`).
+    exact_only_nodes : list
+        Noisy data only: free nodes localizable at the true geometry (known
+        positions) but not at random placements, i.e. only if the coplanar or
+        colinear arrangements of the data were exact.  They are among
+        ``unlocalizable_nodes``.
+    undetermined_nodes : list or None
+        Free nodes the measurements do not determine to first order (rank of
+        the measurement Jacobian, frames as nuisance); None when not computed.
+    notes : list of str
+        What the reader must know about the verdict (noise, degenerate elements).
     """
 
     localizable: bool
@@ -99,6 +115,10 @@ class LocalizabilityReport:
     tolerance: dict = field(default_factory=dict)
     complete: bool = True
     solution: object = None
+    basis: str = "data"
+    exact_only_nodes: list = field(default_factory=list)
+    undetermined_nodes: list | None = None
+    notes: list = field(default_factory=list)
 
     @property
     def verdict(self) -> str:
@@ -117,6 +137,10 @@ class LocalizabilityReport:
             "nullity": int(self.nullity),
             "n_free": int(self.n_free),
             "complete": self.complete,
+            "basis": self.basis,
+            "exact_only_nodes": _jsonable(self.exact_only_nodes),
+            "undetermined_nodes": None if self.undetermined_nodes is None else _jsonable(self.undetermined_nodes),
+            "notes": list(self.notes),
             "tolerance": _jsonable(self.tolerance),
             "tests": {k: t.to_dict() for k, t in self.tests.items()},
             "assumptions": {k: t.to_dict() for k, t in self.assumptions.items()},
@@ -128,7 +152,8 @@ class LocalizabilityReport:
         return out
 
     def __str__(self) -> str:
-        head = f"{self.verdict}: rank R_f = {self.rank} of {self.expected_rank} (nullity {self.nullity})"
+        where = "" if self.basis == "data" else f" at {self.basis}"
+        head = f"{self.verdict}: rank R_f = {self.rank} of {self.expected_rank} (nullity {self.nullity}{where})"
         lines = [head]
         if self.unlocalizable_nodes:
             by_dim: dict = {}
@@ -139,6 +164,13 @@ class LocalizabilityReport:
                              f"{_names(by_dim[dim])}")
             if not self.complete:
                 lines.append("  (null-space search capped: more nodes may be unlocalizable)")
+        if self.exact_only_nodes:
+            lines.append(f"  localizable only if the data's degeneracies were exact: {_names(self.exact_only_nodes)}")
+        if self.undetermined_nodes is not None:
+            lines.append("measurements: " + ("every free node determined to first order" if not self.undetermined_nodes
+                                             else f"{len(self.undetermined_nodes)} free node(s) not determined to "
+                                                  f"first order: {_names(self.undetermined_nodes)}"))
+        lines += [f"note: {n}" for n in self.notes]
         for group, items in (("tests", self.tests), ("assumptions", self.assumptions)):
             if items:
                 lines.append(f"{group}:")

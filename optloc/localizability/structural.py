@@ -32,7 +32,7 @@ caller, which keeps the test at the data when the data are exact
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,8 +46,10 @@ from ..linalg.nullspace import rf_nullspace
 from ..linalg.tolerances import NODE_TOL, RANK_RTOL
 from ..measurements import Measurements
 from ..system import ConstraintSystem
+from .report import LocalizabilityReport, TestResult
 
-__all__ = ["PlacementVerdict", "placement_verdict", "random_placement", "is_exact", "DRAWS", "MIN_ASPECT"]
+__all__ = ["PlacementVerdict", "placement_verdict", "random_placement", "is_exact", "apply_placement_verdict", "DRAWS",
+           "MIN_ASPECT"]
 
 #: Random placements per verdict (a node is localizable only if it is in every one).
 DRAWS = 3
@@ -127,7 +129,7 @@ def is_exact(measurements: Measurements | None) -> bool:
     --------
     >>> from optloc.generators import random_network
     >>> from optloc.measurements import simulate
-    >>> net = random_network(20, seed=0, localizable=False)
+    >>> net = random_network(20, sensors="distance", seed=0, localizable=False)
     >>> is_exact(simulate(net, seed=0)), is_exact(simulate(net, {"distance": 0.01}, seed=0))
     (True, False)
     """
@@ -283,3 +285,62 @@ def placement_verdict(measurements: Measurements | None, rebuild: Callable[[Meas
         rank=worst.rank, expected_rank=worst.expected_rank, complete=complete,
         user_rows="none" if user_rows is None or not user_rows.n_rows else ("inside" if inside_all else "outside"),
         placements=placements)
+
+
+def apply_placement_verdict(report: LocalizabilityReport, verdict: PlacementVerdict, *,
+                            exact_only: Sequence = ()) -> LocalizabilityReport:
+    """Make a report of noisy data follow the placement verdict (the rank at the data becomes a figure).
+
+    Parameters
+    ----------
+    report : LocalizabilityReport
+        The check at the data (:func:`~optloc.localizability.check_localizability`).
+    verdict : PlacementVerdict
+    exact_only : sequence of labels
+        Free nodes localizable at the true geometry but not at random placements.
+
+    Returns
+    -------
+    LocalizabilityReport
+        ``report``, changed in place: verdict, nodes, freedom, rank and nullity
+        from ``verdict``; the test at the data kept as ``"rank_at_data"``.
+
+    Examples
+    --------
+    >>> from optloc.pipeline import check_problem
+    >>> from optloc.io import Problem
+    >>> from optloc.generators import random_network
+    >>> rep = check_problem(Problem(random_network(30, seed=0), noise={"distance": 0.01}), tests=["rank"])
+    >>> rep.basis, rep.localizable, "rank_at_data" in rep.tests
+    ('random placements', True, True)
+    """
+    at_data = report.tests.pop("rank", None)
+    if at_data is not None:
+        at_data.note = ("noisy rows are inconsistent, so the rank at the data does not decide: "
+                        "directions that exact rows leave free are only weakly penalized")
+        at_data.name = "rank_Rf_at_data"
+        report.tests["rank_at_data"] = at_data
+    report.tests["rank"] = TestResult(
+        "rank_Rf_random_placements", verdict.all_localizable,
+        {"draws": verdict.draws, "nullities": verdict.nullities, "rank": verdict.rank,
+         "expected_rank": verdict.expected_rank, "user_rows": verdict.user_rows},
+        "fang2020 Theorem 1; chen2022 Theorem 1, Lemma 4 (at noise-free random placements)",
+        "" if verdict.all_localizable else f"{len(verdict.unlocalizable_nodes)} free node(s) move with the null space "
+        "at a random placement", list(verdict.unlocalizable_nodes))
+    report.localizable = verdict.all_localizable
+    report.unlocalizable_nodes = list(verdict.unlocalizable_nodes)
+    report.freedom = dict(verdict.freedom)
+    report.rank, report.expected_rank = verdict.rank, verdict.expected_rank
+    report.nullity = max(verdict.nullities)
+    report.complete = verdict.complete
+    report.basis = "random placements"
+    report.exact_only_nodes = list(exact_only)
+    report.notes.append(f"noisy measurements: the verdict is the exact rank test of the same records and "
+                        f"construction at {verdict.draws} noise-free random placements")
+    if verdict.varying_nodes:
+        report.notes.append(f"the placements disagree on {len(verdict.varying_nodes)} node(s); they are counted "
+                            "unlocalizable")
+    if verdict.user_rows == "outside":
+        report.notes.append("the constraints given directly have no solution with these anchors at a placement: "
+                            "they are outside the guarantee of this verdict")
+    return report

@@ -13,13 +13,15 @@ import time
 import numpy as np
 import scipy.linalg as la
 
-from ..exceptions import SolverError
+from ..exceptions import InputError, SolverError
 from ..linalg.nullspace import NullSpace, rf_nullspace
 from ..linalg.tolerances import NODE_TOL, RANK_RTOL
 from ..system import AnchoredSystem, ConstraintSystem
 from .result import OPTIMAL, PARTIAL, Solution
 
-__all__ = ["localize_partial", "solve_with_nullspace"]
+__all__ = ["localize_partial", "solve_with_nullspace", "solve_masked"]
+
+
 
 
 def localize_partial(anchored: AnchoredSystem, *, rank_tolerance: float = RANK_RTOL,
@@ -105,6 +107,61 @@ def solve_with_nullspace(system: ConstraintSystem, ns: NullSpace, pa: np.ndarray
                     status=PARTIAL if unloc else OPTIMAL, residual_norm=res, solve_time=time.perf_counter() - t0,
                     stop_reason="direct solve, null directions pinned", unlocalizable=unloc,
                     info={"pinned": int(0 if sch is None else sch["P"].size), "lambda_min": ns.lambda_min})
+
+
+def solve_masked(anchored: AnchoredSystem, unlocalizable: np.ndarray, *, rank_tolerance: float = RANK_RTOL) -> Solution:
+    """Least-squares estimates of the free nodes a verdict locates; the nodes it does not are NaN.
+
+    For noisy systems judged by the verdict at random placements
+    (:func:`~optloc.localizability.placement_verdict`): with noise ``M_ff``
+    is nonsingular even where exact rows would leave directions free, so the
+    least-squares solve goes through (exactly singular parts, such as nodes
+    without rows, are pinned as in :func:`localize_partial`) and the nodes
+    the verdict calls unlocalizable are withdrawn.  The located nodes keep the
+    least-squares estimate, which is covariant under translations and
+    rotations of the whole problem (deflating the soft directions instead
+    would tie the estimate to the coordinate origin); their coupling to the
+    withdrawn nodes goes through rows of the size of the noise.
+
+    Parameters
+    ----------
+    anchored : AnchoredSystem
+        The system, its anchors and their positions.
+    unlocalizable : numpy.ndarray of bool, shape (n,)
+        Free nodes not to locate.
+    rank_tolerance : float
+        For the exactly singular parts (:data:`~optloc.linalg.tolerances.RANK_RTOL`).
+
+    Returns
+    -------
+    Solution
+        Status ``"partial"`` when some free nodes are not located.
+
+    Examples
+    --------
+    Node 3 hangs on one weak row (weight 1e-3) that the verdict does not count:
+
+    >>> from optloc.constraints import ConstraintBatch
+    >>> exact = ConstraintBatch([[0, 1, 2]], weights=[[1.0, -2.0, 1.0]])
+    >>> weak = ConstraintBatch([[3, 1]], weights=[[1e-3, -1e-3]])
+    >>> a = ConstraintSystem([exact, weak], 4).anchored([0, 2], [[0, 0, 0], [2, 4, 6]])
+    >>> sol = solve_masked(a, np.array([False, False, False, True]))
+    >>> sol.positions[1].round(12).tolist(), sol.unlocalizable, sol.status
+    ([1.0, 2.0, 3.0], [3], 'partial')
+    """
+    system = anchored.system
+    unloc = np.asarray(unlocalizable, bool)
+    if unloc.shape != (system.n,):
+        raise InputError(f"unlocalizable: expected a boolean mask of shape ({system.n},), got {unloc.shape}")
+    sol = localize_partial(anchored, rank_tolerance=rank_tolerance)
+    unloc = unloc | ~np.isfinite(sol.positions).all(axis=1)
+    unloc[anchored.anchors] = False
+    sol.positions[unloc] = np.nan
+    sol.unlocalizable = [system.labels[i] for i in np.flatnonzero(unloc)]
+    sol.status = PARTIAL if sol.unlocalizable else OPTIMAL
+    sol.stop_reason = "direct solve; nodes the verdict does not locate withdrawn"
+    sol.residual_norm = float(np.linalg.norm(system.residuals(np.nan_to_num(sol.positions)))) if system.n_rows else 0.0
+    return sol
 
 
 def _mask_from(ns: NullSpace, n: int) -> np.ndarray:
