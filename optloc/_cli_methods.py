@@ -5,7 +5,13 @@ Every method gets the same :class:`~optloc.system.AnchoredSystem`
 ``initial`` estimates (zeros where a free node has none) and its edges for
 the message counts.  Neighbour-only methods do not test localizability
 themselves; the command line runs the verdict (the closed form's) first, so
-an unlocalizable network exits 1 whatever the method.
+an unlocalizable network exits 1 whatever the method, and a method that
+leaves nodes of a localizable network unlocated (sequential localization)
+exits 3: a limitation of the method, not of the network.
+
+Library errors recommend library keywords (``force=True``,
+``accept_inaccurate=True``, ``check=True``); :func:`for_command_line` words
+them for the command line, which has none of these options.
 """
 
 from __future__ import annotations
@@ -23,12 +29,51 @@ if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--he
     from .solvers.result import Solution
     from .system import AnchoredSystem, ConstraintSystem
 
-__all__ = ["CLI_METHODS", "METHOD_CHOICES", "NOT_CONVERGED", "check_options", "run_method", "is_root"]
+__all__ = ["CLI_METHODS", "METHOD_CHOICES", "NOT_CONVERGED", "check_options", "run_method", "is_root",
+           "for_command_line", "retry_hint", "LIBRARY_HINTS"]
 
 CLI_OPTIONS = COMMAND_LINE_OPTIONS
 CLI_METHODS = COMMAND_LINE_METHODS
 #: Methods the partitioned engine runs (``--engine``).
 ENGINE_METHODS = ("admm", "gradient")
+#: Advice in library messages (keywords a caller of the library can pass) -> the command line's words.
+LIBRARY_HINTS = {
+    "pass force=True to run it anyway": "choose a smaller --gain or other --intervals (a divergent schedule "
+                                         "is not run)",
+    "pass accept_inaccurate=True to take the answer, or loosen the tolerances": "try another --solver or "
+                                                                                 "--method closed_form",
+    "(check=True names every such node)": "(optloc check FILE names every such node)",
+    "pass solver_options= with a higher limit or looser tolerances": "try another --solver or --method "
+                                                                     "closed_form",
+}
+
+
+def for_command_line(message: str) -> str:
+    """``message`` with the library's advice replaced by options the command line has.
+
+    Examples
+    --------
+    >>> for_command_line("the schedule diverges; pass force=True to run it anyway")
+    'the schedule diverges; choose a smaller --gain or other --intervals (a divergent schedule is not run)'
+    """
+    for library, cli in LIBRARY_HINTS.items():
+        message = message.replace(library, cli)
+    return message
+
+
+def retry_hint(method_name: str) -> str:
+    """What may make ``method_name`` converge, in options it takes.
+
+    Examples
+    --------
+    >>> retry_hint("flow")
+    'loosen --tol or use --method closed_form'
+    """
+    accepts = get_method(method_name).accepts
+    tips = (["raise --max-iter"] if "max_iterations" in accepts else []) + \
+        (["loosen --tol"] if "tolerance" in accepts else [])
+    tips.append("use --method closed_form")
+    return ", ".join(tips[:-1]) + (" or " if len(tips) > 1 else "") + tips[-1]
 
 
 def check_options(args) -> None:
@@ -61,7 +106,10 @@ def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     """Build the system and run ``args.method``; the solution and the system.
 
     Raises what the method raises (``NotLocalizableError``,
-    ``ConvergenceError``, ``SolverError``, ``InputError``).
+    ``ConvergenceError``, ``SolverError``, ``InputError``).  Neighbour-only
+    methods run after the closed form's verdict; when such a method leaves
+    free nodes unlocated, ``info["not_localizable"]`` lists those the verdict
+    also rejects (empty on a localizable network).
     """
     from .pipeline import build_system
     from .solvers.closed_form import solve_closed_form
@@ -69,15 +117,20 @@ def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     method = get_method(args.method)
     asm = build_system(problem, displacement={"mode": args.mode})
     anchored = asm.anchored
-    if method.neighbour_only and method.name != "sequential":
-        solve_closed_form(anchored)  # the verdict: raises NotLocalizableError naming the nodes
+    verdict = None
+    if method.neighbour_only:  # the verdict: raises NotLocalizableError naming the nodes
+        verdict = solve_closed_form(anchored, partial=bool(args.partial and method.partial))
     options = {lib: getattr(args, dest) for dest, lib in CLI_OPTIONS.items() if getattr(args, dest) is not None}
     initial = None if problem.initial is None else np.where(np.isfinite(problem.initial), problem.initial, 0.0)
     if args.engine is not None:
         return _partitioned(args, anchored, initial, options), asm.system
     if "initial" in method.accepts:
         options.update(initial=initial, edges=problem.network.edges)
-    return method.run(anchored, **options), asm.system
+    sol = method.run(anchored, **options)
+    if verdict is not None and sol.unlocalizable:
+        # nodes the verdict locates but the method did not: its limitation (exit 3), not the network's
+        sol.info["not_localizable"] = list(verdict.unlocalizable)
+    return sol, asm.system
 
 
 def _partitioned(args, anchored: AnchoredSystem, initial: np.ndarray | None, options: dict) -> Solution:

@@ -29,9 +29,8 @@ class BestStepGradient(IterativeMethod):
         self.alpha = 2.0 / (ev[0] + ev[-1])
 
     def step(self):
-        g = self.k @ self.x + self.c
-        self.x = self.x - self.alpha * g
-        return float(np.linalg.norm(g) / np.linalg.norm(self.c))
+        self.x = self.x - self.alpha * (self.k @ self.x + self.c)
+        return self.relative_bound(float(np.linalg.norm(self.k @ self.x + self.c)))
 
     def estimate(self):
         return self.x
@@ -78,10 +77,11 @@ def test_spectral_bounds_bracket_the_spectrum():
 def test_chebyshev_matches_closed_form(name):
     system, net = load_system(name)
     ref = solve_closed_form(system.anchored(net.anchors, net.positions[net.anchors]))
-    sol = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions, tolerance=1e-12)
-    assert sol.status == "optimal"
+    sol = solve_chebyshev(system.anchored(net.anchors, net.positions), truth=ref.positions)
+    assert sol.status == "optimal" and sol.error_bound <= 1e-8
     x, xr = sol.positions[sol.free], ref.positions[ref.free]
-    assert np.linalg.norm(x - xr) <= 1e-6 * np.linalg.norm(xr)
+    # the bound is tight here (the slowest mode is left): allow for the reference's own rounding
+    assert np.linalg.norm(x - xr) <= (sol.error_bound + 1e-10) * sol.info["extent"]
     assert sol.info["bounds"][1] >= la.eigvalsh(system.partition(net.anchors).M_ff.toarray())[-1]
 
 

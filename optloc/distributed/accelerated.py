@@ -46,7 +46,7 @@ from ..exceptions import InputError
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
-from .base import Cost, IterativeMethod, NeighbourStructure
+from .base import DEFAULT_TOLERANCE, Cost, IterativeMethod, NeighbourStructure
 
 __all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev"]
 
@@ -193,6 +193,9 @@ class Chebyshev(IterativeMethod):
 
     ``bounds``, ``adaptive``, ``seed`` as there, ``cycle_min`` the shortest
     cycle; the rest are :class:`~optloc.distributed.base.IterativeMethod`'s.
+    ``step`` returns the error bound of the recursively updated residual; when
+    it passes, the base checks the true residual, and a failed check restarts
+    the cycle from it (residual replacement).
     """
 
     method = "chebyshev"
@@ -243,10 +246,18 @@ class Chebyshev(IterativeMethod):
         rho = 1.0 / (2.0 * self.sigma - self.rho)
         self.d = rho * self.rho * self.d + (2.0 * rho / self.delta) * self.r
         self.rho, self.k = rho, self.k + 1
-        rel = float(np.linalg.norm(self.r)) / self.norm0
+        rel = self.relative_bound(float(np.linalg.norm(self.r)))
         if self.adaptive and self.k == self.cycle:
             self._adapt()
         return rel
+
+    def verification_failed(self) -> None:
+        # the recursive residual drifted from the true one: restart from the true residual
+        self.count(self.structure.product_cost())
+        self._restart()
+
+    def default_budget(self, bound0: float) -> int:
+        return 1_000_000
 
     def _adapt(self) -> None:
         """End of a cycle: one reduction of ``||r||``; lower ``a`` if the decay shows modes below it."""
@@ -269,7 +280,7 @@ class Chebyshev(IterativeMethod):
 
 
 def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | None = None,
-                    adaptive: bool = True, tolerance: float = 1e-10, max_iterations: int = 1_000_000,
+                    adaptive: bool = True, tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = 1_000_000,
                     check: bool = False, initial: ArrayLike | None = None,
                     seed: int | np.random.Generator | None = 0, **options: Any) -> Solution:
     """Locate the free nodes by neighbour-only Chebyshev semi-iteration.
@@ -288,14 +299,16 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
         ``1 / T_k`` of the interval and, when slower, moves ``a`` to the
         eigenvalue that explains the observed decay (times 0.8).
     tolerance : float
-        On the relative residual ``||M_ff x + M_fa p_a|| / ||M_fa p_a||``.
+        On the relative error bound ``||M_ff x + M_fa p_a|| / (lambda_lower
+        extent)`` (:mod:`optloc.distributed.base`), verified with the true
+        residual before stopping.
     max_iterations : int
     check : bool
         Refuse a non-localizable system first by the closed form's verdict
         (a centralized factorization, so off by default: the method itself
-        is neighbour-only).  Without it a system that is not localizable is
-        not detected in advance; the free nodes it leaves undetermined stay
-        where the iteration left them.
+        is neighbour-only).  Without it a singular ``M_ff`` is still refused
+        (``NotLocalizableError``) by the spectral computation behind the
+        error bound, which names only the free nodes in no constraint.
     initial : array_like, optional
         ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     seed : None, int or Generator
@@ -306,13 +319,15 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
     Returns
     -------
     Solution
-        ``info``: messages, rounds (estimate, restarts and reductions
-        included), ``bounds`` used last, ``cycles``, ``bound_updates``.
+        ``error_bound``: the relative distance bound at the estimate (status
+        ``"optimal"`` when at most ``tolerance``).  ``info``: messages,
+        rounds (estimate, restarts and reductions included), ``bounds`` used
+        last, ``cycles``, ``bound_updates``, ``lambda_lower``.
 
     Raises
     ------
     NotLocalizableError
-        When ``check`` and ``M_ff`` is singular.
+        When ``M_ff`` is singular.
     ConvergenceError
         When the iteration diverges (an upper bound below ``lambda_max``).
 
@@ -334,7 +349,7 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
     method = Chebyshev(anchored, bounds=bounds, adaptive=adaptive, seed=seed, tolerance=tolerance,
-                       max_iterations=max_iterations, **options)
+                       max_iterations=max_iterations, check=check, **options)
     sol = method.solve(initial)
     sol.info["bounds"] = (method.a, method.b)
     return sol

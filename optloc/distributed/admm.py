@@ -15,11 +15,14 @@ and a scaled dual ``u_cj``; node ``j`` keeps its estimate ``x_j``
 * node:   ``x_j = mean over its constraints of (z_cj + u_cj)`` (what owners send);
 * owner:  ``u_c += z_c - x_c``.
 
-Stops on the primal residual ``||z - x||`` and dual residual
-``rho ||x^{k+1} - x^k||`` (weighted by copies) against
-``eps = sqrt(#copies) atol + tolerance * scale`` (Boyd section 3.3; the dual
-scale is ``rho max(||u||, ||x||)`` instead of Boyd's ``rho ||u||``, which
-vanishes on noise-free systems).  The
+Stops, as every iterative method (:mod:`optloc.distributed.base`), when the
+error bound ``||M_ff x + M_fa p_a|| / (lambda_lower extent)`` at the node
+estimates ``x`` is at most ``tolerance``: Boyd's primal and dual residual
+test (section 3.3) says when the iteration has settled, not how far ``x`` is
+from the minimizer (at a loose tolerance it stopped 10 % of the extent away on
+fang2020 Fig. 5).  The primal residual ``||z - x||`` and dual residual
+``rho ||x^{k+1} - x^k||`` (weighted by copies) still drive residual
+balancing and are reported (``info["primal"]``, ``info["dual"]``).  The
 fixed point is the minimizer of ``J``, the closed form.
 """
 
@@ -36,7 +39,7 @@ from ..exceptions import InputError
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
-from .base import Cost, IterativeMethod
+from .base import DEFAULT_TOLERANCE, Cost, IterativeMethod
 from .blocks import ConstraintBlock
 
 __all__ = ["ADMM", "solve_admm", "default_rho", "RHO_SCALE"]
@@ -54,15 +57,15 @@ class ADMM(IterativeMethod):
     Extra parameters: ``rho`` (None: the default above), ``adaptive``
     (residual balancing, Boyd (3.13): multiply ``rho`` by ``tau`` when the
     primal residual exceeds ``mu`` times the dual one, divide in the opposite
-    case, during the first ``adapt_iterations`` iterations), ``atol``; the
+    case, during the first ``adapt_iterations`` iterations); the
     rest are :class:`~optloc.distributed.base.IterativeMethod`'s.
     """
 
     method = "admm"
+    exact_measure = True  # step() evaluates the gradient at the new node estimates
 
     def __init__(self, anchored: AnchoredSystem, *, rho: float | None = None, adaptive: bool = False,
-                 mu: float = 10.0, tau: float = 2.0, adapt_iterations: int = 1000, atol: float = 0.0,
-                 **options: Any) -> None:
+                 mu: float = 10.0, tau: float = 2.0, adapt_iterations: int = 1000, **options: Any) -> None:
         super().__init__(anchored, **options)
         system = anchored.system
         if rho is not None and not rho > 0:
@@ -70,7 +73,6 @@ class ADMM(IterativeMethod):
         if not (mu > 1 and tau > 1):
             raise InputError(f"mu, tau: expected numbers above 1, got mu={mu}, tau={tau}")
         self.adaptive, self.mu, self.tau, self.adapt_iterations = bool(adaptive), mu, tau, int(adapt_iterations)
-        self.atol = float(atol)
         fidx = np.full(system.n, -1)
         fidx[self.part.free] = np.arange(self.part.free.size)
         pa_full = np.zeros((system.n, 3))
@@ -112,17 +114,9 @@ class ADMM(IterativeMethod):
         primal = _norm(z - xs_new)
         dual = self.rho * np.sqrt(np.einsum("i,ij,ij->", self.copies, x_new - self.x, x_new - self.x))
         self.x = x_new
-        root = np.sqrt(3 * self.copies.sum()) * self.atol
-        scale_pri = max(_norm(z), _norm(xs_new))
-        # Boyd's dual scale rho ||u|| vanishes on consistent (noise-free) systems, where
-        # every constraint holds at the solution; the position scale keeps the test relative.
-        scale_dual = self.rho * max(_norm(self.u), _norm(xs_new))
-        eps_pri, eps_dual = root + self.tolerance * scale_pri, root + self.tolerance * scale_dual
         self._balance(primal, dual)
-        self._done = primal <= eps_pri and dual <= eps_dual
-        self.info["stop_test"] = f"primal {primal:.3g} <= {eps_pri:.3g} and dual {dual:.3g} <= {eps_dual:.3g}"
-        tiny = np.finfo(float).tiny
-        return max(primal / max(scale_pri, tiny), dual / max(scale_dual, tiny))
+        self.info.update(primal=primal, dual=dual)
+        return self.error_bound(x_new)
 
     def _balance(self, primal: float, dual: float) -> None:
         if not self.adaptive or self.info["rho_changes"] >= self.adapt_iterations:
@@ -139,8 +133,8 @@ class ADMM(IterativeMethod):
             bt.factor(self.rho)
         self.info["rho_changes"] += 1
 
-    def converged(self, measure: float) -> bool:
-        return self._done
+    def default_budget(self, bound0: float) -> int:
+        return 100_000
 
     def estimate(self) -> np.ndarray:
         return self.x
@@ -157,7 +151,7 @@ def _norm(a: np.ndarray) -> float:
 
 
 def solve_admm(anchored: AnchoredSystem, *, rho: float | None = None, adaptive: bool = False,
-               tolerance: float = 1e-10, max_iterations: int = 100_000, check: bool = False,
+               tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = 100_000, check: bool = False,
                initial: ArrayLike | None = None, **options: Any) -> Solution:
     """Locate the free nodes by neighbour-only consensus ADMM.
 
@@ -172,30 +166,33 @@ def solve_admm(anchored: AnchoredSystem, *, rho: float | None = None, adaptive: 
     adaptive : bool
         Residual balancing (Boyd et al. 2011, (3.13)), ``mu=10, tau=2``.
     tolerance : float
-        Relative primal/dual tolerance.
+        On the relative error bound ``||M_ff x + M_fa p_a|| / (lambda_lower
+        extent)`` (:mod:`optloc.distributed.base`).
     max_iterations : int
     check : bool
         Refuse a non-localizable system first by the closed form's verdict
         (a centralized factorization, so off by default: the method itself
-        is neighbour-only).  Without it a system that is not localizable is
-        not detected in advance; the iteration then returns one of the
-        minimizers or diverges.
+        is neighbour-only).  Without it a singular ``M_ff`` is still refused
+        (``NotLocalizableError``) by the spectral computation behind the
+        error bound, which names only the free nodes in no constraint.
     initial : array_like, optional
         ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     **options
-        ``mu, tau, adapt_iterations, atol`` and the
+        ``mu, tau, adapt_iterations`` and the
         :class:`~optloc.distributed.base.IterativeMethod` options
         (``truth, history_every, edges, on_divergence, callback``...).
 
     Returns
     -------
     Solution
-        ``info`` holds messages, rounds (two per iteration), errors, ``rho``.
+        ``error_bound`` (status ``"optimal"`` when at most ``tolerance``);
+        ``info`` holds messages, rounds (two per iteration), errors, ``rho``,
+        the last ``primal`` and ``dual`` residuals.
 
     Raises
     ------
     NotLocalizableError
-        When ``check`` and ``M_ff`` is singular.
+        When ``M_ff`` is singular (nodes named only with ``check``).
 
     References
     ----------
@@ -215,7 +212,7 @@ def solve_admm(anchored: AnchoredSystem, *, rho: float | None = None, adaptive: 
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
     method = ADMM(anchored, rho=rho, adaptive=adaptive, tolerance=tolerance, max_iterations=max_iterations,
-                  **options)
+                  check=check, **options)
     sol = method.solve(initial)
     sol.info["rho"] = method.rho
     return sol

@@ -43,31 +43,60 @@ Two pieces, used by every method in :mod:`optloc.distributed`:
     * ``start(x0)``: set up the state from the ``(n_f, 3)`` initial free
       estimate; may call ``self.count(cost)`` for one-off protocol costs and
       fill ``self.info``;
-    * ``step() -> float``: one iteration; returns the stopping **measure**
-      (a relative quantity: relative change or residual; ``inf``/NaN means
-      broken);
+    * ``step() -> float``: one iteration; returns the method's estimate of
+      the **error bound** at the new estimate (``inf``/NaN means broken); it
+      is the exact bound when the class sets ``exact_measure = True``, else
+      (a recursive or one-step-old residual) the base verifies it before
+      stopping;
     * ``estimate() -> ndarray``: current ``(n_f, 3)`` free estimate;
     * ``step_cost() -> Cost``: messages and rounds of one step (default
       ``structure.product_cost()``).
 
-    Optionally ``converged(measure) -> bool`` (default
-    ``measure <= tolerance``).  :meth:`IterativeMethod.solve` stops on
+    Optionally ``default_budget(bound0)`` (the iteration budget when
+    ``max_iterations`` is None, from the initial error bound; e.g.
+    :func:`rate_budget` from the spectral rate) and ``verification_failed()``.
 
-    * convergence -> status :data:`~optloc.solvers.result.OPTIMAL`, stop_reason names the test;
+    **The stopping measure is the same for every method**: the error bound
+    ``||M_ff x + M_fa p_a||_F / (lambda_lower * extent)`` of
+    :func:`~optloc.distributed.spectral.relative_error_bound`, an upper bound
+    on ``||x - x*||_F / extent`` (``x*`` the exact minimizer, ``extent`` the
+    diagonal of the anchors' bounding box, ``lambda_lower`` a certified lower
+    bound on ``lambda_min(M_ff)``).  ``tolerance`` is on it
+    (:data:`DEFAULT_TOLERANCE`).  :meth:`IterativeMethod.solve` stops on
+
+    * an error bound at most ``tolerance`` (exact, computed at the estimate
+      returned) -> status :data:`~optloc.solvers.result.OPTIMAL`;
     * ``max_iterations`` -> status :data:`~optloc.solvers.result.MAX_ITERATIONS`;
+    * :data:`STALL_CHECKS` failed verifications (a tolerance below the
+      rounding floor) -> status :data:`~optloc.solvers.result.INACCURATE`;
     * divergence (non-finite estimate, or measure above ``divergence_factor``
       times the first one) -> :class:`~optloc.exceptions.ConvergenceError`,
       or status :data:`~optloc.solvers.result.DIVERGED` plus a :class:`~optloc.exceptions.DivergenceWarning`
       when ``on_divergence="return"``: never silently.
 
+    What the bound costs.  ``lambda_lower`` is computed once, before the
+    iteration, from ``M_ff`` (:func:`~optloc.distributed.spectral.checked_bounds`:
+    dense eigenvalues up to 1500 unknowns, else Lanczos and two sparse
+    factorizations); a network would gather its constraints' rows to one node
+    and broadcast the bound, one reduction, reported as
+    ``info["error_bound_cost"]`` (``NeighbourStructure.reduction_cost``; not in
+    the totals).  Evaluating the bound needs ``||M_ff x + M_fa p_a||``: one
+    neighbour-only product and one sum-reduction, monitoring like every
+    stopping test (not counted).  A known bound can be passed as
+    ``lambda_lower`` (or ``spectral=SpectralBounds``) to skip the computation;
+    a singular ``M_ff`` raises ``NotLocalizableError``.
+
+    ``Solution.error_bound`` holds the bound at the returned estimate;
     ``Solution.info`` holds ``messages``, ``rounds`` (totals, setup included),
     ``errors`` (RMS Euclidean error over the free nodes per iteration,
     ``errors[0]`` for the initial estimate; only when ``truth`` is given),
     ``measures`` (per step), ``cum_messages`` / ``cum_rounds`` (totals after
-    each iteration, index 0 = after setup), ``history_iterations`` and
-    whatever the subclass put in ``self.info``.  ``Solution.history`` holds
-    full ``(n, 3)`` position arrays every ``history_every`` iterations
-    (including iteration 0), or None when ``history_every=0``.
+    each iteration, index 0 = after setup), ``history_iterations``,
+    ``lambda_lower``, ``extent``, ``error_bound_cost``, ``max_iterations``
+    (the budget used) and whatever the subclass put in ``self.info``.
+    ``Solution.history`` holds full ``(n, 3)`` position arrays every
+    ``history_every`` iterations (including iteration 0), or None when
+    ``history_every=0``.
 """
 
 from __future__ import annotations
@@ -85,11 +114,42 @@ from numpy.typing import ArrayLike
 
 from .._utils.checks import as_float_array, choice
 from ..exceptions import ConvergenceError, DivergenceWarning, InputError
-from ..solvers.result import DIVERGED, MAX_ITERATIONS, OPTIMAL, Solution
+from ..solvers.result import DIVERGED, INACCURATE, MAX_ITERATIONS, OPTIMAL, Solution
 from ..system import AnchoredSystem, ConstraintSystem
-from ._schedules import initial_free
+from ._schedules import LocalGradient, initial_free
+from .spectral import SpectralBounds, anchor_extent, checked_bounds, relative_error_bound
 
-__all__ = ["Cost", "NeighbourStructure", "IterativeMethod"]
+__all__ = ["Cost", "NeighbourStructure", "IterativeMethod", "DEFAULT_TOLERANCE", "BUDGET_CAP", "rate_budget"]
+
+#: Default ``tolerance`` of every iterative method, on the relative error bound
+#: ``Solution.error_bound`` (1e-8 of the anchors' extent: 4e-6 on fang2020 Fig. 5).
+DEFAULT_TOLERANCE = 1e-8
+#: Largest iteration budget :func:`rate_budget` gives.
+BUDGET_CAP = 2_000_000
+#: After this many failed verifications (the method's own estimate passed ``tolerance``, the
+#: exact bound did not: a tolerance below the rounding floor) the run stops as ``"inaccurate"``.
+STALL_CHECKS = 20
+
+
+def rate_budget(rate: float, bound0: float, tolerance: float, *, fallback: int = 10_000) -> int:
+    """Iterations for an error bound ``bound0`` contracting by ``rate`` per step to reach ``tolerance``.
+
+    Twice ``log(bound0 / tolerance) / -log(rate)`` plus 100 (the margin covers
+    the transient growth of non-normal iterations and the slower start of a
+    bound dominated by fast modes), capped at :data:`BUDGET_CAP`; ``fallback``
+    when the rate is unknown or not below 1.
+
+    Examples
+    --------
+    >>> rate_budget(0.5, 1.0, 2.0**-10)
+    120
+    """
+    if not (0 <= rate < 1) or not np.isfinite(bound0):
+        return fallback
+    if bound0 <= tolerance or rate == 0:
+        return 100
+    need = np.log(bound0 / max(tolerance, np.finfo(float).tiny)) / -np.log(rate)
+    return int(min(BUDGET_CAP, 2 * np.ceil(need) + 100))
 
 
 class Cost(NamedTuple):
@@ -234,10 +294,11 @@ class IterativeMethod(ABC):
     ----------
     anchored : AnchoredSystem
         The constraints, anchors and anchor positions.
-    max_iterations : int
-        Iteration budget.
+    max_iterations : int, optional
+        Iteration budget (default: ``default_budget``, 10,000 unless the
+        method scales it from its spectral rate).
     tolerance : float
-        ``converged`` threshold on the step's relative measure.
+        Threshold on the relative error bound (module docstring).
     divergence_factor : float
         Divergence when the measure exceeds this multiple of the first one.
     history_every : int
@@ -250,6 +311,13 @@ class IterativeMethod(ABC):
         Raise :class:`ConvergenceError`, or warn and return status ``"diverged"``.
     callback : callable, optional
         ``callback(iteration, estimate, measure)`` after each step.
+    lambda_lower : float, optional
+        A known lower bound on ``lambda_min(M_ff)`` (default: computed).
+    spectral : SpectralBounds, optional
+        Spectral bounds of ``M_ff`` already computed (their certified ``lower``).
+    check : bool
+        When ``M_ff`` is singular, name the free nodes that cannot be located
+        by the closed form's test (:func:`~optloc.distributed.spectral.checked_bounds`).
 
     Attributes
     ----------
@@ -264,17 +332,21 @@ class IterativeMethod(ABC):
 
     #: ``Solution.method``: the registry name of :mod:`optloc.methods`.
     method = "iterative"
+    #: True when ``step`` returns the exact error bound at ``estimate()``.
+    exact_measure = False
 
-    def __init__(self, anchored: AnchoredSystem, *, max_iterations: int = 10_000, tolerance: float = 1e-10,
-                 divergence_factor: float = 1e8, history_every: int = 0, truth: ArrayLike | None = None,
-                 edges: ArrayLike | None = None, on_divergence: str = "raise",
-                 callback: Callable[[int, np.ndarray, float], object] | None = None) -> None:
+    def __init__(self, anchored: AnchoredSystem, *, max_iterations: int | None = None,
+                 tolerance: float = DEFAULT_TOLERANCE, divergence_factor: float = 1e8, history_every: int = 0,
+                 truth: ArrayLike | None = None, edges: ArrayLike | None = None, on_divergence: str = "raise",
+                 callback: Callable[[int, np.ndarray, float], object] | None = None,
+                 lambda_lower: float | None = None, spectral: SpectralBounds | None = None,
+                 check: bool = False) -> None:
         if not isinstance(anchored, AnchoredSystem):
             raise TypeError(f"anchored: expected an AnchoredSystem, got {type(anchored).__name__}")
         system = anchored.system
         self.anchored, self.system = anchored, system
         self.part, self.pa = anchored.partition, anchored.require_positions(self.method)
-        if int(max_iterations) < 1:
+        if max_iterations is not None and int(max_iterations) < 1:
             raise InputError(f"max_iterations: expected at least 1, got {max_iterations}")
         if not tolerance >= 0:
             raise InputError(f"tolerance: expected a non-negative number, got {tolerance}")
@@ -282,7 +354,8 @@ class IterativeMethod(ABC):
             raise InputError(f"divergence_factor: expected a number above 1, got {divergence_factor}")
         if int(history_every) < 0:
             raise InputError(f"history_every: expected a non-negative int, got {history_every}")
-        self.max_iterations, self.tolerance = int(max_iterations), float(tolerance)
+        self.max_iterations = None if max_iterations is None else int(max_iterations)
+        self.tolerance = float(tolerance)
         self.divergence_factor, self.history_every = float(divergence_factor), int(history_every)
         self.on_divergence = choice(on_divergence, "on_divergence", ("raise", "return"))
         self.truth = None if truth is None else as_float_array(truth, "truth", (system.n, 3))[self.part.free]
@@ -290,6 +363,12 @@ class IterativeMethod(ABC):
         self.callback = callback
         self.info: dict = {}
         self.messages = self.rounds = 0
+        if lambda_lower is None:
+            lambda_lower = checked_bounds(anchored, bounds=spectral, check=check).lower
+        elif not lambda_lower > 0:
+            raise InputError(f"lambda_lower: expected a positive lower bound on lambda_min(M_ff), got {lambda_lower}")
+        self.lambda_lower, self.extent = float(lambda_lower), anchor_extent(anchored)
+        self.gradient = LocalGradient(anchored)  # verifies the bound: M_ff x + M_fa p_a
 
     # ------------------------------------------------------------ hooks
     @abstractmethod
@@ -308,9 +387,33 @@ class IterativeMethod(ABC):
         """Messages and rounds of one step."""
         return self.structure.product_cost()
 
+    def default_budget(self, bound0: float) -> int:
+        """Iteration budget when ``max_iterations`` is None (``bound0``: the initial error bound)."""
+        return 10_000
+
+    def verification_failed(self) -> None:
+        """Called when ``step``'s estimate passed the tolerance and the exact bound did not."""
+        return None  # default: keep iterating
+
+    def relative_bound(self, gradient_norm: float) -> float:
+        """The relative error bound for a gradient norm ``||M_ff x + M_fa p_a||_F``."""
+        return relative_error_bound(gradient_norm, self.lambda_lower, self.extent)
+
+    def error_bound(self, x: np.ndarray) -> float:
+        """Exact relative error bound at the ``(n_f, 3)`` estimate ``x`` (one product)."""
+        if not np.isfinite(x).all():
+            return float("inf")
+        return self.relative_bound(float(np.linalg.norm(self.gradient(x)))) if x.size else 0.0
+
     def converged(self, measure: float) -> bool:
-        """Stopping test on the step's measure."""
-        return measure <= self.tolerance
+        """Error bound at most ``tolerance`` (verified at the estimate unless the measure is exact)."""
+        if not measure <= self.tolerance:
+            return False
+        if self.exact_measure or self.error_bound(self.estimate()) <= self.tolerance:
+            return True
+        self.failed_checks += 1
+        self.verification_failed()
+        return False
 
     # ------------------------------------------------------------ loop
     def count(self, cost: Cost) -> None:
@@ -325,13 +428,28 @@ class IterativeMethod(ABC):
     def _error(self, x: np.ndarray) -> float:
         return float(np.sqrt(np.mean(np.sum((x - self.truth) ** 2, axis=1)))) if x.size else 0.0
 
+    def _final(self, status: str, it: int, bound: float) -> tuple[str, str]:
+        """Status and stop reason from the exact bound at the estimate returned."""
+        tol = self.tolerance
+        if bound <= tol:
+            return OPTIMAL, (f"error bound {bound:.3g} <= tolerance {tol:g} "
+                             f"(||M_ff x + M_fa p_a|| / (lambda_lower extent)) at iteration {it}")
+        if status == INACCURATE:
+            return INACCURATE, (f"stalled at iteration {it}: the method's residual passed tolerance {tol:g} "
+                                f"{STALL_CHECKS} times but the exact error bound stays at {bound:.3g} "
+                                f"(rounding floor?)")
+        return MAX_ITERATIONS, f"reached max_iterations={self.max_iterations} with error bound {bound:.3g} > {tol:g}"
+
     def solve(self, initial: ArrayLike | None = None) -> Solution:
         """Run from ``initial`` (``(n, 3)`` or ``(n_f, 3)``; default zeros) to a stop."""
         t0 = time.perf_counter()
         x0 = initial_free(initial, self.system.n, self.part.free)
-        self.messages = self.rounds = 0
+        self.messages = self.rounds = self.failed_checks = 0
         self.count(self.structure.setup_cost())
         self.start(x0.copy())  # x0 also seeds the error and history
+        bound0 = self.error_bound(x0)
+        if self.max_iterations is None:
+            self.max_iterations = int(self.default_budget(bound0))
         per_step = self.step_cost()
         errors = [] if self.truth is None else [self._error(x0)]
         history, hist_it = ([self.positions(x0)], [0]) if self.history_every else (None, [])
@@ -358,7 +476,9 @@ class IterativeMethod(ABC):
                 break
             if self.converged(measure):
                 status = OPTIMAL
-                reason = self.info.get("stop_test", f"measure {measure:.3g} <= tolerance {self.tolerance:g}")
+                break
+            if self.failed_checks >= STALL_CHECKS:
+                status = INACCURATE
                 break
         if status == DIVERGED:
             msg = f"{self.method}: {reason}; check the step size / penalty and the spectral bounds"
@@ -366,13 +486,18 @@ class IterativeMethod(ABC):
                 raise ConvergenceError(msg)
             warnings.warn(msg, DivergenceWarning, stacklevel=2)
         x = self.estimate()
+        bound = self.error_bound(x)
+        if status != DIVERGED:
+            status, reason = self._final(status, it, bound)
         pos = self.positions(x)
         res = float(np.linalg.norm(self.system.residuals(pos))) if np.isfinite(pos).all() else float("inf")
         info = dict(self.info, messages=self.messages, rounds=self.rounds, measures=measures,
                     cum_messages=cum_m, cum_rounds=cum_r, history_iterations=hist_it,
-                    messages_per_step=per_step.messages, rounds_per_step=per_step.rounds)
+                    messages_per_step=per_step.messages, rounds_per_step=per_step.rounds,
+                    lambda_lower=self.lambda_lower, extent=self.extent, max_iterations=self.max_iterations,
+                    error_bound_cost=tuple(self.structure.reduction_cost()))
         if self.truth is not None:
             info["errors"] = errors
         return Solution(positions=pos, free=self.part.free, labels=self.system.labels, method=self.method,
                         status=status, residual_norm=res, solve_time=time.perf_counter() - t0, iterations=it,
-                        stop_reason=reason, info=info, history=history)
+                        stop_reason=reason, info=info, history=history, error_bound=bound)

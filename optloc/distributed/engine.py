@@ -20,7 +20,9 @@ ADMM rounds are the iterations of :func:`~optloc.distributed.admm.solve_admm`
 (fixed ``rho``); its residuals are reported one round late, because the
 multiplier update needs the neighbours' new values, so the run stops one
 round after the convergence it reports and returns that converged
-iterate.  Each rank checkpoints its state every ``checkpoint_every`` rounds
+iterate.  Both methods stop on the error bound of every iterative method
+(:mod:`optloc.distributed.base`), evaluated at the values a round starts
+from and returned with them.  Each rank checkpoints its state every ``checkpoint_every`` rounds
 (two alternating files per rank, written atomically); ``resume=True``
 restarts all partitions from the latest round every rank has saved.
 """
@@ -44,8 +46,11 @@ from ..exceptions import InputError, RankFailure, SolverError
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import MAX_ITERATIONS, OPTIMAL, Solution
 from ..system import AnchoredSystem
+from ._schedules import LocalGradient
 from .admm import default_rho
+from .base import DEFAULT_TOLERANCE
 from .blocks import ConstraintBlock
+from .spectral import anchor_extent, checked_bounds, relative_error_bound
 
 __all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "mpi_rank",
            "RankFailure"]
@@ -218,7 +223,7 @@ class Part:
             self.u += self.z - xs
         d = self.x[:self.n_own] - self.x_prev
         partials = np.array([_sq(self.z[own] - xs[own]), self.rho**2 * np.einsum("i,ij,ij->", self.copies, d, d),
-                             _sq(self.z[own]), _sq(xs[own]), _sq(self.u[own])])
+                             _sq(self.z[own]), _sq(xs[own]), _sq(self.u[own]), _sq(self._grad(xs))])
         v = xs - self.u
         for bt, lo, hi in zip(self.blocks, self.bounds[:-1], self.bounds[1:]):
             self.z[lo:hi] = bt.prox(v[lo:hi].reshape(bt.fi.shape + (3,)), self.rho).reshape(-1, 3)
@@ -226,12 +231,16 @@ class Part:
         self.x[:self.n_own] = (self.gather @ (self.z + self.u)) / self.copies[:, None]
         return partials
 
-    def _gradient(self, xs: np.ndarray) -> np.ndarray:
+    def _grad(self, xs: np.ndarray) -> np.ndarray:
+        """``M_ff x + M_fa p_a`` on the owned nodes at the round's values ``xs`` (the error bound's residual)."""
         g_slots = np.empty_like(xs)
         for bt, lo, hi in zip(self.blocks, self.bounds[:-1], self.bounds[1:]):
             zb = xs[lo:hi].reshape(bt.fi.shape + (3,))
             g_slots[lo:hi] = bt.adjoint(bt.apply(zb) + bt.b).reshape(-1, 3)
-        g = self.gather @ g_slots
+        return self.gather @ g_slots
+
+    def _gradient(self, xs: np.ndarray) -> np.ndarray:
+        g = self._grad(xs)
         self.x_prev = self.x[:self.n_own].copy()
         self.x[:self.n_own] -= self.step * g
         return np.array([_sq(g)])
@@ -297,7 +306,8 @@ class InProcessTransport:
 
 def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine: str = "inprocess",
                       n_parts: int | None = None, rho: float | None = None, step: float | None = None,
-                      tolerance: float = 1e-10, max_iterations: int = 100_000, labels: ArrayLike | None = None,
+                      tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = 100_000,
+                      labels: ArrayLike | None = None,
                       checkpoint_dir: str | PathLike | None = None, checkpoint_every: int = 0,
                       resume: bool = False, check: bool = False, initial: ArrayLike | None = None,
                       comm: Any = None, seed: int | np.random.Generator | None = 0) -> Solution:
@@ -319,8 +329,12 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     step : float, optional
         Gradient step; default ``1 / b_G`` (Gershgorin bound of ``M_ff``).
     tolerance : float
-        ADMM: relative primal/dual tolerance; gradient: on
-        ``||M_ff x + M_fa p_a|| / ||M_fa p_a||``.
+        On the relative error bound ``||M_ff x + M_fa p_a|| / (lambda_lower
+        extent)`` of every iterative method (:mod:`optloc.distributed.base`):
+        each partition adds the squared residual of its nodes to the round's
+        sum-reduction; ``lambda_lower`` is computed once, centrally, on every
+        rank (:func:`~optloc.distributed.spectral.checked_bounds`), which
+        also refuses a singular ``M_ff``.
     max_iterations : int
         Round budget.
     labels : array_like, optional
@@ -384,7 +398,8 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     mff = part.K_ff if system.is_scalar else part.M_ff
     gersh = float(abs(mff).sum(axis=1).max()) if part.free.size else 1.0
     step = 1.0 / gersh if step is None else float(step)
-    c_norm = float(np.linalg.norm(part.K_fa @ pa if system.is_scalar else part.M_fa @ pa.reshape(-1)))
+    # the error bound's lambda_lower: one centralized spectral computation per rank (see the module docstring)
+    lam_lower, extent = checked_bounds(anchored).lower, anchor_extent(anchored)
     ranks = range(n_parts) if transport is None else [transport.rank]
     parts = [Part(anchored, lab, r, method, float(rho), step) for r in ranks]
     x0 = np.zeros((system.n, 3)) if initial is None else np.asarray(initial, float)
@@ -394,7 +409,7 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
     if ckdir is not None:
         ckdir.mkdir(parents=True, exist_ok=True)
-    status, reason, x_final_from_prev = MAX_ITERATIONS, f"reached max_iterations={max_iterations}", False
+    status, reason, x_final_from_prev, bound = MAX_ITERATIONS, "", False, float("inf")
     start_round = parts[0].round_index
     t_round = t_ex = 0.0
     outgoing = [p.outgoing() for p in parts] if transport is None else parts[0].outgoing()
@@ -415,34 +430,33 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         if ckdir is not None and checkpoint_every and rnd % checkpoint_every == 0:
             for p in parts:
                 _save(ckdir, p.rank, checkpoint_every, p.state())
-        done, reason_now = _test(method, total, tolerance, rho, c_norm, rnd)
+        bound = _bound(method, total, lam_lower, extent)
         if not np.isfinite(total).all():
             raise SolverError(f"partitioned {method}: non-finite residual at round {rnd} (step or rho too large?)")
-        if done:
-            status, reason, x_final_from_prev = OPTIMAL, reason_now, method == "admm"
+        if bound <= tolerance:  # the bound is of the values the round started from: return those
+            status, x_final_from_prev = OPTIMAL, True
+            reason = f"error bound {bound:.3g} <= tolerance {tolerance:g} at iteration {rnd - 1}"
             break
     positions = _collect(parts, transport, system.n, x_final_from_prev)
     positions[part.anchors] = pa
+    if status != OPTIMAL:  # the bound at the estimate returned (the last round's values)
+        bound = relative_error_bound(float(np.linalg.norm(LocalGradient(anchored)(positions[part.free]))),
+                                     lam_lower, extent)
+        status = OPTIMAL if bound <= tolerance else MAX_ITERATIONS
+        reason = f"reached max_iterations={max_iterations} with error bound {bound:.3g} vs tolerance {tolerance:g}"
     res = float(np.linalg.norm(system.residuals(positions)))
     info = {"rounds": rnd, "n_parts": n_parts, "engine": engine, "rho": float(rho), "step": step,
             "cut_halo": [p.n_halo for p in parts], "resumed_from": resumed,
-            "round_time": t_round, "exchange_time": t_ex}
+            "round_time": t_round, "exchange_time": t_ex, "lambda_lower": lam_lower, "extent": extent}
     return Solution(positions=positions, free=part.free, labels=system.labels, method=f"{method}:{engine}",
                     status=status, residual_norm=res, solve_time=time.perf_counter() - t0,
-                    iterations=rnd - (1 if x_final_from_prev else 0), stop_reason=reason, info=info)
+                    iterations=rnd - (1 if x_final_from_prev else 0), stop_reason=reason, info=info,
+                    error_bound=bound)
 
 
-def _test(method: str, total: np.ndarray, tol: float, rho: float, c_norm: float, rnd: int) -> tuple[bool, str]:
-    if method == "gradient":
-        rel = float(np.sqrt(total[0])) / max(c_norm, np.finfo(float).tiny)
-        return rel <= tol, f"relative gradient {rel:.3g} <= {tol:g}"
-    if rnd < 2:
-        return False, ""
-    primal, dual = np.sqrt(total[:2])
-    eps_pri = tol * max(np.sqrt(total[2]), np.sqrt(total[3]))
-    eps_dual = tol * rho * max(np.sqrt(total[4]), np.sqrt(total[3]))
-    return bool(primal <= eps_pri and dual <= eps_dual), \
-        f"primal {primal:.3g} <= {eps_pri:.3g} and dual {dual:.3g} <= {eps_dual:.3g}"
+def _bound(method: str, total: np.ndarray, lam_lower: float, extent: float) -> float:
+    """Relative error bound at the round's starting values (``||M_ff x + M_fa p_a||`` is the last partial)."""
+    return relative_error_bound(float(np.sqrt(total[0 if method == "gradient" else 5])), lam_lower, extent)
 
 
 def _resume(parts, transport, checkpoint_dir) -> int | None:

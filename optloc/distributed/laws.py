@@ -52,22 +52,29 @@ from ._schedules import (
     intervals_array,
     lemma5_conditions,
 )
-from .base import IterativeMethod, NeighbourStructure
+from .base import DEFAULT_TOLERANCE, IterativeMethod, NeighbourStructure, rate_budget
 from .partial import partial_communication
-from .spectral import SpectralBounds, checked_bounds
+from .spectral import SpectralBounds, anchor_extent, checked_bounds, relative_error_bound
 
 __all__ = ["gradient_flow", "gradient_descent", "aperiodic_sampling", "partial_communication", "SampledLaw"]
 
-IVP_METHODS = ("RK45", "RK23", "DOP853", "BDF", "Radau")
+IVP_METHODS = ("auto", "RK45", "RK23", "DOP853", "BDF", "Radau")
+#: ``integrator="auto"`` takes RK45 up to this condition number of ``M_ff`` and BDF above: an
+#: explicit step is bounded by stability (about ``3 / (k lambda_max)``), so RK45 needs about
+#: ``kappa ln(1 / tolerance)`` steps (48 s on fang2020 Fig. 5, kappa 1.2e4; BDF 1.6 s).
+STIFF_CONDITION = 1e3
 
 
 class SampledLaw(IterativeMethod):
     """``x <- x - h_t (M_ff x + M_fa p_a)`` with the steps ``h_t`` repeated cyclically.
 
     ``method`` is ``"gradient"``, or ``"aperiodic"`` for :func:`aperiodic_sampling`.
+    The default budget is :func:`~optloc.distributed.base.rate_budget` of
+    ``info["rate"]`` (the contraction per step the spectral check found).
     """
 
     method = "gradient"
+    exact_measure = True  # step() evaluates the gradient at the new estimate
 
     def __init__(self, anchored: AnchoredSystem, *, steps: ArrayLike, method: str = "gradient",
                  **options: Any) -> None:
@@ -79,14 +86,15 @@ class SampledLaw(IterativeMethod):
     def start(self, x0: np.ndarray) -> None:
         self.x, self.t = x0, 0
         self.g = self.grad(x0)
-        self.g0 = max(float(np.linalg.norm(self.g)), np.finfo(float).tiny)
-        self.info["stop_test"] = f"||M_ff p_f + M_fa p_a|| <= {self.tolerance:g} times its initial value"
 
     def step(self) -> float:
         self.x = self.x - self.steps[self.t % self.steps.size] * self.g
         self.t += 1
         self.g = self.grad(self.x)
-        return float(np.linalg.norm(self.g)) / self.g0
+        return self.relative_bound(float(np.linalg.norm(self.g)))
+
+    def default_budget(self, bound0: float) -> int:
+        return rate_budget(self.info.get("rate", 1.0), bound0, self.tolerance)
 
     def estimate(self) -> np.ndarray:
         return self.x
@@ -122,19 +130,25 @@ def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal",
         ``(n, 3)`` or ``(n_f, 3)`` initial estimates (default zeros).
     **options
         Passed to :class:`~optloc.distributed.base.IterativeMethod`:
-        ``max_iterations``, ``tolerance``, ``truth``, ``history_every``,
-        ``edges``, ``on_divergence``, ``callback``.
+        ``max_iterations`` (default: :func:`~optloc.distributed.base.rate_budget`,
+        twice the steps the rate needs to bring the initial error bound to
+        ``tolerance``, plus 100), ``tolerance`` (on the relative error bound,
+        default :data:`~optloc.distributed.base.DEFAULT_TOLERANCE`), ``truth``,
+        ``history_every``, ``edges``, ``on_divergence``, ``callback``.
 
     Returns
     -------
     Solution
+        ``error_bound`` bounds ``||p_f - p_f*||_F`` relative to the anchors'
+        extent; status ``"optimal"`` when it is at most ``tolerance``.
         ``info`` adds ``step``, ``lambda_min``, ``lambda_max``, ``rate``
         (contraction per step) besides the base's counts and errors.
 
     Raises
     ------
     InputError
-        Step at or above ``2 / (k lambda_max)`` without ``force``.
+        Step at or above ``2 / (k lambda_max)`` without ``force`` (the
+        command line has no such override: choose a smaller ``--gain``).
     NotLocalizableError
         ``M_ff`` singular (see ``check``).
 
@@ -159,7 +173,7 @@ def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal",
     h = 2.0 / (gain * (b.lam_min + b.lam_max)) if isinstance(step, str) and choice(step, "step", ("optimal",)) \
         else positive(step, "step")
     check_step(gain * h, b, force, what=f"step {h:.6g} (gain {gain:g})")
-    method = SampledLaw(anchored, steps=[gain * h], **options)
+    method = SampledLaw(anchored, steps=[gain * h], spectral=b, **options)
     method.info.update(step=h, gain=gain, lambda_min=b.lam_min, lambda_max=b.lam_max,
                        rate=cycle_contraction(np.array([gain * h]), b))
     return method.solve(initial)
@@ -226,15 +240,15 @@ def aperiodic_sampling(anchored: AnchoredSystem, *, intervals: ArrayLike, gain: 
     lemma = lemma5_conditions(b, d, gain, delta0)
     rho = cycle_contraction(gain * d, b)
     check_schedule(rho, lemma["holds"], "Lemma 5", force)
-    method = SampledLaw(anchored, steps=gain * d, method="aperiodic", **options)
+    method = SampledLaw(anchored, steps=gain * d, method="aperiodic", spectral=b, **options)
     method.info.update(intervals=d.tolist(), gain=gain, lemma5=lemma, rho_cycle=rho,
                        rate=rho ** (1.0 / d.size), lambda_min=b.lam_min, lambda_max=b.lam_max)
     return method.solve(initial)
 
 
 def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: float | None = None,
-                  t_final: float | None = None, n_samples: int = 200, tolerance: float = 1e-8,
-                  integrator: str = "RK45", rtol: float = 1e-10, atol: float = 1e-12,
+                  t_final: float | None = None, n_samples: int = 200, tolerance: float = DEFAULT_TOLERANCE,
+                  integrator: str = "auto", rtol: float = 1e-10, atol: float = 1e-12,
                   truth: ArrayLike | None = None, edges: ArrayLike | None = None,
                   bounds: SpectralBounds | None = None, check: bool = False,
                   initial: ArrayLike | None = None) -> Solution:
@@ -250,15 +264,20 @@ def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: f
         Seconds after which the error bound is 10 % of the initial error:
         ``k_c = ln 10 / (tau lambda_min)`` (chen2022 (34)).  Exclusive with ``gain``.
     t_final : float, optional
-        End time (default ``ln(kappa / tolerance) / (k lambda_min)``, enough
-        for the relative gradient to fall below ``tolerance``).
+        End time (default ``1.5 ln(bound_0 / tolerance) / (k lambda_lower)``:
+        the gradient decays at least as ``exp(-k lambda_min t)``, so this is
+        enough for the error bound to fall below ``tolerance``, with a margin
+        for the integrator's error).
     n_samples : int
         Samples of the trajectory, evenly spaced on ``[0, t_final]``.
     tolerance : float
-        Stop (a terminal event) when ``||M_ff p_f + M_fa p_a||`` falls below
-        ``tolerance`` times its initial value.
-    integrator : {"RK45", "RK23", "DOP853", "BDF", "Radau"}
-        ``solve_ivp`` method; the implicit ones get the sparse Jacobian ``-k M_ff``.
+        On the relative error bound ``||M_ff p_f + M_fa p_a|| / (lambda_lower
+        extent)`` (:mod:`optloc.distributed.spectral`): a terminal event stops
+        the integration when it falls below ``tolerance``.
+    integrator : {"auto", "RK45", "RK23", "DOP853", "BDF", "Radau"}
+        ``solve_ivp`` method; the implicit ones get the sparse Jacobian
+        ``-k M_ff``.  ``"auto"``: RK45 when ``cond(M_ff) <= STIFF_CONDITION``
+        (1e3), else BDF (the law is stiff).
     rtol, atol : float
         Integrator tolerances.
     truth : array_like, optional
@@ -271,8 +290,9 @@ def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: f
     Returns
     -------
     Solution
-        Status ``"optimal"`` when the relative gradient fell below
-        ``tolerance``, else ``"max_iterations"`` (``t_final`` reached).
+        Status ``"optimal"`` when the error bound at the returned estimate
+        (``Solution.error_bound``) is at most ``tolerance``, else
+        ``"max_iterations"`` (``t_final`` reached).
         ``history`` holds the ``(n, 3)`` estimates at ``info["times"]``.
         Continuous communication sends infinitely many messages:
         ``info["messages"]`` and ``info["rounds"]`` are ``inf``;
@@ -297,22 +317,29 @@ def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: f
     anchored.require_positions("gradient_flow")
     choice(integrator, "integrator", IVP_METHODS)
     b = checked_bounds(anchored, bounds=bounds, check=check)
+    if integrator == "auto":
+        integrator = "RK45" if b.condition <= STIFF_CONDITION else "BDF"
     if gain is not None and tau is not None:
         raise InputError("gain and tau: give at most one (tau sets k_c = ln 10 / (tau lambda_min))")
     k = np.log(10.0) / (positive(tau, "tau") * b.lam_min) if tau is not None else \
         positive(1.0 if gain is None else gain, "gain")
     tol = positive(tolerance, "tolerance")
-    tf = np.log(b.condition / tol) / (k * b.lam_min) if t_final is None else positive(t_final, "t_final")
     nf = part.free.size
     x0 = initial_free(initial, system.n, part.free)
     grad = LocalGradient(anchored)
-    g0 = max(float(np.linalg.norm(grad(x0))), np.finfo(float).tiny)
+    extent = anchor_extent(anchored)
+
+    def bound(y):
+        return relative_error_bound(float(np.linalg.norm(grad(y.reshape(nf, 3)))), b.lower, extent)
+
+    b0 = max(bound(x0), tol * np.e)
+    tf = 1.5 * np.log(b0 / tol) / (k * b.lower) if t_final is None else positive(t_final, "t_final")
 
     def rhs(_t, y):
         return -k * grad(y.reshape(nf, 3)).ravel()
 
     def small(_t, y):
-        return float(np.linalg.norm(grad(y.reshape(nf, 3)))) - tol * g0
+        return bound(y) - 0.5 * tol  # aim below: the located root is only as exact as the integrator
 
     small.terminal, small.direction = True, -1
     extra = {"jac": -k * part.M_ff} if integrator in ("BDF", "Radau") else {}
@@ -331,17 +358,18 @@ def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: f
     info = {"gain": k, "tau": tau, "t_final": tf, "times": times, "nfev": int(out.nfev),
             "messages": float("inf"), "rounds": float("inf"),
             "messages_per_evaluation": structure.product_cost().messages,
-            "lambda_min": b.lam_min, "lambda_max": b.lam_max, "integrator": integrator}
+            "lambda_min": b.lam_min, "lambda_max": b.lam_max, "integrator": integrator,
+            "lambda_lower": b.lower, "extent": extent}
     if truth is not None:
         tr = as_float_array(truth, "truth", (system.n, 3))[part.free]
         info["errors"] = [float(np.sqrt(np.mean(np.sum((y.reshape(nf, 3) - tr) ** 2, axis=1)))) for y in ys]
     pos = hist[-1]
-    final = float(np.linalg.norm(grad(ys[-1].reshape(nf, 3)))) / g0
-    hit = hit or final <= tol
+    final = bound(ys[-1])  # the status follows the exact bound at the estimate returned
+    hit = final <= tol
     return Solution(positions=pos, free=part.free, labels=system.labels, method="flow",
                     status=OPTIMAL if hit else MAX_ITERATIONS,
                     residual_norm=float(np.linalg.norm(system.residuals(pos))),
                     solve_time=time.perf_counter() - t0, iterations=len(times) - 1,
-                    stop_reason=(f"||M_ff p_f + M_fa p_a|| <= {tol:g} times its initial value at t = {times[-1]:.6g}"
-                                 if hit else f"reached t_final = {tf:.6g} with relative gradient {final:.3g}"),
-                    info=info, history=hist)
+                    stop_reason=(f"error bound {final:.3g} <= tolerance {tol:g} at t = {times[-1]:.6g}"
+                                 if hit else f"reached t_final = {tf:.6g} with error bound {final:.3g} > {tol:g}"),
+                    info=info, history=hist, error_bound=final)

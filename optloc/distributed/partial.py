@@ -36,7 +36,7 @@ from ..exceptions import InputError, OptlocWarning
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
 from ._schedules import check_schedule, intervals_array, lemma5_conditions
-from .base import Cost, IterativeMethod
+from .base import Cost, IterativeMethod, rate_budget
 from .spectral import SpectralBounds, checked_bounds
 
 __all__ = ["partial_communication", "partial_cycle_radius", "PARTIAL_DENSE_LIMIT"]
@@ -46,9 +46,10 @@ PARTIAL_DENSE_LIMIT = 250
 
 
 class PartialLaw(IterativeMethod):
-    """The iteration (44) on precomputed ``C_k``, ``S_k``."""
+    """The iteration (44) on precomputed ``C_k``, ``S_k``; budget from ``info["rate"]`` (:func:`rate_budget`)."""
 
     method = "partial_communication"
+    exact_measure = True  # step() evaluates the full gradient at the new estimate
 
     def __init__(self, anchored: AnchoredSystem, *, steps: Sequence[float], current: Sequence[sp.csr_matrix],
                  stale: Sequence[sp.csr_matrix], links_up: Sequence[int], m_ff: sp.spmatrix,
@@ -63,8 +64,6 @@ class PartialLaw(IterativeMethod):
         self.x = x0.reshape(-1).copy()
         self.x_prev = self.x.copy()
         self.t = 0
-        self.g0 = max(float(np.linalg.norm(self.m_ff @ self.x + self.const)), np.finfo(float).tiny)
-        self.info["stop_test"] = f"||L_ff p_f + L_fa p_a|| <= {self.tolerance:g} times its initial value"
 
     def step(self) -> float:
         k = self.t % len(self.steps)
@@ -73,7 +72,10 @@ class PartialLaw(IterativeMethod):
         self.t += 1
         # each up link carries one value each way; one round per instant
         self.count(Cost(2 * self.links_up[k], 1))
-        return float(np.linalg.norm(self.m_ff @ self.x + self.const)) / self.g0
+        return self.relative_bound(float(np.linalg.norm(self.m_ff @ self.x + self.const)))
+
+    def default_budget(self, bound0: float) -> int:
+        return rate_budget(self.info.get("rate", 1.0), bound0, self.tolerance)
 
     def step_cost(self) -> Cost:
         return Cost(0, 0)  # counted in step(): the links up change from instant to instant
@@ -112,6 +114,8 @@ def partial_communication(anchored: AnchoredSystem, *, intervals: ArrayLike, lin
     Returns
     -------
     Solution
+        ``error_bound`` and status as for every iterative method
+        (:mod:`optloc.distributed.base`; default budget from ``info["rate"]``).
         ``info["theorem6"]`` holds ``rho_H1``, ``norm_H2`` and ``holds``;
         ``info["rho_cycle"]`` the spectral radius of the error map over one
         period (``info["rho_exact"]`` False when it comes from ARPACK);
@@ -154,7 +158,8 @@ def partial_communication(anchored: AnchoredSystem, *, intervals: ArrayLike, lin
     theorem = theorem6_conditions(b, m_ff, np.array([d[k % d.size] for k in range(period)]), gain, stale, delta0)
     rho, exact = partial_cycle_radius(steps, current, stale)
     check_schedule(rho, theorem["holds"], "Theorem 6", force)
-    method = PartialLaw(anchored, steps=steps, current=current, stale=stale, links_up=up, m_ff=m_ff, **options)
+    method = PartialLaw(anchored, steps=steps, current=current, stale=stale, links_up=up, m_ff=m_ff, spectral=b,
+                        **options)
     method.info.update(intervals=d.tolist(), gain=gain, theorem6=theorem, rho_cycle=rho, rho_exact=exact,
                        rate=rho ** (1.0 / period), lambda_min=b.lam_min, lambda_max=b.lam_max)
     sol = method.solve(initial)

@@ -43,14 +43,19 @@ from ..exceptions import InputError
 from ..solvers.result import Solution
 from ..system import AnchoredSystem, ConstraintSystem
 from ._schedules import LocalGradient, refuse_divergent
-from .base import Cost, IterativeMethod, NeighbourStructure
+from .base import Cost, IterativeMethod, NeighbourStructure, rate_budget
 from .spectral import SpectralBounds, checked_bounds
 
 __all__ = ["primal_dual", "max_consensus", "step_bound_by_consensus", "PrimalDual"]
 
 
 class PrimalDual(IterativeMethod):
-    """The delayed primal-dual iteration; ``eps`` per free node (constant on components)."""
+    """The delayed primal-dual iteration; ``eps`` per free node (constant on components).
+
+    ``step`` returns the bound at the previous estimate (the gradient it has
+    is one step old); the base verifies it at the current one.  Default
+    budget: :func:`~optloc.distributed.base.rate_budget` of ``info["rate"]``.
+    """
 
     method = "primal_dual"
 
@@ -62,14 +67,15 @@ class PrimalDual(IterativeMethod):
     def start(self, x0: np.ndarray) -> None:
         self.x = x0
         self.g = self.op.adjoint(*self.op.residuals(x0))  # H^* zeta(0) with zeta(0) = H^ p(0) + B^ p_a
-        self.g0 = max(float(np.linalg.norm(self.g)), np.finfo(float).tiny)
-        self.info["stop_test"] = f"||H^* (H^ p + B^ p_a)|| <= {self.tolerance:g} times its initial value"
 
     def step(self) -> float:
         zeta = self.op.residuals(self.x)      # zeta(t+1) from p(t)
         self.x = self.x - self.eps * self.g   # p(t+1) from zeta(t)
         self.g = self.op.adjoint(*zeta)
-        return float(np.linalg.norm(self.g)) / self.g0
+        return self.relative_bound(float(np.linalg.norm(self.g)))
+
+    def default_budget(self, bound0: float) -> int:
+        return rate_budget(self.info.get("rate", 1.0), bound0, self.tolerance)
 
     def step_cost(self) -> Cost:
         # p(t+1) and zeta(t+1) depend only on time-t values: both go out in one round
@@ -185,6 +191,9 @@ def primal_dual(anchored: AnchoredSystem, *, epsilon: float | None = None, fract
     Returns
     -------
     Solution
+        ``error_bound`` and status as for every iterative method
+        (:mod:`optloc.distributed.base`); the default budget is
+        :func:`~optloc.distributed.base.rate_budget` of ``rate``.
         ``info`` adds ``epsilon`` (the smallest per-node step), ``norm_1``,
         ``norm_inf``, ``consensus_rounds``, ``consensus_messages``,
         ``lambda_max`` and ``rate`` (the spectral radius of the error map).
@@ -192,7 +201,8 @@ def primal_dual(anchored: AnchoredSystem, *, epsilon: float | None = None, fract
     Raises
     ------
     InputError
-        ``epsilon >= 1 / lambda_max(Phi)`` without ``force``; ``fraction`` outside ``(0, 1]``.
+        ``epsilon >= 1 / lambda_max(Phi)`` without ``force`` (library only: the
+        command line does not set ``epsilon``); ``fraction`` outside ``(0, 1]``.
     NotLocalizableError
         ``Phi = M_ff`` singular.
 
@@ -229,7 +239,7 @@ def primal_dual(anchored: AnchoredSystem, *, epsilon: float | None = None, fract
             refuse_divergent(msg, force, stacklevel=2)
         eps = np.full(part.free.size, e)
         cost = Cost(0, 0)
-    method = PrimalDual(anchored, eps=eps, **options)
+    method = PrimalDual(anchored, eps=eps, spectral=b, **options)
     gamma = b.spectrum_points()
     e0 = float(np.min(eps)) if eps.size else 0.0
     method.info.update(figures, epsilon=e0, lambda_max=b.lam_max, rate=_rate(e0, gamma))

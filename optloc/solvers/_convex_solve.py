@@ -103,5 +103,5 @@ def run_solver(prob: cp.Problem, solver: str, *, form: str, warm_start: bool, ac
         return INACCURATE, out
     if status == cp.USER_LIMIT:
         raise ConvergenceError(f"{solver}: iteration or time limit reached before the tolerances "
-                               f"(options {opts}); raise the limit or loosen the tolerances")
+                               f"(options {opts}); pass solver_options= with a higher limit or looser tolerances")
     raise SolverError(f"{solver}: {_FAILED.get(status, status)}")

@@ -9,15 +9,17 @@ import numpy as np
 __all__ = ["Solution", "STATUSES", "NOT_CONVERGED", "OPTIMAL", "PARTIAL", "MAX_ITERATIONS", "DIVERGED",
            "INACCURATE"]
 
-#: Every free node located (to the method's tolerance).
+#: Every free node located: direct methods exactly (to rounding); iterative methods when
+#: :attr:`Solution.error_bound` is at most their ``tolerance``.
 OPTIMAL = "optimal"
 #: Some free nodes cannot be located; they are NaN and listed in ``Solution.unlocalizable``.
 PARTIAL = "partial"
-#: An iterative method ran out of iterations before its stopping test held.
+#: An iterative method ran out of iterations (or time) before its error bound fell below ``tolerance``.
 MAX_ITERATIONS = "max_iterations"
 #: An iterative method diverged (returned only with ``on_divergence="return"``).
 DIVERGED = "diverged"
-#: A numerical solver reported an inaccurate answer (CVXPY ``optimal_inaccurate``).
+#: A numerical solver reported an inaccurate answer (CVXPY ``optimal_inaccurate``), or an
+#: iterative method's own stopping test held while its error bound was still above ``tolerance``.
 INACCURATE = "inaccurate"
 STATUSES = (OPTIMAL, PARTIAL, MAX_ITERATIONS, DIVERGED, INACCURATE)
 #: Statuses that mean "stopped without a converged answer": no estimate is shown as one.
@@ -55,6 +57,17 @@ class Solution:
         Method-specific figures (ordering, fill, condition estimates...).
     history : list or None
         Per-iteration estimates for iterative methods.
+    error_bound : float
+        Iterative methods: a conservative estimate of the distance to the
+        exact minimizer ``x*`` of the method's problem, relative to the
+        anchors' extent (the diagonal of their bounding box):
+        ``||M_ff x + M_fa p_a||_F / (lambda_lower extent) >= ||x - x*||_F / extent``
+        with ``lambda_lower`` a certified lower bound on ``lambda_min(M_ff)``
+        (:mod:`optloc.distributed.spectral`).  It bounds every node's error
+        and the RMSE against ``x*`` (not against the truth: under noise ``x*``
+        is the least-squares estimate).  ``tolerance`` is on this measure and
+        status ``"optimal"`` means ``error_bound <= tolerance``.  NaN for the
+        direct methods (closed form, CVXPY, sequential).
     """
 
     positions: np.ndarray
@@ -69,6 +82,7 @@ class Solution:
     unlocalizable: list = field(default_factory=list)
     info: dict = field(default_factory=dict)
     history: list | None = None
+    error_bound: float = float("nan")
 
     def estimates(self) -> dict:
         """Free-node estimates as ``{label: (3,) array}`` (located nodes only)."""
