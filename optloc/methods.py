@@ -43,6 +43,10 @@ class Method:
         One line for ``--help`` and the docs.
     iterative : bool
         Takes ``tolerance`` and ``max_iterations`` and may stop unconverged.
+        ``tolerance`` is on ``Solution.error_bound`` for every such method
+        (and ``flow``): a certified bound on the distance to the exact
+        minimizer relative to the anchors' extent; status ``"optimal"`` only
+        below it (:mod:`optloc.distributed.base`).
     partial : bool
         Can locate the localizable free nodes and list the others (``partial=True``).
     neighbour_only : bool
