@@ -35,7 +35,16 @@ import warnings
 
 import numpy as np
 
-from ._cli_methods import CLI_METHODS, METHOD_CHOICES, NOT_CONVERGED, check_options, is_root, run_method
+from ._cli_methods import (
+    CLI_METHODS,
+    METHOD_CHOICES,
+    NOT_CONVERGED,
+    check_options,
+    for_command_line,
+    is_root,
+    retry_hint,
+    run_method,
+)
 from .exceptions import NotLocalizableError, OptlocError, SolverError
 
 __all__ = ["main"]
@@ -58,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print a JSON document instead of a table")
     s.add_argument("--mode", choices=["nullspace", "combinations"], default="nullspace",
                    help="constraint enumeration (default: nullspace)")
+    s.add_argument("--degenerate", choices=["raise", "skip", "weight"],
+                   help="near-degenerate (nearly coplanar/colinear) neighbourhoods and tetrahedra: refuse the "
+                        "file, skip them, or down-weight them (default: weight)")
     s.add_argument("--partial", action="store_true",
                    help="locate the localizable free nodes and list the others (exit 1 if any); "
                         "closed_form and sequential")
@@ -68,8 +80,12 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--loss", choices=["squares", "huber", "l1"], help="default: squares")
     g.add_argument("--huber-threshold", type=float, metavar="X", help="default: auto (robust residual scale)")
     g = s.add_argument_group("iterative methods")
-    g.add_argument("--tol", type=float, help="relative stopping tolerance (default: the method's)")
-    g.add_argument("--max-iter", type=int, help="iteration budget (default: the method's)")
+    g.add_argument("--tol", type=float,
+                   help="stop when the bound on the distance to the exact minimizer, relative to the anchors' "
+                        "extent, is below this (default 1e-8); status optimal only then")
+    g.add_argument("--max-iter", type=int,
+                   help="iteration budget (default: the method's; gradient, aperiodic, primal_dual: scaled "
+                        "from the spectral rate)")
     g.add_argument("--engine", choices=["inprocess", "mpi"],
                    help="admm/gradient on the partitioned engine (mpi: under mpiexec, one partition per rank)")
     g.add_argument("--n-parts", type=int, help="partitions of --engine inprocess (default 2)")
@@ -80,6 +96,8 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("file", help="problem file (JSON, format optloc-problem)")
     c.add_argument("--json", action="store_true", help="print a JSON document instead of text")
     c.add_argument("--mode", choices=["nullspace", "combinations"], default="nullspace")
+    c.add_argument("--degenerate", choices=["raise", "skip", "weight"],
+                   help="near-degenerate elements: refuse, skip or down-weight (default: weight)")
     c.add_argument("--rank-tolerance", "--tolerance", dest="rank_tolerance", type=float,
                    help="relative eigenvalue tolerance of the rank decision (default 1e-12)")
     c.add_argument("--node-tolerance", type=float, help="null-space norm above which a node is unlocalizable")
@@ -87,14 +105,40 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _check(args) -> int:
+    from .io import load_problem
     from .linalg.tolerances import NODE_TOL, RANK_RTOL
-    from .pipeline import check_problem
+    from .pipeline import build_system, check_problem
 
-    report = check_problem(args.file, displacement={"mode": args.mode},
-                           rank_tolerance=RANK_RTOL if args.rank_tolerance is None else args.rank_tolerance,
+    asm = build_system(load_problem(args.file), **_builder_options(args))
+    report = check_problem(asm, rank_tolerance=RANK_RTOL if args.rank_tolerance is None else args.rank_tolerance,
                            node_tolerance=NODE_TOL if args.node_tolerance is None else args.node_tolerance)
     print(json.dumps(report.to_dict()) if args.json else report)
     return 0 if report.localizable else 1
+
+
+def _builder_options(args) -> dict:
+    """``build_system`` keywords from ``--mode`` and ``--degenerate``."""
+    common = {} if getattr(args, "degenerate", None) is None else {"degenerate": args.degenerate}
+    return {"displacement": {"mode": args.mode, **common}, "tetrahedral": dict(common), "gravity": dict(common)}
+
+
+def _noisy(problem) -> bool:
+    """Do the problem's measurements (given, or to be simulated) carry noise?"""
+    from .localizability import is_exact
+
+    if problem.measurements is not None:
+        return not is_exact(problem.measurements)
+    return any(float(v) > 0 for v in (problem.noise or {}).values())
+
+
+def _noisy_verdict(args, problem):
+    """Noisy data: the assembly and its placement verdict (the verdict noise cannot flip), else None."""
+    from .pipeline import build_system, placement_check
+
+    if not _noisy(problem):
+        return None
+    asm = build_system(problem, **_builder_options(args))
+    return asm, placement_check(asm)
 
 
 def _solve(args) -> int:
@@ -102,6 +146,14 @@ def _solve(args) -> int:
 
     check_options(args)
     problem = load_problem(args.file)
+    noisy = _noisy_verdict(args, problem) if is_root(args.engine) or args.engine is None else None
+    if noisy is not None and not noisy[1].all_localizable:
+        asm, verdict = noisy
+        if args.partial and args.method == "closed_form":
+            return _solve_masked(args, problem, asm, verdict)
+        return _fail(args, args.method, 1, f"not localizable by these constraints (noisy data, judged by the exact "
+                     f"rank test at random placements): {_names(verdict.unlocalizable_nodes)} cannot be located "
+                     f"(--partial locates the others)", nodes=verdict.unlocalizable_nodes)
     if args.partial and args.method == "closed_form":
         return _solve_partial(args, problem)
     with contextlib.ExitStack() as quiet:
@@ -111,21 +163,50 @@ def _solve(args) -> int:
         return _run(args, problem)
 
 
+def _solve_masked(args, problem, asm, verdict) -> int:
+    """``--partial`` on noisy data: the least-squares estimates of the nodes the verdict locates (exit 1)."""
+    from .solvers.partial import solve_masked
+
+    net = problem.network
+    unloc = np.zeros(net.n, bool)
+    index = {lab: i for i, lab in enumerate(net.labels)}
+    unloc[[index[lab] for lab in verdict.unlocalizable_nodes]] = True
+    sol = solve_masked(asm.anchored, unloc)
+    _report(args, problem, asm.system, sol, {"rank": int(verdict.rank), "expected_rank": int(verdict.expected_rank),
+                                              "basis": "random placements"},
+            "not localizable by these constraints (at random placements)")
+    return 1
+
+
 def _run(args, problem) -> int:
     try:
         sol, system = run_method(args, problem)
     except NotLocalizableError as exc:
-        return _fail(args, args.method, 1, str(exc), nodes=exc.nodes)
+        return _fail(args, args.method, 1, for_command_line(str(exc)), nodes=exc.nodes)
     except SolverError as exc:  # ConvergenceError (divergence) included
-        return _fail(args, args.method, 3, f"{args.method} failed: {exc}", status="failed")
+        return _fail(args, args.method, 3, f"{args.method} failed: {for_command_line(str(exc))}", status="failed")
+    except OptlocError as exc:  # bad input (exit 2 in main), its advice worded for the command line
+        raise type(exc)(for_command_line(str(exc))) from exc
     if sol.status in NOT_CONVERGED:
-        return _fail(args, sol.method, 3, f"{sol.method} did not converge ({sol.stop_reason}); raise --max-iter, "
-                     f"loosen --tol or use --method closed_form", status=sol.status)
+        return _fail(args, sol.method, 3, f"{sol.method} did not converge ({sol.stop_reason}); "
+                     f"{retry_hint(args.method)}", status=sol.status)
+    # a neighbour-only method that misses nodes the verdict locates: the method's limit (3), not the network's (1)
+    limited = sorted(set(sol.unlocalizable) - set(sol.info.get("not_localizable", sol.unlocalizable)), key=str)
     if sol.unlocalizable and not args.partial:
-        return _fail(args, sol.method, 1, f"sequential localization did not reach {_names(sol.unlocalizable)} "
-                     f"(--partial shows the others)", nodes=sol.unlocalizable)
+        why = ("a limitation of the method: the network is localizable (--method closed_form locates them; "
+               "--partial shows the nodes reached)" if limited else "--partial shows the others")
+        return _fail(args, sol.method, 3 if limited else 1,
+                     f"sequential localization did not reach {_names(sol.unlocalizable)} ({why})",
+                     nodes=sol.unlocalizable, status="method_limit" if limited else "not_localizable")
     extra = {"order": [list(t) for t in sol.info["order"]]} if "order" in sol.info else {}
-    _report(args, problem, system, sol, extra, "not reached by sequential localization")
+    if np.isfinite(sol.error_bound):
+        extra["error_bound"] = sol.error_bound
+    _report(args, problem, system, sol, extra, "not reached by sequential localization"
+            + (" (a limitation of the method: the network is localizable)" if limited else ""))
+    if limited:
+        print(f"optloc: sequential localization did not reach {_names(limited)} of a localizable network "
+              f"(a limitation of the method; --method closed_form locates them)", file=sys.stderr)
+        return 3
     return 1 if sol.unlocalizable else 0
 
 
@@ -133,7 +214,7 @@ def _solve_partial(args, problem) -> int:
     from .localizability import check_localizability
     from .pipeline import build_system
 
-    system = build_system(problem, displacement={"mode": args.mode}).system
+    system = build_system(problem, **_builder_options(args)).system
     net = problem.network
     report = check_localizability(system.anchored(net.anchors), positions=net.positions, tests=["rank"],
                                   network=net, solve=True)
