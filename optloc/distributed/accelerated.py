@@ -343,8 +343,8 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
     >>> from optloc.system import ConstraintSystem
     >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
     >>> sol = solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 3], [[0, 0, 0], [3, 6, 9]]))
-    >>> sol.status, np.round(sol.positions[1:3], 8).tolist()
-    ('optimal', [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
+    >>> sol.status, bool(sol.error_bound <= 1e-8), np.round(sol.positions[1:3], 6).tolist()
+    ('optimal', True, [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
     """
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
