@@ -29,8 +29,8 @@ if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--he
     from .solvers.result import Solution
     from .system import AnchoredSystem, ConstraintSystem
 
-__all__ = ["CLI_METHODS", "METHOD_CHOICES", "NOT_CONVERGED", "check_options", "run_method", "is_root",
-           "for_command_line", "retry_hint", "LIBRARY_HINTS"]
+__all__ = ["CLI_METHODS", "builder_options", "METHOD_CHOICES", "NOT_CONVERGED", "check_options", "run_method",
+           "is_root", "for_command_line", "retry_hint", "LIBRARY_HINTS"]
 
 CLI_OPTIONS = COMMAND_LINE_OPTIONS
 CLI_METHODS = COMMAND_LINE_METHODS
@@ -102,6 +102,12 @@ def check_options(args) -> None:
         raise InputError("--n-parts: applies to --engine inprocess (under MPI: one partition per rank)")
 
 
+def builder_options(args) -> dict:
+    """``build_system`` keywords from ``--mode`` and ``--degenerate``."""
+    common = {} if getattr(args, "degenerate", None) is None else {"degenerate": args.degenerate}
+    return {"displacement": {"mode": args.mode, **common}, "tetrahedral": dict(common), "gravity": dict(common)}
+
+
 def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     """Build the system and run ``args.method``; the solution and the system.
 
@@ -115,7 +121,7 @@ def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     from .solvers.closed_form import solve_closed_form
 
     method = get_method(args.method)
-    asm = build_system(problem, displacement={"mode": args.mode})
+    asm = build_system(problem, **builder_options(args))
     anchored = asm.anchored
     verdict = None
     if method.neighbour_only:  # the verdict: raises NotLocalizableError naming the nodes

@@ -39,6 +39,7 @@ from ._cli_methods import (
     CLI_METHODS,
     METHOD_CHOICES,
     NOT_CONVERGED,
+    builder_options,
     check_options,
     for_command_line,
     is_root,
@@ -109,17 +110,11 @@ def _check(args) -> int:
     from .linalg.tolerances import NODE_TOL, RANK_RTOL
     from .pipeline import build_system, check_problem
 
-    asm = build_system(load_problem(args.file), **_builder_options(args))
+    asm = build_system(load_problem(args.file), **builder_options(args))
     report = check_problem(asm, rank_tolerance=RANK_RTOL if args.rank_tolerance is None else args.rank_tolerance,
                            node_tolerance=NODE_TOL if args.node_tolerance is None else args.node_tolerance)
     print(json.dumps(report.to_dict()) if args.json else report)
     return 0 if report.localizable else 1
-
-
-def _builder_options(args) -> dict:
-    """``build_system`` keywords from ``--mode`` and ``--degenerate``."""
-    common = {} if getattr(args, "degenerate", None) is None else {"degenerate": args.degenerate}
-    return {"displacement": {"mode": args.mode, **common}, "tetrahedral": dict(common), "gravity": dict(common)}
 
 
 def _noisy(problem) -> bool:
@@ -137,7 +132,7 @@ def _noisy_verdict(args, problem):
 
     if not _noisy(problem):
         return None
-    asm = build_system(problem, **_builder_options(args))
+    asm = build_system(problem, **builder_options(args))
     return asm, placement_check(asm)
 
 
@@ -214,7 +209,7 @@ def _solve_partial(args, problem) -> int:
     from .localizability import check_localizability
     from .pipeline import build_system
 
-    system = build_system(problem, **_builder_options(args)).system
+    system = build_system(problem, **builder_options(args)).system
     net = problem.network
     report = check_localizability(system.anchored(net.anchors), positions=net.positions, tests=["rank"],
                                   network=net, solve=True)

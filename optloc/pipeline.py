@@ -34,9 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from ._utils.checks import choice
-from .constraints.displacement import DisplacementResult, displacement_constraints
-from .constraints.gravity import gravity_constraints
-from .constraints.tetrahedral import tetrahedral_constraints
+from .constraints.assemble import BUILDER_KINDS, run_builders
+from .constraints.displacement import DisplacementResult
 from .data_types import Seed
 from .exceptions import DegenerateGeometryWarning, IllConditionedWarning, InputError
 from .io import Problem, load_problem
@@ -63,8 +62,6 @@ __all__ = ["build_system", "localize", "check_problem", "placement_check", "Asse
 #: system amplifies the errors of its rows (by about that factor, in the worst direction).
 AMPLIFICATION_WARN = 1e3
 
-#: The constraint builders :func:`build_system` can run.
-BUILDER_KINDS = ("displacement", "tetrahedral", "gravity")
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,7 +123,9 @@ class Assembly:
         """The same construction from other values of the same records.
 
         Same builders, options and skipped elements, and the same user
-        constraints; used to replay the construction at random placements
+        constraints; near-degenerate elements of the new values are
+        down-weighted, never skipped (``degenerate="weight"``), so only the
+        original skips remove elements; used to replay the construction at random placements
         (:func:`~optloc.localizability.placement_verdict`).
 
         Examples
@@ -138,8 +137,12 @@ class Assembly:
         True
         """
         skip = self.skipped
-        opts = {k: dict(v, skip=skip.get(k, [])) for k, v in self.options.items()}
-        _, batches, _ = _assemble(self.network, measurements, self.user_constraints, self.kinds, opts)
+        # the skips are replayed as they were; no new degeneracy decision (a random placement has its own
+        # near-flat elements): "weight" only scales rows, so the structure stays that of the original build
+        opts = {k: dict(self.options.get(k, {}), skip=skip.get(k, []), degenerate="weight") for k in BUILDER_KINDS}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DegenerateGeometryWarning)
+            _, batches, _ = _assemble(self.network, measurements, self.user_constraints, self.kinds, opts)
         return ConstraintSystem(batches, self.network.n, labels=self.network.labels,
                                 n_records=None if measurements is None else measurements.n_records)
 
@@ -221,14 +224,7 @@ def build_system(problem: Problem, *, kinds: Sequence[str] | None = None, displa
 
 def _assemble(net: Network, meas: Measurements | None, user: tuple, kinds: tuple, opts: dict):
     """Run the builders: (results by builder, every non-empty batch, the displacement result)."""
-    have = meas is not None and len(meas)
-    results: dict = {}
-    if have and "displacement" in kinds:
-        results["displacement"] = displacement_constraints(meas, **opts["displacement"])
-    if have and "tetrahedral" in kinds and len(net.tetrahedra):
-        results["tetrahedral"] = tetrahedral_constraints(meas, **opts["tetrahedral"])
-    if have and "gravity" in kinds and "gravity" in meas.tables:
-        results["gravity"] = gravity_constraints(meas, **opts["gravity"])
+    results = run_builders(meas, kinds=kinds, options=opts)
     batches = list(user)
     for r in results.values():
         batches += list(r.batches)

@@ -206,10 +206,10 @@ def test_partial_locates_the_others(capsys, fig4_isolated, fig5_coplanar):
 def test_sequential_nodes_not_reached(capsys):
     path = PROBLEMS / "fang2020_fig5.json"  # localizable, but few nodes have enough localized neighbours
     code, out, err = run(capsys, "solve", path, "--method", "sequential")
-    assert code == 1 and out == ""
+    assert code == 3 and out == ""  # localizable: a limitation of the method, not of the network
     assert_one_line_error(err, "sequential localization did not reach 22 free node(s)", "and 2 more")
     code, doc, _ = run_json(capsys, "solve", path, "--method", "sequential", "--partial")
-    assert code == 1 and len(doc["unlocalizable_nodes"]) == 22 and doc["estimates"].keys() == {"5"}
+    assert code == 3 and len(doc["unlocalizable_nodes"]) == 22 and doc["estimates"].keys() == {"5"}
     np.testing.assert_allclose(doc["estimates"]["5"], truth("fang2020_fig5")["5"], atol=1e-9)
 
 

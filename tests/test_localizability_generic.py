@@ -66,7 +66,7 @@ def test_generic_verdicts_of_a_rich_graph_agree_and_are_reproducible():
     a = generic_localizability(net, realizations=3, seed=11)
     b = generic_localizability(net, realizations=3, seed=11)
     assert a.localizable and a.agreement == 1.0
-    assert [r.rank for r in a.reports] == [r.rank for r in b.reports] == [90] * 3
+    assert a.ranks == b.ranks == [90] * 3 and not a.anchors_placed
     g = nx.relabel_nodes(net.graph, {k: f"n{k}" for k in range(net.n)})
     c = generic_localizability(g, "relative_position", [f"n{k}" for k in net.anchor_indices], realizations=2, seed=1)
     assert c.localizable and c.to_dict()["ranks"] == [90, 90]
