@@ -107,14 +107,13 @@ from scipy.spatial.transform import Rotation
 
 from .._utils.checks import as_float_array, as_seed_rng, choice, positive
 from ..data_types import ArrayLike, Seed
-from ..exceptions import InputError, SolverError
+from ..exceptions import DegenerateNeighbourhoodError, InputError, SolverError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements, MeasurementTable, exact_values
 from ..solvers.result import MAX_ITERATIONS, OPTIMAL, PARTIAL, Solution
 from .crb import crb
 from .fisher import EXACT_WEIGHT, row_weights
 from .frames import estimate_frames
-from .identifiability import identifiability
 from .jacobian import FRAME_KINDS, VALUE_DIM, measurement_jacobian
 
 __all__ = ["refine", "initial_guesses", "LOSSES", "ENGINES", "RECORD_DOF", "DEFAULT_F_SCALE",
@@ -133,6 +132,13 @@ DEFAULT_F_SCALE = 3.0
 DEFAULT_RELATIVE_SIGMA = 0.01
 #: Family-wise probability of naming a record an outlier when every record follows its sigma.
 OUTLIER_ALPHA = 0.01
+#: Multilateration is used when the smallest singular value of its system exceeds this fraction of the largest.
+MULTILATERATION_RCOND = 0.05
+#: Offsets (relative to the neighbours' spread) of the starts of a wave's nodes placed at the mean of
+#: their neighbours (rule 4 of :func:`initial_guesses`); each node keeps the start that fits its records best.
+MULTISTART = (0.1, 0.5, 1.0, 1.0)
+#: A node joins a wave when the records it shares with located nodes have this many degrees of freedom.
+WAVE_SUPPORT = 4
 #: Iterations of each initialization wave (its nodes alone, the rest fixed).
 WAVE_ITERATIONS = 30
 _LENGTH_KINDS = ("relative_position", "distance")
@@ -311,8 +317,17 @@ def _lm(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame_no
     lam, nu = 1e-4, 2.0
     it, converged, reason, last_step = 0, False, "", np.inf
     npos = 3 * pos_nodes.size
+    prev = None
     while it < max_iterations:
-        jac = measurement_jacobian(fit.meas, p, q)
+        try:
+            jac = measurement_jacobian(fit.meas, p, q)
+        except DegenerateNeighbourhoodError:
+            if prev is None:
+                raise
+            # the accepted step put three nodes on a line (an angle without derivative): step back
+            p, q, z, cost = prev
+            lam, nu, prev = lam * nu, nu * 2, None
+            continue
         pc, fc = _columns(jac, pos_nodes, frame_nodes)
         j = jac.matrix[:, np.concatenate([pc, fc])].tocsr()
         wr = fit.w * fit.irls(z)[fit.row_record]
@@ -344,6 +359,7 @@ def _lm(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame_no
                 step_w = float(np.abs(dx[npos:]).max(initial=0.0))
                 last_step = max(step_p, step_w)
                 drop = cost - cost_new
+                prev = (p, q, z, cost)
                 p, q, z, cost = p_new, q_new, z_new, cost_new
                 if last_step <= tolerance:
                     converged, reason = True, f"step below tolerance ({last_step:.2e})"
@@ -415,7 +431,7 @@ def _scipy(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame
 
 # ------------------------------------------------------------------ initialization of unlocated nodes
 def initial_guesses(measurements: Measurements, positions: ArrayLike, frames: ArrayLike,
-                    targets: ArrayLike) -> np.ndarray:
+                    targets: ArrayLike, *, seed: Seed = 0, jitter: float = 0.1) -> np.ndarray:
     """Positions of unlocated nodes from their located neighbours.
 
     For each target node (NaN in ``positions``), in order of preference:
@@ -425,9 +441,13 @@ def initial_guesses(measurements: Measurements, positions: ArrayLike, frames: Ar
     2. the least-squares intersection of the rays ``p_i + t Q_i b`` of the
        bearings ``b`` located nodes measured to it (two non-parallel rays);
     3. multilateration from the distances to four or more located nodes
-       (the linear system of the differences of ``|x - p_k|^2 = d_k^2``);
-    4. the mean of its located graph neighbours (whose records the
-       refinement then fits).
+       (the linear system of the differences of ``|x - p_k|^2 = d_k^2``),
+       when that system is well posed (:data:`MULTILATERATION_RCOND`) and
+       its solution fits every distance to half the shortest;
+    4. the mean of its located graph neighbours, moved by a seeded random
+       offset of ``jitter`` times their RMS distance to that mean (so
+       nodes with the same neighbours do not start at one point; the
+       refinement then fits their records).
 
     Parameters
     ----------
@@ -438,6 +458,10 @@ def initial_guesses(measurements: Measurements, positions: ArrayLike, frames: Ar
         Local-to-global rotations (used for located measuring nodes).
     targets : array_like of int
         Nodes to place.
+    seed : None, int or numpy.random.Generator
+        Source of the offsets of rule 4.
+    jitter : float
+        Size of those offsets, relative to the neighbours' spread.
 
     Returns
     -------
@@ -509,8 +533,10 @@ def initial_guesses(measurements: Measurements, positions: ArrayLike, frames: Ar
             pk, dk = p[ends[s : s + c, 1]], dist[s : s + c]
             a = 2.0 * (pk[1:] - pk[0])
             rhs = (pk[1:] ** 2).sum(1) - (pk[0] ** 2).sum() - dk[1:] ** 2 + dk[0] ** 2
-            sol, _, rank, _ = np.linalg.lstsq(a, rhs, rcond=None)
-            if rank == 3:
+            sol, _, _, sv = np.linalg.lstsq(a, rhs, rcond=None)
+            # near-coplanar neighbours make the linear system ill-posed: keep well-posed, consistent fits
+            fit = np.abs(np.linalg.norm(pk - sol, axis=1) - dk).max()
+            if sv.size == 3 and sv[2] > MULTILATERATION_RCOND * sv[0] and fit <= 0.5 * dk.min():
                 out[j], done[j] = sol, True
     # 4. mean of the located graph neighbours
     adj = net.adjacency
@@ -518,12 +544,78 @@ def initial_guesses(measurements: Measurements, positions: ArrayLike, frames: Ar
     if rest.size:
         sub = adj[rest]
         sub = sub.multiply(located[None, :]).tocsr()
+        sub.eliminate_zeros()
         cnt = np.diff(sub.indptr)
         sub.data[:] = 1.0
-        mean = (sub @ np.nan_to_num(p)) / np.maximum(cnt, 1)[:, None]
+        pz = np.nan_to_num(p)
+        c = np.maximum(cnt, 1)[:, None]
+        mean = (sub @ pz) / c
+        spread = np.sqrt(np.maximum((sub @ (pz * pz)).sum(axis=1, keepdims=True) / c - (mean * mean).sum(
+            axis=1, keepdims=True), 0.0))
         ok = cnt > 0
-        out[rest[ok]] = mean[ok]
+        offset = jitter * spread * as_seed_rng(seed).standard_normal(mean.shape)
+        out[rest[ok]] = (mean + offset)[ok]
     return out
+
+
+def _support(meas: Measurements, cur: np.ndarray) -> np.ndarray:
+    """Per node not in ``cur``: degrees of freedom of its records whose other nodes are all in ``cur``."""
+    out = np.zeros(cur.size)
+    for kind, t in meas.tables.items():
+        nodes = _involved(t)
+        out_of = ~cur[nodes]
+        one = out_of.sum(axis=1) == 1
+        if one.any():
+            who = nodes[one][out_of[one]]
+            out += np.bincount(who, minlength=cur.size) * RECORD_DOF[kind]
+    return out
+
+
+def _fallback(meas: Measurements, p: np.ndarray, q: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Targets whose guess is only the mean of their neighbours (rule 4): its offset depends on the seed."""
+    a = initial_guesses(meas, p, q, targets, seed=0, jitter=1.0)[targets]
+    b = initial_guesses(meas, p, q, targets, seed=1, jitter=1.0)[targets]
+    return ~np.isclose(a, b).all(axis=1)
+
+
+def _node_cost(meas: Measurements, z: np.ndarray, n: int) -> np.ndarray:
+    """Per node, the sum of ``z`` over the records it takes part in."""
+    out, r0 = np.zeros(n), 0
+    for t in meas.tables.values():
+        nodes = _involved(t)
+        zz = z[r0 : r0 + len(t)]
+        out += np.bincount(nodes.ravel(), np.repeat(zz, nodes.shape[1]), minlength=n)
+        r0 += len(t)
+    return out
+
+
+def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave: np.ndarray,
+          frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str, f_scale: float, length: float,
+          tolerance: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Place ``wave`` from the nodes in ``cur`` and fit it alone, from several starts (:data:`MULTISTART`)."""
+    now = cur.copy()
+    now[wave] = True
+    wmeas, _ = _subset(sub, now)
+    wframes = np.intersect1d(wave, frame_nodes)
+    best_p, best_q, best_c = None, None, None
+    for jitter in MULTISTART:
+        guess = initial_guesses(sub, p, q, wave, seed=rng, jitter=jitter)
+        pf = np.where(now[:, None], np.where(np.isnan(p), guess, p), 0.0)
+        qq = q.copy()
+        if own_frames:
+            qk, ok = estimate_frames(wmeas, pf)
+            qq[wave[ok[wave]]] = qk[wave[ok[wave]]]
+        fit = _Fit(wmeas, pf, qq, sigma, loss, f_scale)
+        pf, qq, _ = _lm(fit, pf, qq, wave, wframes, length, WAVE_ITERATIONS, max(tolerance, 1e-6))
+        c = _node_cost(wmeas, fit.z(_model(wmeas, pf, qq)), p.shape[0])
+        if best_p is None:
+            best_p, best_q, best_c = pf, qq, c
+        else:  # each node keeps its best start (its frame with it)
+            better = wave[c[wave] < best_c[wave]]
+            best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
+    p = p.copy()
+    p[wave] = best_p[wave]
+    return p, best_q
 
 
 # ------------------------------------------------------------------ report
@@ -652,24 +744,12 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     timings: dict = {}
     rng = as_seed_rng(seed)
 
-    # which unlocated nodes do the measurements determine? (verdict at a placement, module docstring)
+    # unlocated nodes: every one with a path of records to the located ones is placed and refined;
+    # the Fisher information at the estimate then tells which the measurements determine
     missing = np.flatnonzero(~located)
-    undetermined = np.zeros(net.n, bool)
     use = located.copy()
-    if missing.size:
-        if locate_undetermined:
-            t1 = time.perf_counter()
-            lo, hi = np.nanmin(p[located], axis=0), np.nanmax(p[located], axis=0)
-            trial = p.copy()
-            trial[missing] = lo + (hi - lo) * rng.random((missing.size, 3))
-            idf = identifiability(measurements, trial, net.frames)
-            und = np.zeros(net.n, bool)
-            und[idf.free[~idf.determined]] = True
-            undetermined[missing] = und[missing]
-            use |= ~undetermined
-            timings["verdict"] = time.perf_counter() - t1
-        else:
-            undetermined[missing] = True
+    if locate_undetermined:
+        use[missing] = True
     # records among the nodes we estimate; dummy (never read) positions elsewhere keep the model finite
     sub, ids = _subset(measurements, use)
     q = np.array(net.frames, float) if frames is None else as_float_array(frames, "frames", (net.n, 3, 3)).copy()
@@ -684,33 +764,27 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     while pending.size:
         known, _ = _subset(sub, cur)
         if frames is None:
-            pf = np.where(cur[:, None], p, 0.0)
-            qk, ok = estimate_frames(known, pf)
+            qk, ok = estimate_frames(known, np.where(cur[:, None], p, 0.0))
             q[ok] = qk[ok]
-        guess = initial_guesses(sub, p, q, pending)
-        wave = pending[np.isfinite(guess[pending]).all(axis=1)]
-        if not wave.size:
+        support = _support(sub, cur)
+        guess = initial_guesses(sub, p, q, pending, seed=rng, jitter=0.0)
+        direct = np.isfinite(guess[pending]).all(axis=1) & ~_fallback(sub, p, q, pending)
+        ready = pending[direct | (support[pending] >= WAVE_SUPPORT)]
+        if not ready.size:  # sparse support everywhere: the best-supported nodes go first
+            best = support[pending].max(initial=0)
+            ready = pending[support[pending] == best] if best > 0 else ready
+        if not ready.size:
             break
-        p[wave] = guess[wave]
-        cur[wave] = True
-        wmeas, _ = _subset(sub, cur)
-        pf = np.where(cur[:, None], p, 0.0)
-        if frames is None:
-            qk, ok = estimate_frames(wmeas, pf)
-            new_frames = wave[ok[wave]]
-            q[new_frames] = qk[new_frames]
-        wfit = _Fit(wmeas, pf, q, sigma_fill, loss, f_scale)
-        wframes = np.intersect1d(wave, frame_nodes)
-        pf, q, _ = _lm(wfit, pf, q, wave, wframes, length, WAVE_ITERATIONS, max(tolerance, 1e-6))
-        p[wave] = pf[wave]
-        initialized += wave.tolist()
+        p, q = _wave(sub, p, q, cur, ready, frame_nodes, frames is None, sigma_fill, loss, f_scale, length,
+                     tolerance, rng)
+        cur[ready] = True
+        initialized += ready.tolist()
         pending = np.flatnonzero(use & ~cur)
         waves += 1
     timings["initialize"] = time.perf_counter() - t1
-    lost = np.flatnonzero(use & ~cur)  # determined, but no located neighbour ever reached them
+    lost = np.flatnonzero(use & ~cur)  # no path of records from the located nodes
     if lost.size:
         use[lost] = False
-        undetermined[lost] = True
         sub, ids = _subset(measurements, use)
         frame_nodes = np.unique(np.concatenate([sub.tables[k].at for k in FRAME_KINDS if k in sub.tables]
                                                + [np.empty(0, np.int64)]))
@@ -746,21 +820,30 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     pv = np.full(measurements.n_records, np.nan)
     pv[ids] = pval
 
-    # standard deviations from the inverse Fisher information at the estimate
+    # standard deviations from the inverse Fisher information at the estimate; its rank decides
+    # which placed nodes the measurements determine
     nf = free.size
     cov = np.full((nf, 3, 3), np.nan)
     rmse_bound = float("nan")
-    if compute_std and pos_nodes.size:
+    undetermined = np.zeros(net.n, bool)
+    undetermined[lost] = True
+    if (compute_std or initialized) and pos_nodes.size:
         t1 = time.perf_counter()
         try:
             bound = crb(sub, pfull, q, sigma=sigma_fill)
             cov = bound.covariance.copy()
             rmse_bound = bound.rmse_determined
+            undetermined[bound.free[~bound.determined & use[bound.free]]] = True
         except (SolverError, RuntimeError) as exc:  # pragma: no cover - reported, not fatal
             timings["std_error"] = str(exc)
         timings["std"] = time.perf_counter() - t1
+    dropped = np.intersect1d(np.flatnonzero(undetermined), initialized)
+    use[dropped] = False  # placed, but not determined: back to NaN
     cov[~use[free]] = np.nan
     std = np.sqrt(np.trace(cov, axis1=1, axis2=2))
+    if not compute_std:
+        cov[:], std[:], rmse_bound = np.nan, np.nan, float("nan")
+    initialized = np.setdiff1d(initialized, dropped)
 
     positions = np.where(use[:, None], pfull, np.nan)
     positions[anchors] = net.positions[anchors]
