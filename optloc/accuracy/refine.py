@@ -421,7 +421,7 @@ def _scipy(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame
     x0 = np.concatenate([p[pos_nodes].reshape(-1), np.zeros(3 * frame_nodes.size)])
     scipy_loss = {"linear": "linear", "huber": "huber", "cauchy": "cauchy"}[fit.loss]
     res = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac", loss=scipy_loss,
-                        f_scale=f_scale, max_nfev=max_iterations, xtol=tolerance, ftol=tolerance**2, gtol=1e-15)
+                        f_scale=f_scale, max_nfev=max_iterations, xtol=tolerance, ftol=max(tolerance**2, 1e-15), gtol=1e-15)
     pp, qq = unpack(res.x)
     z = fit.z(_model(fit.meas, pp, qq))
     return pp, qq, {"iterations": int(res.nfev), "converged": bool(res.status > 0), "reason": res.message,
@@ -793,7 +793,7 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         pfull[~use] = rng.random((int((~use).sum()), 3)) * length
     if frames is None:
         qk, ok = estimate_frames(sub, pfull)
-        refresh = np.setdiff1d(np.flatnonzero(ok), initialized)  # located nodes: from the start estimate
+        refresh = np.setdiff1d(np.flatnonzero(ok), np.asarray(initialized, np.int64))  # located nodes: from the start estimate
         q[refresh] = qk[refresh]
     pos_nodes = free[use[free]]
 
@@ -837,13 +837,13 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         except (SolverError, RuntimeError) as exc:  # pragma: no cover - reported, not fatal
             timings["std_error"] = str(exc)
         timings["std"] = time.perf_counter() - t1
-    dropped = np.intersect1d(np.flatnonzero(undetermined), initialized)
+    dropped = np.intersect1d(np.flatnonzero(undetermined), np.asarray(initialized, np.int64))
     use[dropped] = False  # placed, but not determined: back to NaN
     cov[~use[free]] = np.nan
     std = np.sqrt(np.trace(cov, axis1=1, axis2=2))
     if not compute_std:
         cov[:], std[:], rmse_bound = np.nan, np.nan, float("nan")
-    initialized = np.setdiff1d(initialized, dropped)
+    initialized = np.setdiff1d(np.asarray(initialized, np.int64), dropped)
 
     positions = np.where(use[:, None], pfull, np.nan)
     positions[anchors] = net.positions[anchors]
