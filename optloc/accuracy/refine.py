@@ -421,7 +421,8 @@ def _scipy(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame
     x0 = np.concatenate([p[pos_nodes].reshape(-1), np.zeros(3 * frame_nodes.size)])
     scipy_loss = {"linear": "linear", "huber": "huber", "cauchy": "cauchy"}[fit.loss]
     res = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac", loss=scipy_loss,
-                        f_scale=f_scale, max_nfev=max_iterations, xtol=tolerance, ftol=max(tolerance**2, 1e-15), gtol=1e-15)
+                        f_scale=f_scale, max_nfev=max_iterations, xtol=tolerance, ftol=max(tolerance**2, 1e-15),
+                        gtol=1e-15)
     pp, qq = unpack(res.x)
     z = fit.z(_model(fit.meas, pp, qq))
     return pp, qq, {"iterations": int(res.nfev), "converged": bool(res.status > 0), "reason": res.message,
@@ -793,7 +794,8 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         pfull[~use] = rng.random((int((~use).sum()), 3)) * length
     if frames is None:
         qk, ok = estimate_frames(sub, pfull)
-        refresh = np.setdiff1d(np.flatnonzero(ok), np.asarray(initialized, np.int64))  # located nodes: from the start estimate
+        # located nodes: frames from the start estimate (placed nodes keep their wave's)
+        refresh = np.setdiff1d(np.flatnonzero(ok), np.asarray(initialized, np.int64))
         q[refresh] = qk[refresh]
     pos_nodes = free[use[free]]
 
