@@ -603,8 +603,13 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
         guess = initial_guesses(sub, p, q, wave, seed=rng, jitter=jitter)
         pf = np.where(now[:, None], np.where(np.isnan(p), guess, p), 0.0)
         qq = q.copy()
+        if not np.isfinite(pf).all():  # a degenerate rule (e.g. rays meeting at a neighbour): skip this start
+            continue
         if own_frames:
-            qk, ok = estimate_frames(wmeas, pf)
+            try:
+                qk, ok = estimate_frames(wmeas, pf)
+            except np.linalg.LinAlgError:  # two nodes at one point (a zero vector): keep the frames
+                qk, ok = qq, np.zeros(qq.shape[0], bool)
             qq[wave[ok[wave]]] = qk[wave[ok[wave]]]
         fit = _Fit(wmeas, pf, qq, sigma, loss, f_scale)
         pf, qq, _ = _lm(fit, pf, qq, wave, wframes, length, WAVE_ITERATIONS, max(tolerance, 1e-6))
@@ -615,6 +620,9 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
             better = wave[c[wave] < best_c[wave]]
             best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
     p = p.copy()
+    if best_p is None:  # no usable start: the mean of the neighbours, unrefined
+        best_p = np.where(now[:, None], initial_guesses(sub, p, q, wave, seed=rng), 0.0)
+        best_q = q
     p[wave] = best_p[wave]
     return p, best_q
 
