@@ -50,16 +50,17 @@ unknowns).  ``engine="scipy"`` runs :func:`scipy.optimize.least_squares`
 (``method="trf"``, sparse callable Jacobian, ``tr_solver="lsmr"``,
 ``x_scale="jac"``) on ``x = (p, w)`` with ``Q = Q_0 exp([w]_x)`` (the frame
 columns multiplied by the right Jacobian of SO(3)); its robust losses act on
-residual components, not records.  Measured on this machine (2 cores;
-mixed network, realistic noise, from the closed form's estimate, same
-stopping accuracy; ``benchmarks/bench_refine.py --engines``):
+residual components, not records.  Measured on this machine (2 cores, two
+benchmark processes at once; mixed network of mean degree 12, realistic
+noise, from the truth perturbed by 0.5 per coordinate, quadratic loss, same
+final cost; ``python benchmarks/bench_refine.py --engines``):
 
-==========  ==================  ==================
-free nodes  ``lm`` (s)          ``scipy`` trf (s)
-==========  ==================  ==================
-200         0.19                1.3
-1,000       1.1                 21
-==========  ==================  ==================
+==========  ========================  ==============================
+free nodes  ``lm``: s (iterations)    ``scipy`` trf: s (evaluations)
+==========  ========================  ==============================
+200         1.6 (6)                   12.3 (20)
+1,000       21 (12)                   345 (200, budget exhausted)
+==========  ========================  ==============================
 
 The trust-region subproblem of ``trf`` is solved by LSMR on the whitened
 Jacobian, whose condition number is that of the network (10^3-10^4 here), so
