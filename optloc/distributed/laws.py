@@ -344,10 +344,15 @@ def gradient_flow(anchored: AnchoredSystem, *, gain: float | None = None, tau: f
     small.terminal, small.direction = True, -1
     extra = {"jac": -k * part.M_ff} if integrator in ("BDF", "Radau") else {}
     t_eval = np.linspace(0.0, tf, max(int(n_samples), 2))
-    out = solve_ivp(rhs, (0.0, tf), x0.ravel(), method=integrator, t_eval=t_eval, events=small,
-                    rtol=rtol, atol=atol, **extra)
+    try:
+        out = solve_ivp(rhs, (0.0, tf), x0.ravel(), method=integrator, t_eval=t_eval, events=small,
+                        rtol=rtol, atol=atol, **extra)
+    except ValueError as exc:  # the event's root bracket fails when the dense output disagrees with the steps
+        if "different signs" not in str(exc):
+            raise
+        out = solve_ivp(rhs, (0.0, tf), x0.ravel(), method=integrator, t_eval=t_eval, rtol=rtol, atol=atol, **extra)
     times, ys = list(out.t), [y for y in out.y.T]
-    hit = out.t_events[0].size > 0
+    hit = out.t_events is not None and out.t_events[0].size > 0
     if hit:
         times.append(float(out.t_events[0][0]))
         ys.append(out.y_events[0][0])
