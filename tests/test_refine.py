@@ -88,7 +88,8 @@ def test_refined_rmse_is_within_1_2_of_the_crb_from_the_closed_form_start():
 
     Per draw, ``e_k`` = mean squared error over the free nodes; the bound on
     ``E[e_k]`` is ``crb.rmse^2``.  The test: ``mean(e) <= 1.2^2 crb^2 + 2 se``
-    with ``se = std(e) / sqrt(draws)`` (about 4 % of the mean here), and the
+    with ``se = std(e) / sqrt(draws)`` (about 6 % of the mean here; measured: refined RMSE 1.008x the
+    bound 0.0497, closed form 0.59), and the
     refined error is not below the bound by more than the noise allows.
     """
     net = random_network(30, sensors="mixed", seed=11)
