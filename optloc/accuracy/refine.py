@@ -580,6 +580,15 @@ def _fallback(meas: Measurements, p: np.ndarray, q: np.ndarray, targets: np.ndar
     return ~np.isclose(a, b).all(axis=1)
 
 
+def _frames(meas: Measurements, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimate_frames`, keeping ``q`` when two nodes of a record share a point (a zero vector)."""
+    try:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return estimate_frames(meas, p)
+    except np.linalg.LinAlgError:
+        return q, np.zeros(q.shape[0], bool)
+
+
 def _node_cost(meas: Measurements, z: np.ndarray, n: int) -> np.ndarray:
     """Per node, the sum of ``z`` over the records it takes part in."""
     out, r0 = np.zeros(n), 0
@@ -607,10 +616,7 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
         if not np.isfinite(pf).all():  # a degenerate rule (e.g. rays meeting at a neighbour): skip this start
             continue
         if own_frames:
-            try:
-                qk, ok = estimate_frames(wmeas, pf)
-            except np.linalg.LinAlgError:  # two nodes at one point (a zero vector): keep the frames
-                qk, ok = qq, np.zeros(qq.shape[0], bool)
+            qk, ok = _frames(wmeas, pf, qq)
             qq[wave[ok[wave]]] = qk[wave[ok[wave]]]
         fit = _Fit(wmeas, pf, qq, sigma, loss, f_scale)
         pf, qq, _ = _lm(fit, pf, qq, wave, wframes, length, WAVE_ITERATIONS, max(tolerance, 1e-6))
@@ -774,7 +780,7 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     while pending.size:
         known, _ = _subset(sub, cur)
         if frames is None:
-            qk, ok = estimate_frames(known, np.where(cur[:, None], p, 0.0))
+            qk, ok = _frames(known, np.where(cur[:, None], p, 0.0), q)
             q[ok] = qk[ok]
         support = _support(sub, cur)
         guess = initial_guesses(sub, p, q, pending, seed=rng, jitter=0.0)
@@ -802,7 +808,7 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     if not use.all():  # distinct dummy positions for nodes no record used reads
         pfull[~use] = rng.random((int((~use).sum()), 3)) * length
     if frames is None:
-        qk, ok = estimate_frames(sub, pfull)
+        qk, ok = _frames(sub, pfull, q)
         # located nodes: frames from the start estimate (placed nodes keep their wave's)
         refresh = np.setdiff1d(np.flatnonzero(ok), np.asarray(initialized, np.int64))
         q[refresh] = qk[refresh]
