@@ -46,7 +46,7 @@ from ._cli_methods import (
     retry_hint,
     run_method,
 )
-from .exceptions import NotLocalizableError, OptlocError, SolverError
+from .exceptions import DegenerateNeighbourhoodError, InputError, NotLocalizableError, OptlocError, SolverError
 
 __all__ = ["main"]
 
@@ -71,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--degenerate", choices=["raise", "skip", "weight"],
                    help="near-degenerate (nearly coplanar/colinear) neighbourhoods and tetrahedra: refuse the "
                         "file, skip them, or down-weight them (default: weight)")
+    s.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="maximum-likelihood refinement on the raw measurements after the closed form, with a "
+                        "standard deviation per node (default: on when the measurements carry noise)")
     s.add_argument("--partial", action="store_true",
                    help="locate the localizable free nodes and list the others (exit 1 if any); "
                         "closed_form and sequential")
@@ -141,6 +144,8 @@ def _solve(args) -> int:
 
     check_options(args)
     problem = load_problem(args.file)
+    if _refining(args, problem):
+        return _solve_refined(args, problem)
     noisy = _noisy_verdict(args, problem) if is_root(args.engine) or args.engine is None else None
     if noisy is not None and not noisy[1].all_localizable:
         asm, verdict = noisy
@@ -156,6 +161,68 @@ def _solve(args) -> int:
             quiet.enter_context(contextlib.redirect_stdout(io.StringIO()))
             quiet.enter_context(contextlib.redirect_stderr(io.StringIO()))
         return _run(args, problem)
+
+
+def _refining(args, problem) -> bool:
+    """Refine? ``--refine`` / ``--no-refine``, else when the measurements carry noise (closed form only)."""
+    if args.refine is None:
+        return args.method == "closed_form" and (problem.measurements is not None or _simulated(problem)) \
+            and _noisy(problem)
+    if args.refine and args.method != "closed_form":
+        raise InputError(f"--refine: applies to --method closed_form, not {args.method!r}")
+    if args.refine and problem.measurements is None and not _simulated(problem):
+        raise InputError("--refine: the problem has no measurements to refine on (constraints only)")
+    return bool(args.refine)
+
+
+def _simulated(problem) -> bool:
+    net = problem.network
+    return any(s is not None for s in net.sensors) or bool(net.knows_z.any()) or bool(net.knows_gravity.any())
+
+
+def _solve_refined(args, problem) -> int:
+    """Closed form, then maximum likelihood on the measurements; the exit follows what the measurements determine.
+
+    The linear start locates what the linear constraints locate (at random placements for noisy data);
+    the refinement places and refines every node the measurements determine, and leaves NaN (exit 1) only
+    those they do not.
+    """
+    from .accuracy.refine import refine
+    from .pipeline import build_system, placement_check
+    from .solvers.partial import localize_partial, solve_masked
+
+    asm = build_system(problem, **builder_options(args))
+    net = problem.network
+    if asm.exact:
+        start = localize_partial(asm.anchored)
+    else:
+        verdict = placement_check(asm)
+        unloc = np.zeros(net.n, bool)
+        index = {lab: i for i, lab in enumerate(net.labels)}
+        unloc[[index[lab] for lab in verdict.unlocalizable_nodes]] = True
+        start = solve_masked(asm.anchored, unloc)
+    try:
+        with np.errstate(invalid="ignore", divide="ignore"):  # NaN starts of unlocated nodes are expected
+            sol = refine(asm.measurements, start.positions)
+    except (SolverError, DegenerateNeighbourhoodError) as exc:  # the start, not the file: a limit of the method
+        return _fail(args, "refine", 3, f"refinement failed from the linear start ({exc}); --no-refine gives the "
+                     f"linear estimate", status="failed")
+    sol.solve_time += start.solve_time
+    if sol.status in NOT_CONVERGED:
+        return _fail(args, "refine", 3, f"refinement did not converge ({sol.stop_reason}); --no-refine gives "
+                     f"the linear estimate", status=sol.status)
+    if sol.unlocalizable and not args.partial:
+        return _fail(args, "refine", 1, f"not determined by the measurements (to first order): "
+                     f"{_names(sol.unlocalizable)} (--partial shows the others)", nodes=sol.unlocalizable)
+    chi2 = sol.info.get("chi2", {})
+    extra = {"linear": start.method, "chi2": chi2, "outliers": sol.info.get("outliers", [])[:20],
+             "std": {str(net.labels[i]): float(v) for i, v in zip(sol.free.tolist(), sol.info.get("std", []))
+                     if np.isfinite(v)}}
+    _report(args, problem, asm.system, sol, extra, "not determined by the measurements")
+    if not args.json and chi2.get("p_value") is not None and chi2["p_value"] < 1e-3:
+        print(f"optloc: warning: the fit is implausible under the records' sigmas (chi-square p = "
+              f"{chi2['p_value']:.2g}); {len(sol.info.get('outliers', []))} record(s) flagged", file=sys.stderr)
+    return 1 if sol.unlocalizable else 0
 
 
 def _solve_masked(args, problem, asm, verdict) -> int:
@@ -237,15 +304,23 @@ def _report(args, problem, system, sol, extra: dict, others: str) -> None:
     print(f"{problem.name or args.file}: {net.n} nodes ({int(net.anchors.sum())} anchors), "
           f"{system.n_constraints} constraints, {sol.method} in {sol.solve_time:.3f} s{its}")
     err = np.linalg.norm(sol.positions[located] - net.positions[located], axis=1) if located else []
-    print(f"{'node':>10} {'x':>12} {'y':>12} {'z':>12}" + (f" {'error':>11}" if known.any() else ""))
+    std = extra.get("std")
+    print(f"{'node':>10} {'x':>12} {'y':>12} {'z':>12}" + (f" {'std':>11}" if std is not None else "")
+          + (f" {'error':>11}" if known.any() else ""))
     for row, i in enumerate(located):
         x, y, z = sol.positions[i]
         line = f"{str(net.labels[i]):>10} {x:12.6g} {y:12.6g} {z:12.6g}"
+        if std is not None:
+            line += f" {std[str(net.labels[i])]:11.3e}" if str(net.labels[i]) in std else f" {'-':>11}"
         if known.any():
             line += f" {err[row]:11.3e}" if np.isfinite(err[row]) else f" {'-':>11}"
         print(line)
     if rmse is not None:
         print(f"RMSE {rmse:.6e}" + ("" if known.all() else " (over free nodes with known positions)"))
+    if extra.get("outliers"):
+        worst = extra["outliers"][0]
+        print(f"outliers: {len(extra['outliers'])} record(s) implausible under their sigma; worst: "
+              f"{worst['kind']} at {worst['at']!r} (normalized residual {worst['normalized_residual']:.3g})")
     if "order" in extra:
         print("order (round): " + ", ".join(f"{lab!r} ({r})" for lab, r, _ in extra["order"]))
     if sol.unlocalizable:

@@ -207,3 +207,27 @@ def test_noisy_problem_round_trips_through_a_file(tmp_path):
     path.write_text(json.dumps(problem_to_dict(prob)))
     assert main(["check", str(path)]) == 0
     assert load_problem(path).noise == {"distance": 0.01, "angle": 0.01}
+
+
+# ------------------------------------------------------------------ refinement at the command line
+def test_cli_refines_noisy_files_by_default(tmp_path, capsys):
+    path = _fig5(noise={"distance": 0.1, "angle": 0.001}, seed=0, tmp_path=tmp_path)
+    assert main(["solve", str(path), "--json"]) == 0
+    refined = json.loads(capsys.readouterr().out)
+    assert refined["method"] == "refine" and refined["linear"] == "closed_form:partial"
+    assert set(refined["std"]) == set(refined["estimates"]) and all(v > 0 for v in refined["std"].values())
+    assert main(["solve", str(path), "--json", "--no-refine"]) == 0
+    linear = json.loads(capsys.readouterr().out)
+    assert "std" not in linear
+    assert refined["rmse"] < 0.1 * linear["rmse"]  # 2.5e-4 vs 0.44 on a network of side 400
+    assert main(["solve", str(path)]) == 0
+    assert "std" in capsys.readouterr().out.splitlines()[1]
+
+
+def test_cli_refine_applies_to_measurements_and_the_closed_form(capsys):
+    assert main(["solve", str(PROBLEMS / "fang2020_fig4.json"), "--refine"]) == 2
+    assert "no measurements" in capsys.readouterr().err
+    assert main(["solve", str(PROBLEMS / "fang2020_fig5.json"), "--refine", "--method", "admm"]) == 2
+    assert "--refine: applies to --method closed_form" in capsys.readouterr().err
+    assert main(["solve", str(PROBLEMS / "fang2020_fig5.json"), "--refine", "--json"]) == 0  # exact data: unchanged
+    assert json.loads(capsys.readouterr().out)["rmse"] < 1e-8
