@@ -30,7 +30,7 @@ from ..data_types import ArrayLike
 from ..measurements import Measurements
 from .ratios import MIN_SINE
 
-__all__ = ["LocalFacts", "ratio_matrices", "embed_batch"]
+__all__ = ["LocalFacts", "ratio_matrices", "embed_batch", "log_length_covariance"]
 
 
 class LocalFacts:
@@ -209,6 +209,15 @@ def ratio_matrices(facts: LocalFacts, sets: np.ndarray, *, return_records: bool 
     >>> bool(ok[0]), round(float(d2[0, 1, 2]), 9), idx[ptr[0] : ptr[1]].tolist()
     (True, 2.777777778, [0, 1, 2])
     """
+    eq = _equations(facts, sets)
+    d2, ok = eq["d2"], eq["ok"]
+    if not return_records:
+        return d2, ok
+    return d2, ok, _set_records(facts, ok, eq["gp"], eq["gab"], eq["gac"], eq["flat"], eq["cnt"], eq["prov"])
+
+
+def _equations(facts: LocalFacts, sets: np.ndarray) -> dict:
+    """The log-length equations of every set and their least-squares solution (intermediates kept)."""
     sets = np.asarray(sets, np.int64)
     nb, s = sets.shape
     trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb, prov = _template(s)
@@ -253,9 +262,8 @@ def ratio_matrices(facts: LocalFacts, sets: np.ndarray, *, return_records: bool 
         x[ok, 1:] = np.linalg.solve(red[ok], rhs[ok, 1:, None])[..., 0]
     d2 = np.zeros((nb, s, s))
     d2[:, pa, pb] = d2[:, pb, pa] = np.exp(2.0 * x)
-    if not return_records:
-        return d2, ok
-    return d2, ok, _set_records(facts, ok, gp, gab, gac, flat, cnt, prov)
+    return dict(d2=d2, ok=ok, gp=gp, gab=gab, gac=gac, flat=flat, cnt=cnt, prov=prov, theta=theta, lr=lr,
+                rho=rho, third=third, w=w, red=red, th_fixed=th if len(tri) else None, s=s, nb=nb)
 
 
 def _set_records(facts: LocalFacts, ok, gp, gab, gac, flat, cnt, prov) -> tuple[np.ndarray, np.ndarray]:
@@ -310,3 +318,167 @@ def embed_batch(d2: np.ndarray) -> np.ndarray:
     if s < 3:
         coords = np.concatenate([coords, np.zeros((nb, s, 3 - coords.shape[2]))], axis=2)
     return coords
+
+
+def _fact_scales(facts: LocalFacts, record_sigma: np.ndarray) -> dict:
+    """Per CSR position: noise scale of the direction (``alpha``) and of the log distance (``beta``).
+
+    A record's noise is written with three independent unit normals
+    ``xi`` per measured pair ``(a, b)`` (ambient coordinates in ``a``'s
+    frame): a relative position is ``e + sigma xi``, so ``d log d = (sigma /
+    d) u . xi`` and ``d u = (sigma / d) (I - u u^T) xi``; a bearing moves by
+    ``(sigma / sqrt 2) (I - u u^T) xi`` (``sigma^2 / 2`` per tangent
+    direction, as :func:`~optloc.measurements.simulate` draws it); a
+    distance by ``sigma u . xi`` with any unit ``u``.  Pair records (angle,
+    ratio) have one normal of their own.
+    """
+    key = ("fact_scales", id(record_sigma))
+    cache = facts.__dict__.setdefault("_scales", {})
+    if key in cache:
+        return cache[key]
+    sig = np.asarray(record_sigma, float)
+    ur, lr_ = facts.unit_rec.astype(np.int64), facts.logd_rec.astype(np.int64)
+    d = np.exp(np.where(np.isfinite(facts.logd), facts.logd, 0.0))
+    bearing = (ur >= 0) & (lr_ != ur)
+    alpha = np.where(ur >= 0, sig[np.maximum(ur, 0)], 0.0)
+    alpha = np.where(bearing, alpha / np.sqrt(2.0), alpha / d)
+    beta = np.where(lr_ >= 0, sig[np.maximum(lr_, 0)] / d, 0.0)
+    unit = np.where(np.isfinite(facts.unit), facts.unit, np.array([1.0, 0.0, 0.0]))  # distance nodes: any u
+    ang_sig = np.concatenate([sig[facts._ang_off + np.arange(facts._ang_val.size - 1)], [0.0]]) \
+        if facts._ang_val.size > 1 else np.zeros(1)
+    nrat = (facts._lr_val.size - 1) // 2
+    lr_sig = np.concatenate([np.repeat(sig[facts._lr_off + np.arange(nrat)], 2), [0.0]]) if nrat else np.zeros(1)
+    cache.clear()  # one sigma vector at a time
+    cache[key] = out = dict(alpha=alpha, beta=beta, unit=unit, ang_sig=ang_sig, lr_sig=lr_sig)
+    return out
+
+
+def log_length_covariance(facts: LocalFacts, sets: ArrayLike, record_sigma: ArrayLike,
+                          project=None) -> tuple:
+    """First-order covariance of the log side lengths that :func:`ratio_matrices` estimates.
+
+    The estimate ``x`` (log side lengths, ``x_0 = 0`` fixes the scale) is
+    the least-squares solution of the log-length equations ``L x = B^T W
+    v(y)``; to first order ``dx = L^+ B^T W (dv / dy) dy``, with ``dv /
+    dy`` analytic (direct ratios, side-angle-side, sine rule with the
+    angle-sum correction) and the records' noise as in
+    :func:`_fact_scales`.  Records of one vertex share its facts, so the
+    covariance is summed over the noise coordinates of the set, not fact
+    by fact.
+
+    Parameters
+    ----------
+    facts : LocalFacts
+    sets : (B, s) int array of mutually adjacent nodes.
+    record_sigma : (n_records,) sigma of every record by global id.
+    project : callable, optional
+        ``project(d2, ok) -> (B, p, n_e)``: linear functionals ``G`` of
+        ``x``; the covariance of ``G x`` is returned instead of the whole
+        ``n_e x n_e`` one (cheaper when ``p < n_e``).
+
+    Returns
+    -------
+    d2 : (B, s, s) squared-distance matrices (as :func:`ratio_matrices`).
+    ok : (B,) bool, which sets the measurements determine.
+    cov : (B, n_e, n_e) covariance of the log lengths, sides numbered as
+        ``itertools.combinations(range(s), 2)`` (row and column 0 are zero),
+        or ``(B, p, p)`` of ``G x`` with ``project``; zero where not ``ok``.
+
+    Examples
+    --------
+    >>> from optloc.network import Network
+    >>> from optloc.measurements import simulate
+    >>> net = Network([[0, 0, 0], [3, 0, 0], [0, 4, 0]], [(0, 1), (1, 2), (0, 2)], anchors=[0],
+    ...               sensors="distance", seed=0)
+    >>> meas = simulate(net, {"distance": 0.03})
+    >>> d2, ok, cov = log_length_covariance(LocalFacts(meas), np.array([[0, 1, 2]]), np.full(6, 0.03))
+    >>> bool(ok[0]), cov.shape, bool(cov[0, 1, 1] > 0)
+    (True, (1, 3, 3), True)
+    """
+    eq = _equations(facts, sets)
+    sc = _fact_scales(facts, np.asarray(record_sigma, float))
+    s, nb = eq["s"], eq["nb"]
+    trip, tri, at_a, at_b, at_c, lap_t, inc_t, pa, pb, _ = _template(s)
+    n_e, nt = pa.size, len(trip)
+    ok = eq["ok"]
+    gfun = project(eq["d2"], ok) if project is not None else np.broadcast_to(np.eye(n_e), (nb, n_e, n_e))
+    npr = gfun.shape[1]
+    cov = np.zeros((nb, npr, npr))
+    if n_e < 2 or not ok.any():
+        return eq["d2"], ok, cov
+    keep = np.flatnonzero(ok)
+    w = eq["w"][keep]
+    # u = G L^-1 (gauge: x_0 = 0); then d(G x) / d(slot) = w_s (u[e1_s] - u[e2_s])
+    u = np.zeros((keep.size, npr, n_e))
+    u[:, :, 1:] = np.swapaxes(np.linalg.solve(eq["red"][keep], np.swapaxes(gfun[keep][:, :, 1:], 1, 2)), 1, 2)
+    inc = inc_t.tocsc()
+    e_plus = inc.indices[inc.indptr[:-1]]  # each slot column has one +1 (e1) then one -1 (e2)
+    e_minus = inc.indices[inc.indptr[:-1] + 1]
+    sign = inc.data[inc.indptr[:-1]]
+    e1 = np.where(sign > 0, e_plus, e_minus)
+    e2 = np.where(sign > 0, e_minus, e_plus)
+    z = (u[:, :, e1] - u[:, :, e2]) * w[:, None, :]
+    z1, z2 = z[:, :, :nt], z[:, :, nt : 2 * nt]
+    th = np.nan_to_num(eq["theta"][keep])
+    rho, third = np.nan_to_num(eq["rho"][keep]), eq["third"][keep]
+    third = np.where(np.isfinite(third) & (third > 0), third, 1.0)
+    # side-angle-side: v2 = log(1 + rho^2 - 2 rho cos t) / 2, rho = exp(-lr)
+    c_lr = 0.5 / third * (2 * rho - 2 * np.cos(th)) * (-rho)
+    c_th = 0.5 / third * 2 * rho * np.sin(th)
+    a_lr = z1 + z2 * c_lr[:, None, :]
+    a_th = z2 * c_th[:, None, :]
+    if len(tri):
+        ntri = len(tri)
+        zs1, zs2 = z[:, :, 2 * nt : 2 * nt + ntri], z[:, :, 2 * nt + ntri :]
+        thf = eq["th_fixed"][:, keep]  # (3, B, T3) corrected angles
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cot = np.nan_to_num(np.cos(thf) / np.sin(thf), nan=0.0, posinf=0.0, neginf=0.0)
+        gs = np.stack([zs1 * cot[0][:, None], zs2 * cot[1][:, None], -(zs1 + zs2) * cot[2][:, None]], axis=-1)
+        known = np.isfinite(np.stack([eq["theta"][keep][:, at] for at in (at_a, at_b, at_c)], axis=-1))
+        cnt = known.sum(axis=-1)
+        kf = known.astype(float)
+        corr = np.where((cnt == 3)[..., None, None], np.eye(3) - 1.0 / 3.0,
+                        np.eye(3) * kf[..., None, :] - (1.0 - kf)[..., :, None] * kf[..., None, :])
+        corr = np.where((cnt >= 2)[..., None, None], corr, 0.0)  # (B, T3, 3, 3): d corrected / d raw
+        gr = np.einsum("bptj,btjk->bptk", gs, corr)
+        for k, at in enumerate((at_a, at_b, at_c)):
+            a_th[:, :, at] += gr[:, :, :, k]
+    # facts -> noise coordinates: three normals per measured pair (a, b), one per angle / ratio record
+    gab, gac, flat = eq["gab"][keep], eq["gac"][keep], eq["flat"][keep]
+    vec = (facts.unit_rec[gab] >= 0) & (facts.unit_rec[gac] >= 0)
+    dist = (facts.logd_rec[gab] >= 0) & (facts.logd_rec[gac] >= 0)
+    ub, uc = sc["unit"][gab], sc["unit"][gac]
+    cos = np.clip(np.einsum("btk,btk->bt", ub, uc), -1.0, 1.0)
+    sin = np.sqrt(np.clip(1.0 - cos**2, 1e-24, None))
+    p_th = np.where(~vec, sc["ang_sig"][facts.ang_row[flat]], 0.0)
+    p_lr = np.where(~dist, sc["lr_sig"][facts.lr_row[flat]], 0.0)
+    # pair (a, x), other ray y: d theta(a; x, y) = -alpha_x / sin (u_ay - cos u_ax) . xi_ax, d lr = beta_x u_ax . xi_ax;
+    # summed over y as (s, s, s) tensors so the 3-vectors enter once, by a matmul with the rays u_ay
+    fth = np.where(vec, 1.0 / sin, 0.0)
+    fx = np.zeros((keep.size, npr, s**3))
+    rx = np.zeros((keep.size, npr, s**3))
+    cx = np.zeros((keep.size, s**3))
+    ib, ic = _tensor_index(s)
+    fx[:, :, ib] = a_th * (-sc["alpha"][gab] * fth)[:, None]
+    fx[:, :, ic] = a_th * (-sc["alpha"][gac] * fth)[:, None]
+    rx[:, :, ib] = a_lr * np.where(dist, sc["beta"][gab], 0.0)[:, None]
+    rx[:, :, ic] = -a_lr * np.where(dist, sc["beta"][gac], 0.0)[:, None]
+    cx[:, ib] = cx[:, ic] = cos
+    fx = fx.reshape(keep.size, npr, s, s, s)
+    rays = np.zeros((keep.size, s * s, 3))
+    rays[:, (trip[:, 0] * s + trip[:, 1])] = ub
+    rays[:, (trip[:, 0] * s + trip[:, 2])] = uc
+    rays = rays.reshape(keep.size, 1, s, s, 3)
+    radial = (rx.reshape(fx.shape) - fx * cx.reshape(keep.size, 1, s, s, s)).sum(axis=4)  # along u_ax
+    gdir = (fx @ rays + radial[..., None] * rays).reshape(keep.size, npr, -1)
+    gpair = a_th * p_th[:, None] + a_lr * p_lr[:, None]
+    cov[keep] = gdir @ np.swapaxes(gdir, 1, 2) + gpair @ np.swapaxes(gpair, 1, 2)
+    return eq["d2"], ok, cov
+
+
+@cache
+def _tensor_index(s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat ``(a, x, y)`` index of each triple ``(a; b, c)`` as ``(a, b, c)`` and as ``(a, c, b)``."""
+    trip = _template(s)[0].reshape(-1, 3)
+    a, b, c = trip.T
+    return a * s * s + b * s + c, a * s * s + c * s + b
