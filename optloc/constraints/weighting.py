@@ -39,10 +39,11 @@ residuals themselves and is of second order):
 Sigmas.  A record's own ``sigma``; NaN (not given) takes ``sigma[kind]``
 from the argument, else :data:`DEFAULT_SIGMA`.  A sigma of 0 is exact: its
 contribution to a covariance is zero and every block covariance gets the
-floor ``median(block variance) / exact_weight`` (``EXACT_WEIGHT = 1e6``)
-added to its diagonal, so a block built only from exact records weighs
-``exact_weight`` times a typical block (a large finite weight, never a
-division by zero); when every record is exact the system is returned
+floor ``min(block variance) / exact_weight`` (``EXACT_WEIGHT = 1e6``; the
+block variance is the mean of its diagonal, the minimum over the blocks
+with noise) added to its diagonal, so a block built only from exact
+records weighs ``exact_weight`` times the most precise noisy block (a large
+finite weight, never a division by zero); when every record is exact the system is returned
 unweighted (the weights cannot change an exact solution).
 
 ``structure="full"`` whitens the ``3q x 3q`` covariance (the weighted
@@ -77,7 +78,7 @@ __all__ = ["propagated_weights", "WeightedSystem", "DEFAULT_SIGMA", "EXACT_WEIGH
 #: "realistic" noise of issue 12 (lengths in the units of a cube of side 100).
 DEFAULT_SIGMA = {"relative_position": 0.05, "distance": 0.05, "bearing": 0.01, "angle": 0.01, "ratio": 0.005,
                  "z_angle": 0.01, "ray_plane_angle": 0.01, "gravity": 0.01}
-#: Weight of an exact block relative to the median block (module docstring).
+#: Weight of an exact block relative to the most precise noisy block (module docstring).
 EXACT_WEIGHT = 1e6
 STRUCTURES = ("full", "kron")
 _CASE1 = ("relative_position/nullspace", "relative_position/combination4", "relative_position/combination3")
@@ -156,7 +157,7 @@ def propagated_weights(system: ConstraintSystem, measurements: Measurements, pos
     structure : {"full", "kron"}
         Whiten the whole ``3q x 3q`` block covariance, or its ``C_q (x) I_3`` average (scalar weights kept).
     exact_weight : float
-        Relative weight of blocks built only from exact records (module docstring).
+        Weight of blocks built only from exact records relative to the most precise noisy block.
 
     Returns
     -------
@@ -202,9 +203,11 @@ def propagated_weights(system: ConstraintSystem, measurements: Measurements, pos
         else:
             rule[b.source] = "scale"
             parts.append(_scale_rule(b, rel, med_rel, pos))
-    diag = np.concatenate([np.einsum("bii->bi", c).ravel() for _, _, cs in parts for c in cs if c.size] or [np.ones(1)])
-    diag = diag[np.isfinite(diag) & (diag > 0)]
-    floor = float(np.median(diag)) / exact_weight if diag.size else 1.0
+    # the most precise noisy block (mean variance of its rows) sets the scale of "exact"
+    level = np.concatenate([np.einsum("bii->b", c) / c.shape[1] for _, _, cs in parts for c in cs if c.size]
+                           or [np.ones(1)])
+    level = level[np.isfinite(level) & (level > 0)]
+    floor = float(level.min()) / exact_weight if level.size else 1.0
     batches, n_blocks = [], 0
     for (b, groups, cov) in parts:
         n_blocks += len(groups)
