@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 
 import optloc
 from optloc.constraints.displacement import displacement_constraints
-from optloc.constraints.weighting import _case22, filled_sigmas, propagated_weights
 from optloc.constraints.ratios_batch import LocalFacts
+from optloc.constraints.weighting import _case22, filled_sigmas, propagated_weights
 from optloc.measurements import Measurements, simulate
 from optloc.network import Network
 from optloc.solvers.weighted import solve_weighted
