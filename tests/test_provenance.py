@@ -100,12 +100,12 @@ def sample_ids(meas: Measurements, per_kind: int, seed=0) -> np.ndarray:
 
 
 def mixed_meas(seed: int, n: int = 60, degree: float = 14) -> Measurements:
-    return simulate(random_network(n, degree=degree, seed=seed), NOISE, seed=seed + 10)
+    return simulate(random_network(n, degree=degree, seed=seed, localizable=False), NOISE, seed=seed + 10)
 
 
 def gravity_tetra_problem() -> Problem:
     """Relative positions with gravity at some nodes, and two Z-aware angle nodes in tetrahedra."""
-    base = random_network(20, n_anchors=4, degree=9, sensors="relative_position", seed=4)
+    base = random_network(20, n_anchors=4, degree=9, sensors="relative_position", seed=4, localizable=False)
     rng = np.random.default_rng(4)
     n0 = base.n
     t1, t2 = n0, n0 + 1
@@ -188,7 +188,7 @@ def test_records_name_the_right_measurements():
 
 def test_batched_ratio_records_equal_the_per_set_ones():
     for kind in ["mixed", *SENSOR_KINDS]:
-        net = random_network(30, degree=12, sensors=kind, seed=1)
+        net = random_network(30, degree=12, sensors=kind, seed=1, localizable=False)
         meas = simulate(net, NOISE, seed=2)
         adj = _adjacency_sets(net)
         sets: dict = {}
@@ -236,7 +236,7 @@ SMALL: dict = {}
 
 
 def test_replay_displacement_combinations():
-    meas = simulate(random_network(14, degree=7, seed=3), SMALL, seed=4)
+    meas = simulate(random_network(14, degree=7, seed=3, localizable=False), SMALL, seed=4)
     build = lambda m: displacement_constraints(m, mode="combinations").batches  # noqa: E731
     sources = {b.source for b in build(meas)}
     assert any(s.startswith("mixed/algorithm3") for s in sources) and "relative_position/combination4" in sources
@@ -404,7 +404,7 @@ def test_dedupe_merges_records_of_copies():
 
 
 def test_dedupe_keeps_every_record_on_a_real_build():
-    meas = simulate(random_network(14, degree=7, seed=3), SMALL, seed=4)
+    meas = simulate(random_network(14, degree=7, seed=3, localizable=False), SMALL, seed=4)
     res = displacement_constraints(meas, mode="combinations")
     sys_ = ConstraintSystem(res.batches, meas.network.n, n_records=meas.n_records)
     assert sys_.n_duplicates > 0

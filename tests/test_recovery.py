@@ -36,7 +36,7 @@ def free_nullspace_nodes(system, net):
 
 @pytest.mark.parametrize("kind", ["mixed", *SENSOR_KINDS])
 def test_exact_recovery_each_kind(kind):
-    net = random_network(40, n_anchors=6, degree=18, sensors=kind, seed=5)
+    net = random_network(40, n_anchors=6, degree=18, sensors=kind, seed=5, localizable=False)
     system, sol = solve(net)
     scale = np.ptp(net.positions)
     assert_allclose(sol.positions, net.positions, atol=1e-8 * scale)
@@ -44,7 +44,7 @@ def test_exact_recovery_each_kind(kind):
 
 @pytest.mark.slow
 def test_combinations_mode_agrees():
-    net = random_network(30, n_anchors=6, degree=18, sensors="mixed", seed=2)
+    net = random_network(30, n_anchors=6, degree=18, sensors="mixed", seed=2, localizable=False)
     s1, sol1 = solve(net, "nullspace")
     s2, sol2 = solve(net, "combinations")
     assert s2.n_constraints > 3 * s1.n_constraints  # the default is far smaller
@@ -54,7 +54,7 @@ def test_combinations_mode_agrees():
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 10_000), kind=st.sampled_from(["mixed", *SENSOR_KINDS]))
 def test_verdict_or_exact_recovery(seed, kind):
-    net = random_network(25, n_anchors=5, degree=12, sensors=kind, seed=seed)
+    net = random_network(25, n_anchors=5, degree=12, sensors=kind, seed=seed, localizable=False)
     try:
         system, sol = solve(net)
     except NotLocalizableError as exc:
@@ -69,7 +69,7 @@ def test_verdict_or_exact_recovery(seed, kind):
 
 
 def test_constraints_invariant_under_similarity_and_affine():
-    net = random_network(30, n_anchors=6, degree=18, seed=4)
+    net = random_network(30, n_anchors=6, degree=18, seed=4, localizable=False)
     meas = simulate(net, seed=0)
     system = ConstraintSystem(displacement_constraints(meas).batches, net.n)
     rng = np.random.default_rng(1)
@@ -87,7 +87,7 @@ def test_constraints_invariant_under_similarity_and_affine():
 
 
 def test_coplanar_anchors_leave_network_unlocalizable():
-    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1)
+    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1, localizable=False)
     anchors = np.zeros(net.n, bool)
     anchors[np.argsort(net.positions[:, 2])[:3]] = True  # three anchors: affine freedom remains
     meas = simulate(net, seed=0)
@@ -98,7 +98,7 @@ def test_coplanar_anchors_leave_network_unlocalizable():
 
 
 def test_isolated_free_node_named():
-    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1)
+    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1, localizable=False)
     meas = simulate(net, seed=0)
     batches = displacement_constraints(meas).batches
     system = ConstraintSystem(batches, net.n + 1, labels=net.labels + ["lonely"])
@@ -110,7 +110,7 @@ def test_isolated_free_node_named():
 
 
 def test_noise_gives_bounded_error():
-    net = random_network(40, n_anchors=6, degree=18, sensors="relative_position", seed=5)
+    net = random_network(40, n_anchors=6, degree=18, sensors="relative_position", seed=5, localizable=False)
     _, sol = solve(net, noise={"relative_position": 0.01}, seed=3)
     assert 0 < sol.rmse(net.positions) < 1.0
 
@@ -130,7 +130,7 @@ def test_eq70_noisy_constraint_of_node5():
 
 
 def test_partial_solve_locates_the_rest():
-    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1)
+    net = random_network(20, n_anchors=6, degree=18, sensors="relative_position", seed=1, localizable=False)
     meas = simulate(net, seed=0)
     system = ConstraintSystem(displacement_constraints(meas).batches, net.n + 1, labels=net.labels + ["lonely"])
     anchors = np.append(net.anchors, False)

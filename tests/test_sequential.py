@@ -15,7 +15,7 @@ from optloc.system import ConstraintSystem
 @pytest.fixture(scope="module")
 def dense_anchors():
     """A random mixed network with 20 anchors among 80 nodes: reachable sequentially."""
-    return Problem(random_network(60, n_anchors=20, seed=1))
+    return Problem(random_network(60, n_anchors=20, seed=1, localizable=False))
 
 
 @pytest.mark.parametrize("mode, rule", [("nullspace", "eliminate"), ("combinations", "eliminate"),
@@ -103,7 +103,7 @@ def test_tetrahedral_network_fig2():
 
 
 def test_noisy_measurements_give_finite_estimates():
-    problem = Problem(random_network(40, n_anchors=16, seed=3), noise={"relative_position": 0.01,
+    problem = Problem(random_network(40, n_anchors=16, seed=3, localizable=False), noise={"relative_position": 0.01,
                                                                          "distance": 0.01, "bearing": 0.001,
                                                                          "angle": 0.001, "ratio": 0.001}, seed=3)
     system = build_system(problem).system
