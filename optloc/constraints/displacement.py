@@ -166,7 +166,7 @@ def displacement_constraints(
     --------
     >>> from optloc.generators import random_network
     >>> from optloc.measurements import simulate
-    >>> net = random_network(40, seed=0)
+    >>> net = random_network(40, seed=0, localizable=False)
     >>> res = displacement_constraints(simulate(net, seed=0))
     >>> res.n_constraints > 0
     True
