@@ -219,3 +219,13 @@ def test_every_kind_has_information():
         assert np.isfinite(bound.covariance[bound.determined]).all()
     assert set(NOISE) == set(NOISE_KINDS)
     assert exact_values is not None and random_rotations is not None
+
+
+def test_fast_path_matches_dense_reference_on_a_few_hundred_node_mixed_network():
+    """The supernodal Cholesky + Takahashi path (nonsingular information) equals the dense inverse."""
+    net = random_network(200, sensors="mixed", seed=7)
+    bound = crb(simulate(net, NOISE, seed=1))
+    assert bound.determined.all() and bound.stats["null"] == 0.0  # the fast path was taken
+    ref = _dense_blocks(bound.information.positions)
+    np.testing.assert_allclose(bound.covariance, ref, rtol=1e-10, atol=0)
+    assert bound.stats["supernodes"] > 1 and bound.stats["nnz_L"] > 0
