@@ -48,6 +48,14 @@ def solve_closed_form(
 ) -> Solution:
     """Locate the free nodes by the closed form.
 
+    The singularity test here is on the given matrix.  With noisy
+    constraints a nonsingular ``M_ff`` does not mean localizable (noise turns
+    free directions into weakly penalized ones), and this function does not
+    run the verdict that noise cannot flip: call
+    :func:`~optloc.pipeline.check_problem` or
+    :func:`~optloc.pipeline.placement_check` first (``optloc solve`` always
+    does).
+
     Parameters
     ----------
     anchored : AnchoredSystem

@@ -196,6 +196,9 @@ def solve_cvxpy(anchored: AnchoredSystem, *, solver: str = "clarabel", warm_star
                 **options: Any) -> Solution:
     """:func:`formulate` then :meth:`Formulation.solve` in one call.
 
+    Like :func:`~optloc.solvers.solve_closed_form`, it does not run the
+    placement verdict that noisy data need (:func:`~optloc.pipeline.placement_check`).
+
     Parameters
     ----------
     anchored : AnchoredSystem
