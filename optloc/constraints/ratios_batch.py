@@ -20,6 +20,7 @@ returns the records each set's estimate read (the rule of
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import cache
 from itertools import combinations
 
@@ -30,7 +31,7 @@ from ..data_types import ArrayLike
 from ..measurements import Measurements
 from .ratios import MIN_SINE
 
-__all__ = ["LocalFacts", "ratio_matrices", "embed_batch", "log_length_covariance"]
+__all__ = ["LocalFacts", "ratio_matrices", "embed_batch", "log_length_covariance", "side_pairs"]
 
 
 class LocalFacts:
@@ -354,7 +355,7 @@ def _fact_scales(facts: LocalFacts, record_sigma: np.ndarray) -> dict:
 
 
 def log_length_covariance(facts: LocalFacts, sets: ArrayLike, record_sigma: ArrayLike,
-                          project=None) -> tuple:
+                          project: Callable | None = None) -> tuple:
     """First-order covariance of the log side lengths that :func:`ratio_matrices` estimates.
 
     The estimate ``x`` (log side lengths, ``x_0 = 0`` fixes the scale) is
@@ -482,3 +483,16 @@ def _tensor_index(s: int) -> tuple[np.ndarray, np.ndarray]:
     trip = _template(s)[0].reshape(-1, 3)
     a, b, c = trip.T
     return a * s * s + b * s + c, a * s * s + c * s + b
+
+
+def side_pairs(s: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sides ``(pa[e], pb[e])`` of a set of size ``s``, numbered as :func:`log_length_covariance` numbers them.
+
+    Examples
+    --------
+    >>> pa, pb = side_pairs(3)
+    >>> pa.tolist(), pb.tolist()
+    ([0, 0, 1], [1, 2, 2])
+    """
+    _, _, _, _, _, _, _, pa, pb, _ = _template(int(s))
+    return pa, pb

@@ -69,7 +69,7 @@ from ..measurements import Measurements
 from ..system import ConstraintSystem
 from .base import ConstraintBatch, csr_shared
 from .degeneracy import relative_sigma
-from .ratios_batch import LocalFacts, _template, embed_batch, log_length_covariance
+from .ratios_batch import LocalFacts, embed_batch, log_length_covariance, side_pairs
 
 __all__ = ["propagated_weights", "WeightedSystem", "DEFAULT_SIGMA", "EXACT_WEIGHT", "STRUCTURES",
            "filled_sigmas"]
@@ -280,7 +280,7 @@ def _case1(b: ConstraintBatch, meas: Measurements, sig: np.ndarray, pos: np.ndar
 def _case22(b: ConstraintBatch, facts: LocalFacts, sig: np.ndarray, pos: np.ndarray) -> tuple:
     groups = _blocks_of(b)
     s = b.k
-    _, _, _, _, _, _, _, pa, pb, _ = _template(s)
+    pa, pb = side_pairs(s)
     n_e = pa.size
     covs = []
     for g in groups:
