@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .._utils.checks import as_float_array, check_finite
+from .._utils.checks import as_float_array, check_finite, choice
 from ..data_types import ArrayLike
 from ..exceptions import DegenerateNeighbourhoodError, InputError
 from ..measurements import Measurements, MeasurementTable, exact_values
@@ -131,9 +131,11 @@ def _unit(e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e / d[..., None], d
 
 
-def _darccos(cos: np.ndarray, t: MeasurementTable, net) -> np.ndarray:
-    """``d arccos / d cos = -1 / sin``, refusing records at 0 or pi (no derivative)."""
+def _darccos(cos: np.ndarray, t: MeasurementTable, net, colinear: str = "raise") -> np.ndarray:
+    """``d arccos / d cos = -1 / sin``, refusing records at 0 or pi (no derivative) unless ``colinear="clip"``."""
     sin = np.sqrt(np.clip(1.0 - cos**2, 0.0, None))
+    if colinear == "clip":  # an iterate, not a verdict: a large finite slope lets the fit move off the cone point
+        return -1.0 / np.maximum(sin, DEGENERATE_SIN)
     bad = np.flatnonzero(sin < DEGENERATE_SIN)
     if bad.size:
         r = int(bad[0])
@@ -143,7 +145,8 @@ def _darccos(cos: np.ndarray, t: MeasurementTable, net) -> np.ndarray:
     return -1.0 / sin
 
 
-def _kind_blocks(t: MeasurementTable, p: np.ndarray, q: np.ndarray, net) -> tuple[list, np.ndarray | None]:
+def _kind_blocks(t: MeasurementTable, p: np.ndarray, q: np.ndarray, net,
+                 colinear: str = "raise") -> tuple[list, np.ndarray | None]:
     """Position blocks ``[(nodes (m,), d value / d p_node (m, dim, 3))]`` and the frame block (m, dim, 3)."""
     at, to, kind = t.at, t.to, t.kind
     eye = np.eye(3)
@@ -169,21 +172,21 @@ def _kind_blocks(t: MeasurementTable, p: np.ndarray, q: np.ndarray, net) -> tupl
             g1, g2 = (r / d1)[:, None] * u1, -(r / d2)[:, None] * u2
         else:
             c = np.einsum("ij,ij->i", u1, u2)
-            f = _darccos(c, t, net)[:, None]
+            f = _darccos(c, t, net, colinear)[:, None]
             g1 = f * (u2 - c[:, None] * u1) / d1[:, None]
             g2 = f * (u1 - c[:, None] * u2) / d2[:, None]
         return [(to[:, 0], g1[:, None, :]), (to[:, 1], g2[:, None, :]), (at, -(g1 + g2)[:, None, :])], None
     if kind == "z_angle":
         u, d = _unit(p[to] - p[at])
         c = u[:, 2]
-        g = _darccos(c, t, net)[:, None] * (eye[2] - c[:, None] * u) / d[:, None]
+        g = _darccos(c, t, net, colinear)[:, None] * (eye[2] - c[:, None] * u) / d[:, None]
         return [(to, g[:, None, :]), (at, -g[:, None, :])], None
     if kind == "ray_plane_angle":  # to = (ray a, k, m): cos = b_a . n / |n|, n = b_k x b_m
         b, d = _unit(p[to] - p[at][:, None, :])
         ba, bk, bm = b[:, 0], b[:, 1], b[:, 2]
         nn, nlen = _unit(np.cross(bk, bm))
         c = np.einsum("ij,ij->i", ba, nn)
-        f = _darccos(c, t, net)[:, None]
+        f = _darccos(c, t, net, colinear)[:, None]
 
         def dunit(bx, dx):  # d b / d e = (I - b b^T) / |e|
             return (eye - bx[:, :, None] * bx[:, None, :]) / dx[:, None, None]
@@ -203,7 +206,7 @@ def _kind_blocks(t: MeasurementTable, p: np.ndarray, q: np.ndarray, net) -> tupl
 
 
 def measurement_jacobian(measurements: Measurements, positions: ArrayLike | None = None,
-                         frames: ArrayLike | None = None) -> MeasurementJacobian:
+                         frames: ArrayLike | None = None, *, colinear: str = "raise") -> MeasurementJacobian:
     """Sparse Jacobian of every record's value at a placement (module docstring for the layout).
 
     Parameters
@@ -215,6 +218,10 @@ def measurement_jacobian(measurements: Measurements, positions: ArrayLike | None
         all be known).
     frames : array_like, shape (n, 3, 3), optional
         Local-to-global rotations (default: the network's).
+    colinear : {"raise", "clip"}
+        An angle record at exactly 0 or pi has no derivative (a cone point):
+        ``"raise"`` refuses it (bounds and verdicts), ``"clip"`` uses the
+        slope at ``sin = DEGENERATE_SIN`` (iterates of a fit, which must move on).
 
     Returns
     -------
@@ -225,7 +232,7 @@ def measurement_jacobian(measurements: Measurements, positions: ArrayLike | None
     InputError
         For a missing position or a wrong shape.
     DegenerateNeighbourhoodError
-        For an angle record at exactly 0 or pi (no derivative).
+        For an angle record at exactly 0 or pi (no derivative), with ``colinear="raise"``.
 
     Examples
     --------
@@ -238,6 +245,7 @@ def measurement_jacobian(measurements: Measurements, positions: ArrayLike | None
     [[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
     """
     net = measurements.network
+    choice(colinear, "colinear", ("raise", "clip"))
     p, q = _placement(measurements, positions, frames)
     free = net.free
     pos_col = np.full(net.n, -1, np.int64)
@@ -253,7 +261,7 @@ def measurement_jacobian(measurements: Measurements, positions: ArrayLike | None
     for (kind, t), off in zip(measurements.tables.items(), measurements.offsets.values()):
         dim, m = VALUE_DIM[kind], len(t)
         rr = r0 + dim * np.arange(m)[:, None] + np.arange(dim)[None, :]  # (m, dim)
-        pos_blocks, frame_block = _kind_blocks(t, p, q, net)
+        pos_blocks, frame_block = _kind_blocks(t, p, q, net, colinear)
         blocks = [(pos_col[nodes], blk) for nodes, blk in pos_blocks]
         if frame_block is not None:
             blocks.append((frame_col[t.at], frame_block))

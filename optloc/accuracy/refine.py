@@ -214,7 +214,7 @@ class _Fit:
         dim = np.array([VALUE_DIM[k] for k in kinds], np.int64)
         self.row_record = np.repeat(np.arange(dim.size), dim)
         self.dof = np.array([RECORD_DOF[k] for k in kinds], np.int64)
-        jac = measurement_jacobian(meas, p, q)
+        jac = measurement_jacobian(meas, p, q, colinear="clip")
         # ratio noise is relative to the measured ratio: fixed weights during the fit
         self.w, self.n_exact, _ = row_weights(meas, replace(jac, values=self.y), sigma, EXACT_WEIGHT)
         s_rec = np.concatenate([np.where(np.isnan(t.sigma), sigma.get(k, np.nan), t.sigma)
@@ -321,7 +321,7 @@ def _lm(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame_no
     prev = None
     while it < max_iterations:
         try:
-            jac = measurement_jacobian(fit.meas, p, q)
+            jac = measurement_jacobian(fit.meas, p, q, colinear="clip")
         except DegenerateNeighbourhoodError:
             if prev is None:
                 raise
@@ -410,7 +410,7 @@ def _scipy(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame
 
     def jac(x):
         pp, qq = unpack(x)
-        mj = measurement_jacobian(fit.meas, pp, qq)
+        mj = measurement_jacobian(fit.meas, pp, qq, colinear="clip")
         pc, fc = _columns(mj, pos_nodes, frame_nodes)
         jp = mj.matrix[:, pc]
         jf = mj.matrix[:, fc]
@@ -851,8 +851,8 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
             cov = bound.covariance.copy()
             rmse_bound = bound.rmse_determined
             undetermined[bound.free[~bound.determined & use[bound.free]]] = True
-        except (SolverError, RuntimeError) as exc:  # pragma: no cover - reported, not fatal
-            timings["std_error"] = str(exc)
+        except (SolverError, RuntimeError, DegenerateNeighbourhoodError) as exc:  # reported, not fatal
+            timings["std_error"] = str(exc)  # e.g. an angle at exactly 0 or pi at the estimate: no bound there
         timings["std"] = time.perf_counter() - t1
     dropped = np.intersect1d(np.flatnonzero(undetermined), np.asarray(initialized, np.int64))
     use[dropped] = False  # placed, but not determined: back to NaN
