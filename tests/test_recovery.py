@@ -44,7 +44,7 @@ def test_exact_recovery_each_kind(kind):
 
 @pytest.mark.slow
 def test_combinations_mode_agrees():
-    net = random_network(30, n_anchors=6, degree=18, sensors="mixed", seed=2, localizable=False)
+    net = random_network(24, n_anchors=6, degree=14, sensors="mixed", seed=2, localizable=False)  # C(d, 4) grows fast
     s1, sol1 = solve(net, "nullspace")
     s2, sol2 = solve(net, "combinations")
     assert s2.n_constraints > 3 * s1.n_constraints  # the default is far smaller
