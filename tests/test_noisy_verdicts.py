@@ -161,13 +161,17 @@ def test_masked_solve_is_covariant_under_rigid_motions():
 # ------------------------------------------------------------------ command line
 def test_cli_noisy_three_anchors_exits_1(tmp_path, capsys):
     path = _fig5(anchors_off=[4], noise=FIG5_NOISE, seed=0, tmp_path=tmp_path)
-    assert main(["solve", str(path)]) == 1
+    assert main(["solve", str(path), "--no-refine"]) == 1  # the linear estimate follows the placement verdict
     err = capsys.readouterr().err
     assert "random placements" in err and "4, 5, 6" in err
+    # the refined estimate follows the second verdict: the measurements determine every node, so the
+    # network is never called unlocalizable; from three located nodes the fit may fail (a method limit, 3)
+    assert main(["solve", str(path)]) in (0, 3)
+    capsys.readouterr()
     assert main(["check", str(path)]) == 1
     out = capsys.readouterr().out
     assert out.startswith("not localizable") and "at random placements" in out
-    assert main(["solve", str(path), "--partial", "--json"]) == 1
+    assert main(["solve", str(path), "--partial", "--json", "--no-refine"]) == 1
     doc = json.loads(capsys.readouterr().out)
     assert doc["estimates"] == {} and 4 in doc["unlocalizable_nodes"]
 
