@@ -66,7 +66,9 @@ def random_network(
     free node unlocated, the graph is densified (``degree`` times 1.25 and
     ``min_degree + 2``, same positions, anchors, sensor kinds and frames)
     and checked again, up to :data:`DENSIFY_ATTEMPTS` times; the mean degree
-    of the result can therefore exceed ``degree``.  Pass
+    of the result can therefore exceed ``degree`` (mixed sensors need about
+    18-20).  Each attempt costs one noise-free build and one sparse
+    factorization (about 50 s in all at 10^4 free nodes on 2 cores).  Pass
     ``localizable=False`` for the plain random geometric graph (e.g. to
     study unlocalizable networks).
 
