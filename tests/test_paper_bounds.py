@@ -14,6 +14,7 @@ from optloc.accuracy.paper_bounds import (
     fermat_weber_cvxpy,
     gradient_flow,
     lemma3_condition,
+    paper_measurements,
     perturb_constraints,
     perturbation_terms,
     remark3_boundary_counterexample,
@@ -23,7 +24,7 @@ from optloc.constraints.tetrahedral import tetrahedral_constraints
 from optloc.exceptions import InputError
 from optloc.generators import random_network
 from optloc.io import Problem
-from optloc.measurements import Measurements, MeasurementTable, simulate
+from optloc.measurements import simulate
 from optloc.network import Network
 from optloc.pipeline import build_system
 from optloc.system import ConstraintSystem
@@ -32,22 +33,8 @@ ALL_KINDS = ["relative_position", "distance", "bearing", "angle", "ratio", "z_an
 SLACK = 1 + 1e-9  # round-off allowance on "bound >= error"
 
 
-def noisy_pair(net, sigma, seed):
-    """Noise-free and noisy measurements with the same records and the same (zero) sigmas.
-
-    The papers' M_bar is built exactly like M, only from noisy values; the
-    package weights constraints by the records' sigmas, so the noisy copy keeps
-    the noise-free sigmas (otherwise Delta M would contain the reweighting).
-    """
-    exact = simulate(net)
-    noisy = simulate(net, {k: sigma for k in ALL_KINDS}, seed=seed)
-    tables = {k: MeasurementTable(k, t.at, t.to, noisy.tables[k].value, t.sigma, t.source_index)
-              for k, t in exact.tables.items()}
-    return exact, Measurements(net, tables)
-
-
 def network_terms(net, sigma, seed):
-    exact, noisy = noisy_pair(net, sigma, seed)
+    exact, noisy = paper_measurements(net, {k: sigma for k in ALL_KINDS}, seed)
     ex = build_system(Problem(net, measurements=exact)).anchored
     no = build_system(Problem(net, measurements=noisy)).anchored
     return perturbation_terms(ex, no, net.positions)

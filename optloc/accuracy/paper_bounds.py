@@ -63,6 +63,7 @@ is meant for checking the papers on networks of up to a few hundred nodes.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,11 +72,13 @@ import scipy.linalg as sla
 from ..constraints.base import ConstraintBatch
 from ..data_types import ArrayLike, Seed
 from ..exceptions import InputError
+from ..measurements import Measurements, MeasurementTable, simulate
+from ..network import Network
 from ..system import AnchoredSystem, ConstraintSystem
 
 __all__ = ["FermatWeberResult", "fermat_weber", "fermat_weber_cvxpy", "PerturbationTerms", "perturbation_terms",
            "lemma3_condition", "remark3_condition", "remark3_boundary_counterexample", "perturb_constraints",
-           "gradient_flow"]
+           "gradient_flow", "paper_measurements"]
 
 
 # ---------------------------------------------------------------- Fermat-Weber
@@ -492,8 +495,9 @@ def perturbation_terms(exact: AnchoredSystem, noisy: AnchoredSystem, positions: 
     >>> from optloc.io import Problem
     >>> from optloc.pipeline import build_system
     >>> net = random_network(10, degree=8, sensors="relative_position", seed=1)
-    >>> ex = build_system(Problem(net)).anchored
-    >>> no = build_system(Problem(net, noise={"relative_position": 0.01}, seed=2)).anchored
+    >>> exact, noisy = paper_measurements(net, {"relative_position": 0.01}, seed=2)
+    >>> ex = build_system(Problem(net, measurements=exact)).anchored
+    >>> no = build_system(Problem(net, measurements=noisy)).anchored
     >>> t = perturbation_terms(ex, no, net.positions)
     >>> t.lemma3_condition, t.error <= t.corrected_59()[0]
     (True, True)
@@ -677,13 +681,48 @@ def gradient_flow(L_ff: ArrayLike, L_fa: ArrayLike, p_a: ArrayLike, start: Array
     return np.stack([star + sla.expm(-k_c * a * float(t)) @ d0 for t in np.asarray(times, float)])
 
 
+def paper_measurements(network: Network, noise: Mapping[str, float], seed: Seed = None
+                       ) -> tuple[Measurements, Measurements]:
+    """Noise-free and noisy measurements of a network, with the same records and the same sigmas.
+
+    The papers build ``M_bar`` exactly as ``M``, from noisy values.  The
+    package's builders weight each constraint by its records' sigmas, so
+    :func:`~optloc.measurements.simulate` with noise alone would also
+    reweight; here the noisy copy keeps the noise-free sigmas (zero), and
+    ``Delta M`` is the effect of the noise only.
+
+    Parameters
+    ----------
+    network : Network
+    noise : mapping
+        Sigma per kind, as :func:`~optloc.measurements.simulate` takes it.
+    seed : None, int or numpy.random.Generator
+
+    Returns
+    -------
+    exact, noisy : Measurements
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> ex, no = paper_measurements(random_network(5, sensors="distance", seed=0), {"distance": 0.1}, seed=0)
+    >>> t0, t1 = ex.tables["distance"], no.tables["distance"]
+    >>> bool((t0.sigma == t1.sigma).all()), bool((t0.value != t1.value).any())
+    (True, True)
+    """
+    exact = simulate(network)
+    noisy = simulate(network, noise, seed=seed)
+    tables = {k: MeasurementTable(k, t.at, t.to, noisy.tables[k].value, t.sigma, t.source_index)
+              for k, t in exact.tables.items()}
+    return exact, Measurements(network, tables)
+
+
 def _demo_terms() -> PerturbationTerms:
     """A small relative-position network with noise 0.01 (for the docstring examples)."""
+    from ..constraints.displacement import displacement_constraints
     from ..generators import random_network
-    from ..io import Problem
-    from ..pipeline import build_system
 
     net = random_network(10, degree=8, sensors="relative_position", seed=1)
-    return perturbation_terms(build_system(Problem(net)).anchored,
-                              build_system(Problem(net, noise={"relative_position": 0.01}, seed=2)).anchored,
-                              net.positions)
+    ex, no = paper_measurements(net, {"relative_position": 0.01}, seed=2)
+    systems = [ConstraintSystem(displacement_constraints(m).batches, net.n).anchored(net.anchors) for m in (ex, no)]
+    return perturbation_terms(*systems, net.positions)
