@@ -19,6 +19,7 @@ from optloc.accuracy.paper_bounds import (
     perturbation_terms,
     remark3_boundary_counterexample,
     remark3_condition,
+    soft_mode_perturbation,
 )
 from optloc.constraints.tetrahedral import tetrahedral_constraints
 from optloc.exceptions import InputError
@@ -30,7 +31,13 @@ from optloc.pipeline import build_system
 from optloc.system import ConstraintSystem
 
 ALL_KINDS = ["relative_position", "distance", "bearing", "angle", "ratio", "z_angle", "ray_plane_angle", "gravity"]
-SLACK = 1 + 1e-9  # round-off allowance on "bound >= error"
+SLACK = 1 + 1e-9  # relative round-off allowance on "bound >= bound" comparisons
+
+
+def below(error, bound, t):
+    """``error <= bound`` up to the round-off of the closed-form solve (about kappa * eps * |p|)."""
+    atol = 1e-14 * (t.lam_max / t.lam_min) * np.linalg.norm(np.concatenate([t.p_f, t.p_a]))
+    return error <= bound * SLACK + atol
 
 
 def network_terms(net, sigma, seed):
@@ -64,9 +71,9 @@ def assert_corrected_hold(t):
     for origin in (p_o, t.p_f.mean(0), t.p_a[0], np.zeros(3)):
         l1, l2 = t.corrected_58(origin, line=1), t.corrected_58(origin, line=2)
         assert c0 <= l1 * SLACK and l1 <= l2 * SLACK
-        assert t.error <= t.a_posteriori_58(origin, line=1) * SLACK
+        assert below(t.error, t.a_posteriori_58(origin, line=1), t)
         assert t.a_posteriori_58(origin, line=1) <= l1 * SLACK
-    assert t.error <= c0 * SLACK
+    assert below(t.error, c0, t)
     assert u <= t.corrected_58(t.p_f.mean(0)) * SLACK  # (59') is the minimum of (58') line 2
 
 
@@ -199,6 +206,23 @@ def test_printed_bounds_fail_often_on_random_perturbations():
     assert n >= 30 and fails >= 3
 
 
+def test_printed_bounds_fail_by_large_factors_on_the_soft_mode_and_c0_is_sharp():
+    # The worst perturbation to first order: the error along the softest mode of M_ff.
+    # Distance network, kappa(M_ff) = 388: the printed (59) is 3.0x too small, the printed (58)
+    # first line (at the Fermat-Weber p_o) 10x; the corrected (C0) is attained (ratio -> 1).
+    net = random_network(15, degree=8, sensors="distance", seed=3)
+    ex = build_system(Problem(net)).anchored
+    for size, tol in ((1e-6, 1e-4), (1e-4, 1e-3)):
+        t = perturbation_terms(ex, soft_mode_perturbation(ex, net.positions, size).anchored(ex.anchors),
+                               net.positions)
+        assert t.lemma3_condition
+        u, p_o = t.printed_59()
+        assert t.error / u == pytest.approx(3.01, rel=0.01)
+        assert t.error / t.printed_58(p_o, line=1) == pytest.approx(10.07, rel=0.01)
+        assert t.error / t.corrected_c0() == pytest.approx(1.0, abs=tol)
+        assert_corrected_hold(t)
+
+
 # ---------------------------------------------------------------- corrected (58')-(59'): hold
 @pytest.mark.parametrize("kind,sigma", [("relative_position", 0.01), ("relative_position", 0.1),
                                         ("distance", 1e-4), ("ratio", 1e-4)])
@@ -212,7 +236,7 @@ def test_corrected_bounds_hold_on_measurement_noise(kind, sigma):
                 checked += 1
                 assert_corrected_hold(t)
             elif np.isfinite(t.lam_min_noisy) and t.lam_min_noisy > 0:
-                assert t.error <= t.a_posteriori_58(t.p_f.mean(0), line=1) * SLACK
+                assert below(t.error, t.a_posteriori_58(t.p_f.mean(0), line=1), t)
     assert checked >= 6
 
 
@@ -231,7 +255,7 @@ def test_corrected_bounds_hold_on_weight_perturbations():
             with pytest.raises(InputError, match="need"):
                 t.corrected_c0()
             if t.lam_min_noisy > 1e-10 * t.lam_max:
-                assert t.error <= t.a_posteriori_58(t.p_a[0], line=2) * SLACK
+                assert below(t.error, t.a_posteriori_58(t.p_a[0], line=2), t)
     assert checked >= 10
 
 
@@ -239,7 +263,8 @@ def test_noise_free_bounds_are_zero_and_estimate_is_the_closed_form():
     net = random_network(10, degree=8, sensors="relative_position", seed=8)
     ex = build_system(Problem(net)).anchored
     t = perturbation_terms(ex, ex, net.positions)
-    assert t.error < 1e-9 and t.corrected_c0() == 0 and t.printed_59()[0] == 0
+    assert t.norm_dM_ff == 0 and t.printed_59()[0] == 0
+    assert t.error < 1e-9 and t.corrected_c0() < 1e-10  # the corrected bounds keep the round-off residual
     t = network_terms(net, 0.01, 0)
     M_ff = t.dM_ff + ex.partition.M_ff.toarray()
     M_fa = t.dM_fa + ex.partition.M_fa.toarray()

@@ -45,7 +45,12 @@ What the papers print, and whether it holds (checked in
   denominator by ``lambda_min(M_bar_ff)`` gives the a-posteriori form,
   valid whenever ``M_bar_ff`` is nonsingular, with or without (53).
   (C0) does not depend on ``p_o`` (the noisy constraints are translation
-  invariant too), so it is the tightest of the chain.
+  invariant too), so it is the tightest of the chain, and it is sharp: the
+  perturbation of :func:`soft_mode_perturbation` attains it to first order
+  (there the printed (59) is 3x and the printed (58) first line 10x below
+  the error, on a distance network with ``kappa(M_ff) = 388``).  The
+  corrected bounds add the round-off residual ``||M_ff p_f + M_fa p_a||``
+  of the noise-free constraints to their numerators.
 * **chen2022 Remark 3** -- "if ``||L_ff - L_hat_ff|| <= lambda_min(L_ff)``
   then ``L_hat_ff`` is nonsingular": *fails at equality*
   (``L_hat_ff = L_ff - lambda_min v v^T``, ``v`` the eigenvector of
@@ -78,7 +83,7 @@ from ..system import AnchoredSystem, ConstraintSystem
 
 __all__ = ["FermatWeberResult", "fermat_weber", "fermat_weber_cvxpy", "PerturbationTerms", "perturbation_terms",
            "lemma3_condition", "remark3_condition", "remark3_boundary_counterexample", "perturb_constraints",
-           "gradient_flow", "paper_measurements"]
+           "gradient_flow", "paper_measurements", "soft_mode_perturbation"]
 
 
 # ---------------------------------------------------------------- Fermat-Weber
@@ -259,6 +264,12 @@ class PerturbationTerms:
         Spectral norms of ``Delta M_ff`` and ``Delta M_fa``.
     norm_I_plus : float
         ``||I + M_ff^{-1} Delta M_ff||``.
+    residual : numpy.ndarray
+        ``M_ff p_f + M_fa p_a`` (stacked): zero in exact arithmetic (55),
+        round-off in practice.  The corrected bounds include it
+        (``e = -M_bar_ff^{-1} (Delta M_fa p_a + Delta M_ff p_f + residual)``),
+        so they hold to the last digit even when the noise is as small as
+        the round-off of the noise-free constraints.
     """
 
     p_f: np.ndarray
@@ -272,6 +283,7 @@ class PerturbationTerms:
     norm_dM_ff: float
     norm_dM_fa: float
     norm_I_plus: float
+    residual: np.ndarray
 
     # ---- the facts
     @property
@@ -301,6 +313,10 @@ class PerturbationTerms:
         pts = np.concatenate([self.p_a, self.p_f])
         w = np.concatenate([np.full(len(self.p_a), self.norm_dM_fa), np.full(len(self.p_f), self.norm_dM_ff)])
         return fermat_weber(pts, w)
+
+    @property
+    def _residual_norm(self) -> float:
+        return float(np.linalg.norm(self.residual))
 
     # ---- as printed
     @property
@@ -382,7 +398,7 @@ class PerturbationTerms:
         True
         """
         self._check()
-        v = self.dM_fa @ self.p_a.reshape(-1) + self.dM_ff @ self.p_f.reshape(-1)
+        v = self.dM_fa @ self.p_a.reshape(-1) + self.dM_ff @ self.p_f.reshape(-1) + self.residual
         return float(np.linalg.norm(v)) / self.corrected_denominator
 
     def corrected_58(self, p_o: ArrayLike, line: int = 2) -> float:
@@ -409,7 +425,7 @@ class PerturbationTerms:
         True
         """
         self._check()
-        return self._line(p_o, line) / self.corrected_denominator
+        return (self._line(p_o, line) + self._residual_norm) / self.corrected_denominator
 
     def corrected_59(self) -> tuple[float, np.ndarray]:
         """Corrected (59'): the minimum over ``p_o`` of (58') second line, and the minimizer.
@@ -433,7 +449,7 @@ class PerturbationTerms:
         """
         self._check()
         r = self._fermat_weber()
-        return float(r.value) / self.corrected_denominator, r.x
+        return (float(r.value) + self._residual_norm) / self.corrected_denominator, r.x
 
     def a_posteriori_58(self, p_o: ArrayLike, line: int = 2) -> float:
         """(58) with the denominator ``lambda_min(M_bar_ff)``: valid whenever ``M_bar_ff`` is nonsingular.
@@ -454,7 +470,7 @@ class PerturbationTerms:
         >>> t.error <= t.a_posteriori_58(t.p_a[0]) <= t.corrected_58(t.p_a[0])
         True
         """
-        num = self._line(p_o, line)
+        num = self._line(p_o, line) + self._residual_norm
         return num / self.lam_min_noisy if self.lam_min_noisy > 0 else float("inf")
 
 
@@ -522,7 +538,8 @@ def perturbation_terms(exact: AnchoredSystem, noisy: AnchoredSystem, positions: 
         p_f=pos[exact.free].copy(), p_a=pos[exact.mask].copy(), estimate_f=est, dM_ff=dff, dM_fa=dfa,
         lam_min=float(ev[0]), lam_max=float(ev[-1]), lam_min_noisy=float(ev_n[0]),
         norm_dM_ff=float(np.linalg.norm(dff, 2)), norm_dM_fa=float(np.linalg.norm(dfa, 2)) if dfa.size else 0.0,
-        norm_I_plus=float(np.linalg.norm(i_plus, 2)))
+        norm_I_plus=float(np.linalg.norm(i_plus, 2)),
+        residual=M_ff @ pos[exact.free].reshape(-1) + M_fa @ pos[exact.mask].reshape(-1))
 
 
 # ---------------------------------------------------------------- conditions
@@ -645,6 +662,66 @@ def perturb_constraints(system: ConstraintSystem, scale: float, seed: Seed = Non
         out.append(ConstraintBatch(b.nodes, weights=new, source=b.source, check=False) if b.is_scalar
                    else ConstraintBatch(b.nodes, blocks=new, source=b.source, check=False))
     return ConstraintSystem(out, system.n, labels=system.labels, dedupe=False)
+
+
+def soft_mode_perturbation(exact: AnchoredSystem, positions: ArrayLike, size: float) -> ConstraintSystem:
+    """Coefficient perturbation whose first-order error lies along the softest mode of ``M_ff``.
+
+    With ``R_bar = R + size E`` and ``R p = 0``, to first order
+    ``Delta M p = R^T E p``, so ``e ~ -size M_ff^{-1} R_f^T (E p)``.  Each
+    constraint's coefficient change ``delta_c`` is the least-norm (for
+    fewer than 4 nodes, least-squares) solution of
+    ``sum_j delta_cj p_j = (R_f v)_c`` and ``sum_j delta_cj = 0`` (translation
+    invariance kept), ``v`` the unit eigenvector of ``lambda_min(M_ff)``;
+    then ``[Delta M p]_f ~ size lambda_min v`` and ``e ~ -size v``: the
+    corrected (C0) is attained to first order (it is sharp), while the
+    printed (58)-(59) are exceeded by large factors.
+
+    Parameters
+    ----------
+    exact : AnchoredSystem
+        A scalar system (every constraint ``w_j I_3``) of at least 4 nodes per
+        constraint in general position.
+    positions : array_like, shape (n, 3)
+        True positions.
+    size : float
+        Scale of the perturbation.
+
+    Returns
+    -------
+    ConstraintSystem
+
+    Raises
+    ------
+    InputError
+        A block (non-scalar) system.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.constraints.displacement import displacement_constraints
+    >>> net = random_network(10, degree=8, sensors="distance", seed=3)
+    >>> ex = ConstraintSystem(displacement_constraints(paper_measurements(net, {})[0]).batches, net.n)
+    >>> ex = ex.anchored(net.anchors)
+    >>> t = perturbation_terms(ex, soft_mode_perturbation(ex, net.positions, 1e-6).anchored(net.anchors),
+    ...                        net.positions)
+    >>> bool(abs(t.error / t.corrected_c0() - 1) < 1e-3)  # (C0) is attained to first order
+    True
+    """
+    if not exact.system.is_scalar:
+        raise InputError("soft_mode_perturbation: expected a scalar system (constraints w_j I_3)")
+    pos = np.asarray(positions, dtype=float)
+    _, vec = np.linalg.eigh(exact.partition.M_ff.toarray())
+    v = np.zeros((exact.n, 3))
+    v[exact.free] = vec[:, 0].reshape(-1, 3)
+    out = []
+    for b in exact.system.batches:
+        y = np.einsum("ck,ckd->cd", b.weights, v[b.nodes])                           # (R_f v)_c
+        A = np.concatenate([pos[b.nodes].transpose(0, 2, 1), np.ones((b.m, 1, b.k))], axis=1)  # (m, 4, k)
+        rhs = np.concatenate([y, np.zeros((b.m, 1))], axis=1)[..., None]               # (m, 4, 1)
+        delta = (np.linalg.pinv(A) @ rhs)[..., 0]
+        out.append(ConstraintBatch(b.nodes, weights=b.weights + size * delta, source=b.source, check=False))
+    return ConstraintSystem(out, exact.n, labels=exact.labels, dedupe=False)
 
 
 def gradient_flow(L_ff: ArrayLike, L_fa: ArrayLike, p_a: ArrayLike, start: ArrayLike, times: ArrayLike,
