@@ -217,8 +217,8 @@ def fermat_weber_cvxpy(points: ArrayLike, weights: ArrayLike | None = None) -> F
 
     Examples
     --------
-    >>> r = fermat_weber_cvxpy([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])  # doctest: +SKIP
-    >>> round(float(r.value), 5)  # doctest: +SKIP
+    >>> r = fermat_weber_cvxpy([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    >>> round(float(r.value), 5)
     1.93185
     """
     import cvxpy as cp
