@@ -224,13 +224,20 @@ def load_problem(path: str | Path) -> Problem:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ProblemFileError(f"{path}: cannot read file ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:  # JSON files are UTF-8 (RFC 8259)
+        raise ProblemFileError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
+                               f"save the file as UTF-8") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ProblemFileError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except RecursionError:
+        raise ProblemFileError(f"{path}: JSON nested too deeply to read") from None
     return problem_from_dict(data, source=str(path.name))
 
 

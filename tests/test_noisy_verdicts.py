@@ -235,3 +235,22 @@ def test_cli_refine_applies_to_measurements_and_the_closed_form(capsys):
     assert "--refine: applies to --method closed_form" in capsys.readouterr().err
     assert main(["solve", str(PROBLEMS / "fang2020_fig5.json"), "--refine", "--json"]) == 0  # exact data: unchanged
     assert json.loads(capsys.readouterr().out)["rmse"] < 1e-8
+
+
+# ------------------------------------------------------------------ unreadable files (issue 14, first cases)
+@pytest.mark.parametrize("payload, fragment", [
+    ("latin1", "not UTF-8 text"),
+    ("utf16", "not UTF-8 text"),
+    ("nested", "nested too deeply"),
+])
+def test_unreadable_files_are_clean_errors(tmp_path, capsys, payload, fragment):
+    text = (PROBLEMS / "fang2020_fig4.json").read_text()
+    data = {"latin1": text.replace('"name": "', '"name": "caf\u00e9 ').encode("latin-1"),
+            "utf16": text.encode("utf-16"),
+            "nested": ("[" * 100_000 + "]" * 100_000).encode()}[payload]
+    path = tmp_path / "bad.json"
+    path.write_bytes(data)
+    for command in ("solve", "check"):
+        assert main([command, str(path)]) == 2
+        err = capsys.readouterr().err
+        assert fragment in err and "Traceback" not in err and err.count("\n") == 1
