@@ -169,8 +169,8 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # 
         _node_ids(t, f"tetrahedra[{k}]", 4, "four node ids [z, a, b, c]", index, repr_limit=60)
     directed = _flag(data, "directed", source)
     seed = data.get("seed")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-        _fail(f"{source}.seed", f"expected an integer, got {seed!r}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+        _fail(f"{source}.seed", f"expected an integer >= 0, got {seed!r}")
     rng = np.random.default_rng(seed)
     if not has_frame.all():
         from .geometry import random_rotations

@@ -391,10 +391,15 @@ class Measurements:
                 if isinstance(exc, MeasurementError):
                     raise
                 raise MeasurementError(f"{where}: {exc}") from None
-            sigma = rec.get("sigma", np.nan)
+            sigma = rec.get("sigma")
+            if sigma is None:
+                sigma = np.nan  # not given: the consumers' documented default
+            elif isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not np.isfinite(sigma) \
+                    or sigma < 0:
+                raise MeasurementError(f"{where}.sigma: expected a finite number >= 0 (0: exact), got {sigma!r:.80}")
             try:
                 value = np.asarray(rec["value"], dtype=float)
-                sigma = float(np.nan if sigma is None else sigma)
+                sigma = float(sigma)
             except (TypeError, ValueError):
                 raise MeasurementError(f"{where}.value: expected numbers, got {rec['value']!r:.80}") from None
             want = (3,) if kind in VECTOR_KINDS or kind == "gravity" else ()

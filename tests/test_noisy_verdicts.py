@@ -254,3 +254,28 @@ def test_unreadable_files_are_clean_errors(tmp_path, capsys, payload, fragment):
         assert main([command, str(path)]) == 2
         err = capsys.readouterr().err
         assert fragment in err and "Traceback" not in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("sigma", [-0.1, float("nan"), "0.1", True, [0.1]])
+def test_a_record_sigma_is_checked(tmp_path, capsys, sigma):
+    doc = problem_to_dict(build_problem_with_records())
+    doc["measurements"][0]["sigma"] = sigma
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "measurements[0].sigma" in err and "finite number >= 0" in err
+
+
+def test_a_negative_seed_is_refused(tmp_path, capsys):
+    doc = json.loads((PROBLEMS / "fang2020_fig5.json").read_text())
+    doc["seed"] = -1
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    assert main(["solve", str(path)]) == 2
+    assert "seed: expected an integer >= 0, got -1" in capsys.readouterr().err
+
+
+def build_problem_with_records() -> Problem:
+    asm = build_system(load_bundled("fang2020_fig5"))
+    return Problem(asm.network, measurements=asm.measurements, name="fig5 with records")
