@@ -121,6 +121,7 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # 
     frames = np.zeros((n, 3, 3))
     has_frame = np.zeros(n, bool)
     initial = np.full((n, 3), np.nan)
+    keys: dict = {}  # id as text -> position in nodes
     for k, nd in enumerate(nodes):
         where = f"nodes[{k}]"
         if not isinstance(nd, Mapping):
@@ -133,6 +134,11 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # 
         nid = nd["id"]
         if isinstance(nid, bool) or not isinstance(nid, (int, str)):
             _fail(f"{where}.id", f"expected an integer or a string, got {nid!r}")
+        if str(nid) in keys:  # 5 and "5" would share one output key (solve --json): refuse, never drop one
+            other = keys[str(nid)]
+            _fail(f"{where}.id", f"{nid!r} collides with the id {labels[other]!r} of nodes[{other}] "
+                  f"(ids must differ as text)")
+        keys[str(nid)] = k
         labels.append(nid)
         anchor = _flag(nd, "anchor", where)
         anchors[k] = anchor

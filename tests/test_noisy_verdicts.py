@@ -279,3 +279,16 @@ def test_a_negative_seed_is_refused(tmp_path, capsys):
 def build_problem_with_records() -> Problem:
     asm = build_system(load_bundled("fang2020_fig5"))
     return Problem(asm.network, measurements=asm.measurements, name="fig5 with records")
+
+
+@pytest.mark.parametrize("new_id", [5, "5"])
+def test_ids_that_collide_as_text_are_refused(tmp_path, capsys, new_id):
+    # 5 and "5" would share the key "5" in solve --json: one estimate would silently disappear
+    doc = json.loads((PROBLEMS / "fang2020_fig5.json").read_text())
+    assert doc["nodes"][4]["id"] == 5
+    doc["nodes"][-1]["id"] = new_id
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    assert main(["solve", str(path), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert f"nodes[{len(doc['nodes']) - 1}].id: {new_id!r} collides with the id 5 of nodes[4]" in err
