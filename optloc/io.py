@@ -136,8 +136,8 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # 
             _fail(f"{where}.id", f"expected an integer or a string, got {nid!r}")
         if str(nid) in keys:  # 5 and "5" would share one output key (solve --json): refuse, never drop one
             other = keys[str(nid)]
-            _fail(f"{where}.id", f"{nid!r} collides with the id {labels[other]!r} of nodes[{other}] "
-                  f"(ids must differ as text)")
+            _fail(f"{where}.id", f"duplicate node id: {nid!r} collides with the id {labels[other]!r} of "
+                  f"nodes[{other}] (ids must differ as text)")
         keys[str(nid)] = k
         labels.append(nid)
         anchor = _flag(nd, "anchor", where)
@@ -157,9 +157,6 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # 
             has_frame[k] = True
         if nd.get("initial") is not None:
             initial[k] = _vector(nd["initial"], f"{where}.initial", (3,))
-    if len(set(labels)) != n:
-        dup = next(x for x in labels if labels.count(x) > 1)
-        _fail(f"{source}.nodes", f"duplicate node id {dup!r}")
     index = {lab: k for k, lab in enumerate(labels)}
     edges = data.get("edges", [])
     if not isinstance(edges, list):

@@ -291,4 +291,4 @@ def test_ids_that_collide_as_text_are_refused(tmp_path, capsys, new_id):
     path.write_text(json.dumps(doc))
     assert main(["solve", str(path), "--json"]) == 2
     err = capsys.readouterr().err
-    assert f"nodes[{len(doc['nodes']) - 1}].id: {new_id!r} collides with the id 5 of nodes[4]" in err
+    assert f"nodes[{len(doc['nodes']) - 1}].id: duplicate node id: {new_id!r} collides with the id 5 of nodes[4]" in err
