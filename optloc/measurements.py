@@ -652,7 +652,11 @@ def simulate(network: Network, noise: Mapping[str, float] | None = None, seed: S
         if not np.isfinite(s) or s < 0:
             raise InputError(f"noise[{k!r}]: expected a finite sigma >= 0, got {s!r}")
     if not network.has_positions():
-        raise InputError("simulate: every node needs a known position")
+        unknown = [network.labels[i] for i in np.flatnonzero(~np.isfinite(network.positions).all(axis=1))]
+        more = f" and {len(unknown) - 10} more" if len(unknown) > 10 else ""
+        names = ", ".join(repr(x) for x in unknown[:10]) + more
+        raise InputError(f"simulate: every node needs a known position to simulate measurements; "
+                         f"node(s) {names} have none (give their positions, or the measurement records)")
     rng = as_seed_rng(seed)
     tables = {}
     for kind, (at, to) in _enumerate_records(network).items():

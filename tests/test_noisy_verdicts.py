@@ -292,3 +292,13 @@ def test_ids_that_collide_as_text_are_refused(tmp_path, capsys, new_id):
     assert main(["solve", str(path), "--json"]) == 2
     err = capsys.readouterr().err
     assert f"nodes[{len(doc['nodes']) - 1}].id: duplicate node id: {new_id!r} collides with the id 5 of nodes[4]" in err
+
+
+def test_simulation_names_the_nodes_without_a_position(tmp_path, capsys):
+    doc = json.loads((PROBLEMS / "fang2020_fig5.json").read_text())
+    doc["nodes"][6]["position"] = None  # a free node, in a file without measurement records
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    assert main(["solve", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"node(s) {doc['nodes'][6]['id']!r} have none" in err and err.count("\n") == 1
