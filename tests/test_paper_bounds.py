@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from optloc.accuracy.paper_bounds import (
+    exact_flow,
     fermat_weber,
     fermat_weber_cvxpy,
-    gradient_flow,
     lemma3_condition,
     paper_measurements,
     perturb_constraints,
@@ -320,13 +320,13 @@ def test_remark3_gain_does_not_change_the_limit():
     pa, pf = net.positions[[0, 1]].reshape(-1), net.positions[2:].reshape(-1)
     lam = np.linalg.eigvalsh(L)[0]
     start = np.zeros_like(pf)
-    ends = [gradient_flow(L, La, pa, start, [60 / (k * lam)], k_c=k)[-1] for k in (1.0, 10.0, 100.0)]
+    ends = [exact_flow(L, La, pa, start, [60 / (k * lam)], k_c=k)[-1] for k in (1.0, 10.0, 100.0)]
     errs = [np.linalg.norm(e - pf) for e in ends]
     assert errs[0] > 0
     np.testing.assert_allclose(errs, errs[0], rtol=1e-8)
     # and at equal times the larger gain is never farther from the limit
     star = -np.linalg.solve(L, La @ pa)
     ts = np.linspace(0, 5 / lam, 7)
-    d1 = np.linalg.norm(gradient_flow(L, La, pa, start, ts, 1.0) - star, axis=1)
-    d10 = np.linalg.norm(gradient_flow(L, La, pa, start, ts, 10.0) - star, axis=1)
+    d1 = np.linalg.norm(exact_flow(L, La, pa, start, ts, 1.0) - star, axis=1)
+    d10 = np.linalg.norm(exact_flow(L, La, pa, start, ts, 10.0) - star, axis=1)
     assert (d10 <= d1 + 1e-9).all()

@@ -60,7 +60,7 @@ What the papers print, and whether it holds (checked in
   distance is (C0) above.  The Remark's closing sentence, that a larger
   gain ``k_c`` in (34) may enlarge the error under noise, is wrong for the
   limit: ``-(k_c L_hat_ff)^{-1} k_c L_hat_fa p_a`` does not depend on
-  ``k_c`` (:func:`gradient_flow`); ``k_c`` only scales time.
+  ``k_c`` (:func:`exact_flow`); ``k_c`` only scales time.
 
 Everything here is dense (eigenvalues and spectral norms of ``M_ff``): it
 is meant for checking the papers on networks of up to a few hundred nodes.
@@ -77,13 +77,14 @@ import scipy.linalg as sla
 from ..constraints.base import ConstraintBatch
 from ..data_types import ArrayLike, Seed
 from ..exceptions import InputError
+from ..linalg.tolerances import DENSE_EIG_LIMIT
 from ..measurements import Measurements, MeasurementTable, simulate
 from ..network import Network
 from ..system import AnchoredSystem, ConstraintSystem
 
 __all__ = ["FermatWeberResult", "fermat_weber", "fermat_weber_cvxpy", "PerturbationTerms", "perturbation_terms",
            "lemma3_condition", "remark3_condition", "remark3_boundary_counterexample", "perturb_constraints",
-           "gradient_flow", "paper_measurements", "soft_mode_perturbation"]
+           "exact_flow", "paper_measurements", "soft_mode_perturbation"]
 
 
 # ---------------------------------------------------------------- Fermat-Weber
@@ -475,8 +476,17 @@ class PerturbationTerms:
 
 
 def _dense_partition(anchored: AnchoredSystem) -> tuple[np.ndarray, np.ndarray]:
+    """``M_ff``, ``M_fa`` dense: the printed bounds need exact spectral norms (paper-sized systems only)."""
     part = anchored.partition
+    _small(part.M_ff.shape[0], "perturbation_terms")
     return part.M_ff.toarray(), part.M_fa.toarray()
+
+
+def _small(unknowns: int, where: str) -> None:
+    """Refuse an n-sized dense eigenproblem above :data:`~optloc.linalg.tolerances.DENSE_EIG_LIMIT` unknowns."""
+    if unknowns > DENSE_EIG_LIMIT:
+        raise InputError(f"{where}: the papers' bounds are evaluated densely (exact spectral norms); "
+                         f"{unknowns} free unknowns exceed the limit {DENSE_EIG_LIMIT}")
 
 
 def perturbation_terms(exact: AnchoredSystem, noisy: AnchoredSystem, positions: ArrayLike) -> PerturbationTerms:
@@ -711,7 +721,8 @@ def soft_mode_perturbation(exact: AnchoredSystem, positions: ArrayLike, size: fl
     if not exact.system.is_scalar:
         raise InputError("soft_mode_perturbation: expected a scalar system (constraints w_j I_3)")
     pos = np.asarray(positions, dtype=float)
-    _, vec = np.linalg.eigh(exact.partition.M_ff.toarray())
+    _small(exact.partition.M_ff.shape[0], "soft_mode_perturbation")
+    _, vec = np.linalg.eigh(exact.partition.M_ff.toarray())  # at most DENSE_EIG_LIMIT square
     v = np.zeros((exact.n, 3))
     v[exact.free] = vec[:, 0].reshape(-1, 3)
     out = []
@@ -724,7 +735,7 @@ def soft_mode_perturbation(exact: AnchoredSystem, positions: ArrayLike, size: fl
     return ConstraintSystem(out, exact.n, labels=exact.labels, dedupe=False)
 
 
-def gradient_flow(L_ff: ArrayLike, L_fa: ArrayLike, p_a: ArrayLike, start: ArrayLike, times: ArrayLike,
+def exact_flow(L_ff: ArrayLike, L_fa: ArrayLike, p_a: ArrayLike, start: ArrayLike, times: ArrayLike,
                   k_c: float = 1.0) -> np.ndarray:
     """Exact solution of chen2022 (34)/(35): ``d p_f/dt = -k_c (L_ff p_f + L_fa p_a)``.
 
@@ -749,7 +760,7 @@ def gradient_flow(L_ff: ArrayLike, L_fa: ArrayLike, p_a: ArrayLike, start: Array
     Examples
     --------
     >>> L, La = np.array([[2.0]]), np.array([[-2.0]])
-    >>> gradient_flow(L, La, [1.0], [0.0], [0.0, 50.0], k_c=3.0).round(9).tolist()
+    >>> exact_flow(L, La, [1.0], [0.0], [0.0, 50.0], k_c=3.0).round(9).tolist()
     [[0.0], [1.0]]
     """
     a = np.asarray(L_ff, float)
