@@ -26,6 +26,7 @@ from .solvers.result import NOT_CONVERGED
 
 if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--help``
     from .io import Problem
+    from .pipeline import Assembly
     from .solvers.result import Solution
     from .system import AnchoredSystem, ConstraintSystem
 
@@ -108,8 +109,10 @@ def builder_options(args) -> dict:
     return {"displacement": {"mode": args.mode, **common}, "tetrahedral": dict(common), "gravity": dict(common)}
 
 
-def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
-    """Build the system and run ``args.method``; the solution and the system.
+def run_method(args, problem: Problem, *, assembly: Assembly | None = None) -> tuple[Solution, ConstraintSystem]:
+    """Build the system (unless ``assembly`` is the one already built) and run ``args.method``.
+
+    Returns the solution and the system.
 
     Raises what the method raises (``NotLocalizableError``,
     ``ConvergenceError``, ``SolverError``, ``InputError``).  Neighbour-only
@@ -121,7 +124,7 @@ def run_method(args, problem: Problem) -> tuple[Solution, ConstraintSystem]:
     from .solvers.closed_form import solve_closed_form
 
     method = get_method(args.method)
-    asm = build_system(problem, **builder_options(args))
+    asm = build_system(problem, **builder_options(args)) if assembly is None else assembly
     anchored = asm.anchored
     verdict = None
     if method.neighbour_only:  # the verdict: raises NotLocalizableError naming the nodes

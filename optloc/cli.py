@@ -120,20 +120,11 @@ def _check(args) -> int:
     return 0 if report.localizable else 1
 
 
-def _noisy(problem) -> bool:
-    """Do the problem's measurements (given, or to be simulated) carry noise?"""
-    from .localizability import is_exact
-
-    if problem.measurements is not None:
-        return not is_exact(problem.measurements)
-    return any(float(v) > 0 for v in (problem.noise or {}).values())
-
-
 def _noisy_verdict(args, problem):
     """Noisy data: the assembly and its placement verdict (the verdict noise cannot flip), else None."""
-    from .pipeline import build_system, placement_check
+    from .pipeline import build_system, placement_check, problem_is_exact
 
-    if not _noisy(problem):
+    if problem_is_exact(problem):
         return None
     asm = build_system(problem, **builder_options(args))
     return asm, placement_check(asm)
@@ -160,24 +151,21 @@ def _solve(args) -> int:
         if not is_root(args.engine):  # MPI ranks other than 0 print nothing
             quiet.enter_context(contextlib.redirect_stdout(io.StringIO()))
             quiet.enter_context(contextlib.redirect_stderr(io.StringIO()))
-        return _run(args, problem)
+        return _run(args, problem, None if noisy is None else noisy[0])
 
 
 def _refining(args, problem) -> bool:
     """Refine? ``--refine`` / ``--no-refine``, else when the measurements carry noise (closed form only)."""
+    from .pipeline import problem_is_exact, simulates
+
+    has_records = problem.measurements is not None or simulates(problem)
     if args.refine is None:
-        return args.method == "closed_form" and (problem.measurements is not None or _simulated(problem)) \
-            and _noisy(problem)
+        return args.method == "closed_form" and has_records and not problem_is_exact(problem)
     if args.refine and args.method != "closed_form":
         raise InputError(f"--refine: applies to --method closed_form, not {args.method!r}")
-    if args.refine and problem.measurements is None and not _simulated(problem):
+    if args.refine and not has_records:
         raise InputError("--refine: the problem has no measurements to refine on (constraints only)")
     return bool(args.refine)
-
-
-def _simulated(problem) -> bool:
-    net = problem.network
-    return any(s is not None for s in net.sensors) or bool(net.knows_z.any()) or bool(net.knows_gravity.any())
 
 
 def _solve_refined(args, problem) -> int:
@@ -196,11 +184,7 @@ def _solve_refined(args, problem) -> int:
     if asm.exact:
         start = localize_partial(asm.anchored)
     else:
-        verdict = placement_check(asm)
-        unloc = np.zeros(net.n, bool)
-        index = {lab: i for i, lab in enumerate(net.labels)}
-        unloc[[index[lab] for lab in verdict.unlocalizable_nodes]] = True
-        start = solve_masked(asm.anchored, unloc)
+        start = solve_masked(asm.anchored, placement_check(asm).unlocalizable_mask(net.n))
     try:
         with np.errstate(invalid="ignore", divide="ignore"):  # NaN starts of unlocated nodes are expected
             sol = refine(asm.measurements, start.positions)
@@ -229,20 +213,16 @@ def _solve_masked(args, problem, asm, verdict) -> int:
     """``--partial`` on noisy data: the least-squares estimates of the nodes the verdict locates (exit 1)."""
     from .solvers.partial import solve_masked
 
-    net = problem.network
-    unloc = np.zeros(net.n, bool)
-    index = {lab: i for i, lab in enumerate(net.labels)}
-    unloc[[index[lab] for lab in verdict.unlocalizable_nodes]] = True
-    sol = solve_masked(asm.anchored, unloc)
+    sol = solve_masked(asm.anchored, verdict.unlocalizable_mask(problem.network.n))
     _report(args, problem, asm.system, sol, {"rank": int(verdict.rank), "expected_rank": int(verdict.expected_rank),
                                               "basis": "random placements"},
             "not localizable by these constraints (at random placements)")
     return 1
 
 
-def _run(args, problem) -> int:
+def _run(args, problem, assembly=None) -> int:
     try:
-        sol, system = run_method(args, problem)
+        sol, system = run_method(args, problem, assembly=assembly)
     except NotLocalizableError as exc:
         return _fail(args, args.method, 1, for_command_line(str(exc)), nodes=exc.nodes)
     except SolverError as exc:  # ConvergenceError (divergence) included

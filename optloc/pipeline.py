@@ -56,7 +56,8 @@ from .solvers.closed_form import solve_closed_form
 from .solvers.result import Solution
 from .system import AnchoredSystem, ConstraintSystem
 
-__all__ = ["build_system", "localize", "check_problem", "placement_check", "Assembly", "Localization", "BUILDER_KINDS"]
+__all__ = ["build_system", "localize", "check_problem", "placement_check", "simulates", "problem_is_exact",
+           "Assembly", "Localization", "BUILDER_KINDS"]
 
 #: ``sqrt(||M_ff||_1 / lambda_min)`` above which :func:`check_problem` warns that a localizable noisy
 #: system amplifies the errors of its rows (by about that factor, in the worst direction).
@@ -213,13 +214,46 @@ def build_system(problem: Problem, *, kinds: Sequence[str] | None = None, displa
             (("displacement", displacement), ("tetrahedral", tetrahedral), ("gravity", gravity))}
     net = problem.network
     meas = problem.measurements
-    if meas is None and (any(s is not None for s in net.sensors) or net.knows_z.any() or net.knows_gravity.any()):
+    if meas is None and simulates(problem):
         meas = simulate(net, problem.noise, seed=problem.seed)
     user = tuple(problem.constraints)
     results, batches, disp = _assemble(net, meas, user, kinds, opts)
     n_records = meas.n_records if meas is not None else None
     return Assembly(net, meas, disp, ConstraintSystem(batches, net.n, labels=net.labels, n_records=n_records),
                     user_constraints=user, kinds=kinds, options=opts, results=results)
+
+
+def simulates(problem: Problem) -> bool:
+    """Will :func:`build_system` simulate measurements (none given, but sensors, Z or gravity knowledge)?
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> simulates(Problem(random_network(10, seed=0))), simulates(load_problem(
+    ...     Path(__file__).parent.parent / "problems" / "fang2020_fig4.json"))
+    (True, False)
+    """
+    net = problem.network
+    return problem.measurements is None and (any(s is not None for s in net.sensors) or bool(net.knows_z.any())
+                                             or bool(net.knows_gravity.any()))
+
+
+def problem_is_exact(problem: Problem) -> bool:
+    """Are the problem's measurements, given or to be simulated, exact (:func:`~optloc.localizability.is_exact`)?
+
+    Decided without building anything: simulated records carry the file's
+    per-kind ``noise`` as their sigma.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> net = random_network(10, seed=0)
+    >>> problem_is_exact(Problem(net)), problem_is_exact(Problem(net, noise={"angle": 0.01}))
+    (True, False)
+    """
+    if problem.measurements is not None:
+        return is_exact(problem.measurements)
+    return not (simulates(problem) and any(float(v) > 0 for v in (problem.noise or {}).values()))
 
 
 def _assemble(net: Network, meas: Measurements | None, user: tuple, kinds: tuple, opts: dict):

@@ -107,6 +107,12 @@ class PlacementVerdict:
         """Every free node localizable in every draw."""
         return bool(self.localizable.all()) and self.complete
 
+    def unlocalizable_mask(self, n: int) -> np.ndarray:
+        """Boolean mask of length ``n`` of the free nodes unlocalizable in some draw."""
+        mask = np.zeros(n, bool)
+        mask[self.free[~self.localizable]] = True
+        return mask
+
     @property
     def draws(self) -> int:
         """Number of placements."""
