@@ -142,6 +142,8 @@ MULTISTART = (0.1, 0.5, 1.0, 1.0)
 WAVE_SUPPORT = 4
 #: Iterations of each initialization wave (its nodes alone, the rest fixed).
 WAVE_ITERATIONS = 30
+#: Rounds of re-placing the nodes whose records mostly fail after the fit (:func:`_repair`).
+REPAIR_ROUNDS = 3
 _LENGTH_KINDS = ("relative_position", "distance")
 
 
@@ -634,6 +636,51 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
     return p, best_q
 
 
+def _misplaced(meas: Measurements, z: np.ndarray, c2: np.ndarray, n: int) -> np.ndarray:
+    """Nodes at least half of whose records (and two or more) exceed the robust threshold."""
+    bad, total, r0 = np.zeros(n), np.zeros(n), 0
+    for t in meas.tables.values():
+        nodes = _involved(t)
+        fail = (z[r0 : r0 + len(t)] > c2[r0 : r0 + len(t)]).astype(float)
+        bad += np.bincount(nodes.ravel(), np.repeat(fail, nodes.shape[1]), minlength=n)
+        total += np.bincount(nodes.ravel(), minlength=n)
+        r0 += len(t)
+    return (bad >= 2) & (bad >= 0.5 * total)
+
+
+def _repair(fit: _Fit, sub: Measurements, p: np.ndarray, q: np.ndarray, run: dict, use: np.ndarray,
+            pos_nodes: np.ndarray, frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str,
+            f_scale: float, length: float, max_iterations: int, tolerance: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict, list]:
+    """Re-place the nodes whose records mostly fail (:func:`_misplaced`) from their neighbours and refit.
+
+    A node started on the wrong side of its neighbours (a range node's mirror
+    position, a placement from too few located neighbours) sits in a local
+    minimum that the joint fit does not leave; with its neighbours now
+    located, a fresh placement (:func:`_wave`) usually finds the right one.
+    A round is kept only if the refit lowers the cost.
+    """
+    repaired: list = []
+    movable = np.zeros(p.shape[0], bool)
+    movable[pos_nodes] = True
+    for _ in range(REPAIR_ROUNDS):
+        bad = _misplaced(sub, fit.z(_model(sub, p, q)), fit.c2, p.shape[0]) & movable
+        if not bad.any():
+            break
+        wave = np.flatnonzero(bad)
+        start = p.copy()
+        start[wave] = np.nan
+        cp, cq = _wave(sub, start, q, use & ~bad, wave, frame_nodes, own_frames, sigma, loss, f_scale, length,
+                       tolerance, rng)
+        cp, cq, again = _lm(fit, cp, cq, pos_nodes, frame_nodes, length, max_iterations, tolerance)
+        if not again["cost"] < run["cost"]:
+            break
+        again = {**again, "iterations": run["iterations"] + again["iterations"], "initial_cost": run["initial_cost"]}
+        p, q, run = cp, cq, again
+        repaired += wave.tolist()
+    return p, q, run, sorted(set(repaired))
+
+
 # ------------------------------------------------------------------ report
 def _labels_of(net, nodes) -> list:
     return [net.labels[int(i)] for i in np.asarray(nodes).reshape(-1)]
@@ -823,6 +870,10 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         pfull, q, run = _scipy(fit, pfull, q, pos_nodes, frame_nodes, length, int(max_iterations), tolerance,
                                f_scale)
     timings["fit"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    pfull, q, run, repaired = _repair(fit, sub, pfull, q, run, use, pos_nodes, frame_nodes, frames is None,
+                                      sigma_fill, loss, f_scale, length, max_iterations, tolerance, rng)
+    timings["repair"] = time.perf_counter() - t1
 
     # residuals, chi-square, outliers
     z = fit.z(_model(sub, pfull, q))
@@ -873,7 +924,7 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
             "cost": run["cost"], "converged": run["converged"], "lambda": run["lambda"],
             "sigma_defaults": sigma_fill, "record_ids": ids, "normalized_residuals": norm_res, "p_values": pv,
             "chi2": chi2, "outliers": outliers, "std": std, "covariance": cov, "rmse_bound": rmse_bound,
-            "initialized": _labels_of(net, initialized), "waves": waves,
+            "initialized": _labels_of(net, initialized), "waves": waves, "repaired": _labels_of(net, repaired),
             "undetermined": _labels_of(net, np.flatnonzero(undetermined & ~net.anchors)), "frames": q,
             "timings": timings}
     return Solution(positions=positions, free=free, labels=list(net.labels), method="refine", status=status,

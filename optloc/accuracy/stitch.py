@@ -1,0 +1,568 @@
+"""A start for range networks: local patch embeddings stitched by synchronization.
+
+The displacement constraints of a distance network come from cliques
+(Case 2.2): each ties a node only to mutually adjacent neighbours, so on a
+random geometric graph the system is soft (``kappa(K_ff)`` 8.4e6 where the
+relative-position system of the same graph has 1.25e3,
+``benchmarks/RESULTS.md``) and the linear estimate of a noisy network can be
+tens of units off, too far for the maximum-likelihood refinement to recover.
+This module builds the start the refinement needs from the distances
+themselves, after Cucuringu, Lipman and Singer, "Sensor network
+localization by eigenvector synchronization over the Euclidean group", ACM
+Trans. Sensor Networks 8(3), 2012 (ASAP):
+
+1. **Patches.**  For every node ``i`` the patch is ``i`` and its neighbours,
+   embedded from the distances among them alone: a well-shaped tetrahedron of
+   mutually measured nodes by classical scaling, then every member with
+   distances to at least four placed members by multilateration (a
+   trilateration order, so the embedding is unique up to a rigid motion and
+   a reflection; members that cannot be reached this way are dropped), then
+   a weighted least-squares fit of all its distances.  A patch whose fit
+   fails the chi-square test of its sigmas is dropped.
+2. **Synchronization.**  Two patches that share at least
+   :data:`SHARED_MIN` non-coplanar members give their relative orthogonal
+   transform (Procrustes, reflections allowed).  The patches' transforms are
+   the three lowest eigenvectors of the connection Laplacian of these
+   measurements (one per connected component of the overlap graph),
+   rounded to O(3).  Each component is put in the anchors' frame by its
+   anchors (at least four, not coplanar; components without them are left
+   out).
+3. **Positions.**  Linear least squares ``p_j - c_k = O_k x_kj`` over all
+   patches (the patch translations ``c_k`` eliminated), anchors fixed,
+   alternated :data:`STITCH_ITERATIONS` times with the Procrustes update of
+   every ``O_k`` from the positions.
+
+Noise-free and with every node in a patch, the result is exact.  Nodes in no
+kept patch are NaN: :func:`~optloc.accuracy.refine.refine` initializes them
+from their neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import ArpackNoConvergence, eigsh, lsqr
+
+from ..exceptions import InputError
+from ..linalg.factor import splu_spd
+from ..measurements import Measurements
+
+__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "SHARED_MIN",
+           "STITCH_ITERATIONS", "PATCH_CHI2_SIGMAS"]
+
+#: Shared members two patches need for their relative transform.
+SHARED_MIN = 4
+#: Positions / Procrustes alternations after the synchronization.
+STITCH_ITERATIONS = 3
+#: A patch is dropped when its chi-square exceeds its dof by this many standard deviations.
+PATCH_CHI2_SIGMAS = 4.0
+#: Smallest/largest spread of a point set (singular values of the centred coordinates) below which it is
+#: treated as flat: a seed tetrahedron, a multilateration, or the members two patches share.
+FLATNESS = 0.05
+#: Patches of fewer members carry no more information than their edges.
+PATCH_MIN = 5
+#: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
+DENSE_SYNC_LIMIT = 900
+
+
+@dataclass
+class Patches:
+    """Local embeddings: patch ``k`` is centred ``coords[ptr[k]:ptr[k+1]]`` of ``nodes[ptr[k]:ptr[k+1]]``."""
+
+    center: np.ndarray
+    ptr: np.ndarray
+    nodes: np.ndarray
+    coords: np.ndarray
+    #: The coordinates share one unknown scale (ratio records without distances): the anchors give it.
+    scale_free: bool = False
+
+    def __len__(self) -> int:
+        return int(self.center.size)
+
+    def members(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Nodes and centred coordinates of patch ``k``."""
+        s = slice(self.ptr[k], self.ptr[k + 1])
+        return self.nodes[s], self.coords[s]
+
+
+def _record_sigmas(t, default: float | None) -> np.ndarray:
+    s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
+    fill = default if default is not None else (np.nanmedian(s) if np.isfinite(s).any() else 0.01)
+    return np.where(np.isfinite(s), s, fill)
+
+
+def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matrix, sp.csr_matrix, bool]:
+    """Per measured pair, its distance and sigma; ``True`` when the distances share an unknown scale.
+
+    Distances alone: the inverse-variance mean of the pair's records.  With
+    ratio records (``d_ij / d_ik``): weighted least squares on the log
+    distances ``u_e`` of the edges, ``u_ij - u_ik = log(ratio)`` for every
+    ratio and ``u_ij = log(d)`` for every distance (weights the inverse
+    relative sigmas); without a distance the common scale stays free (the
+    minimum-norm solution) and comes from the anchors.  Sigmas of these
+    derived distances are first order and ignore their correlations.
+    """
+    n = meas.network.n
+    d_t, r_t = meas.tables.get("distance"), meas.tables.get("ratio")
+    has_d = d_t is not None and len(d_t) > 0
+    has_r = r_t is not None and len(r_t) > 0
+    if not (has_d or has_r):
+        raise InputError("stitched_start: the measurements have no distance or ratio records")
+    if not has_r:
+        s = np.maximum(_record_sigmas(d_t, sigma), 1e-12 * max(float(np.max(d_t.value)), 1.0))
+        w = 1.0 / s**2
+        i, j = np.concatenate([d_t.at, d_t.to]), np.concatenate([d_t.to, d_t.at])
+        wsum = sp.csr_matrix((np.concatenate([w, w]), (i, j)), shape=(n, n))
+        vsum = sp.csr_matrix((np.concatenate([w * d_t.value, w * d_t.value]), (i, j)), shape=(n, n))
+        dist, sig = vsum.copy(), wsum.copy()
+        dist.data = vsum.data / wsum.data
+        sig.data = 1.0 / np.sqrt(wsum.data)
+        return dist, sig, False
+    ends = [np.column_stack([r_t.at, r_t.to[:, 0]]), np.column_stack([r_t.at, r_t.to[:, 1]])]
+    if has_d:
+        ends.append(np.column_stack([d_t.at, d_t.to]))
+    pairs = np.sort(np.concatenate(ends), axis=1)
+    edge, inv = np.unique(pairs[:, 0] * n + pairs[:, 1], return_inverse=True)
+    m_r = len(r_t)
+    e1, e2 = inv[:m_r], inv[m_r : 2 * m_r]
+    wr = 1.0 / np.maximum(_record_sigmas(r_t, None), 1e-12)
+    rows = [np.repeat(np.arange(m_r), 2)]
+    cols = [np.column_stack([e1, e2]).ravel()]
+    vals = [(wr[:, None] * np.array([1.0, -1.0])).ravel()]
+    rhs = [wr * np.log(np.maximum(r_t.value, 1e-300))]
+    if has_d:
+        ed = inv[2 * m_r :]
+        wd = np.maximum(d_t.value, 1e-300) / np.maximum(_record_sigmas(d_t, sigma), 1e-12)
+        rows.append(m_r + np.arange(ed.size))
+        cols.append(ed)
+        vals.append(wd)
+        rhs.append(wd * np.log(np.maximum(d_t.value, 1e-300)))
+    a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(sum(r.size for r in rhs), edge.size))
+    u = lsqr(a, np.concatenate(rhs), atol=1e-12, btol=1e-12, iter_lim=20 * edge.size)[0]
+    su = 1.0 / np.sqrt(np.maximum(np.asarray(a.multiply(a).sum(axis=0)).ravel(), 1e-300))
+    i, j = edge // n, edge % n
+    d = np.exp(u)
+    dist = sp.csr_matrix((np.concatenate([d, d]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
+    sig = sp.csr_matrix((np.concatenate([d * su] * 2), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                        shape=(n, n))
+    return dist, sig, not has_d
+
+
+def _flat(x: np.ndarray) -> bool:
+    sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
+    return sv.size < 3 or sv[2] <= FLATNESS * sv[0]
+
+
+def _seed(sub: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The fattest tetrahedron of the centre and three mutually measured neighbours, embedded by scaling."""
+    s = sub.shape[0]
+    a, b, c = np.triu_indices(s, 1)[0], np.triu_indices(s, 1)[1], None
+    pairs = np.column_stack([a, b])
+    pairs = pairs[(pairs[:, 0] > 0) & known[pairs[:, 0], pairs[:, 1]]]
+    if not pairs.size:
+        return None
+    c = np.arange(1, s)
+    tri = np.array([(p, q, r) for p, q in pairs.tolist() for r in c[c > q].tolist() if known[p, r] and known[q, r]])
+    if not tri.size:
+        return None
+    idx = np.column_stack([np.zeros(len(tri), np.int64), tri])  # (T, 4)
+    d2 = sub[idx[:, :, None], idx[:, None, :]] ** 2
+    cen = np.eye(4) - 0.25
+    gram = -0.5 * cen @ d2 @ cen
+    ev = np.linalg.eigvalsh(gram)  # ascending; ev[:, 0] ~ 0
+    fat = ev[:, 1] / np.maximum(ev[:, 3], 1e-300)
+    best = int(np.argmax(fat))
+    if fat[best] < FLATNESS**2:
+        return None
+    w, v = np.linalg.eigh(gram[best])
+    return idx[best], v[:, 1:] * np.sqrt(np.maximum(w[1:], 0.0))
+
+
+def _embed(sub: np.ndarray, sig: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int] | None:
+    """Trilateration-order embedding of one patch and its weighted fit (module docstring, step 1)."""
+    seed = _seed(sub, known)
+    if seed is None:
+        return None
+    idx, x0 = seed
+    s = sub.shape[0]
+    x = np.full((s, 3), np.nan)
+    x[idx] = x0
+    placed = np.zeros(s, bool)
+    placed[idx] = True
+    grown = True
+    while grown:
+        grown = False
+        for j in np.flatnonzero(~placed).tolist():
+            ks = np.flatnonzero(placed & known[j])
+            if ks.size < 4 or _flat(x[ks]):
+                continue
+            pk, dk = x[ks], sub[j, ks]
+            a = 2.0 * (pk[1:] - pk[0])
+            rhs = (pk[1:] ** 2).sum(1) - (pk[0] ** 2).sum() - dk[1:] ** 2 + dk[0] ** 2
+            x[j] = np.linalg.lstsq(a, rhs, rcond=None)[0]
+            placed[j] = True
+            grown = True
+    keep = np.flatnonzero(placed)
+    if keep.size < PATCH_MIN:
+        return None
+    kn = known[np.ix_(keep, keep)]
+    ii, jj = np.nonzero(np.triu(kn, 1))
+    d = sub[keep][:, keep][ii, jj]
+    w = 1.0 / sig[keep][:, keep][ii, jj]
+
+    def fun(v):
+        y = v.reshape(-1, 3)
+        return w * (np.linalg.norm(y[ii] - y[jj], axis=1) - d)
+
+    def jac(v):
+        y = v.reshape(-1, 3)
+        u = y[ii] - y[jj]
+        u = w[:, None] * u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+        rows = np.repeat(np.arange(ii.size), 6)
+        cols = np.concatenate([3 * ii[:, None] + np.arange(3), 3 * jj[:, None] + np.arange(3)], axis=1).ravel()
+        return sp.csr_matrix((np.concatenate([u, -u], axis=1).ravel(), (rows, cols)), shape=(ii.size, v.size))
+
+    fit = least_squares(fun, x[keep].ravel(), jac=jac, method="trf", x_scale="jac")
+    y = fit.x.reshape(-1, 3)
+    chi2 = float(np.sum(fit.fun**2))
+    dof = int(ii.size - (3 * keep.size - 6))
+    return keep, y - y.mean(axis=0), chi2, dof
+
+
+def range_patches(measurements: Measurements, *, sigma: float | None = None) -> Patches:
+    """Embed every node's neighbourhood from the ranges among its members (module docstring, step 1).
+
+    Parameters
+    ----------
+    measurements : Measurements
+        Must hold distance or ratio records; other kinds are ignored.  With
+        ratios the ranges come from their log-distance least squares
+        (:func:`_range_matrix`), at one unknown scale when no distance is given.
+    sigma : float, optional
+        Sigma of distance records without one (default: the median of those
+        that have one, else 0.01).
+
+    Returns
+    -------
+    Patches
+        One patch per node whose neighbourhood embeds and passes the chi-square test.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(30, degree=12, sensors="distance", seed=0, localizable=False)
+    >>> len(range_patches(simulate(net, seed=0))) > 0
+    True
+    """
+    return _patches(*_range_matrix(measurements, sigma))
+
+
+def _patches(dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool) -> Patches:
+    n = dist.shape[0]
+    center, ptr, nodes, coords = [], [0], [], []
+    for i in range(n):
+        nb = dist.indices[dist.indptr[i] : dist.indptr[i + 1]]
+        if nb.size < PATCH_MIN - 1:
+            continue
+        members = np.concatenate([[i], nb])
+        sub = dist[members][:, members].toarray()
+        sg = sig[members][:, members].toarray()
+        out = _embed(sub, np.where(sub > 0, sg, 1.0), sub > 0)
+        if out is None:
+            continue
+        keep, y, chi2, dof = out
+        if dof > 0 and chi2 > dof + PATCH_CHI2_SIGMAS * np.sqrt(2.0 * dof):
+            continue
+        center.append(i)
+        nodes.append(members[keep])
+        coords.append(y)
+        ptr.append(ptr[-1] + keep.size)
+    if not center:
+        return Patches(np.empty(0, np.int64), np.zeros(1, np.int64), np.empty(0, np.int64), np.empty((0, 3)),
+                       scale_free)
+    return Patches(np.array(center), np.array(ptr, np.int64), np.concatenate(nodes), np.concatenate(coords),
+                   scale_free)
+
+
+def _relative_transforms(patches: Patches) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs ``(k, l)`` of patches with enough shared members, ``O_kl`` (``x_l ~ O_kl x_k``) and weights."""
+    m = len(patches)
+    entry_patch = np.repeat(np.arange(m), np.diff(patches.ptr))
+    order = np.argsort(patches.nodes, kind="stable")
+    node_sorted = patches.nodes[order]
+    starts = np.flatnonzero(np.r_[True, node_sorted[1:] != node_sorted[:-1]])
+    sizes = np.diff(np.r_[starts, node_sorted.size])
+    ea, eb = [], []
+    for c in np.unique(sizes[sizes >= 2]).tolist():
+        g = starts[sizes == c]
+        u, v = np.triu_indices(c, 1)
+        ea.append((g[:, None] + u).ravel())
+        eb.append((g[:, None] + v).ravel())
+    if not ea:
+        return (np.empty(0, np.int64),) * 2 + (np.empty((0, 3, 3)), np.empty(0))
+    ea = order[np.concatenate(ea)]
+    eb = order[np.concatenate(eb)]
+    ka, kb = entry_patch[ea], entry_patch[eb]
+    swap = ka > kb
+    ka, kb = np.where(swap, kb, ka), np.where(swap, ka, kb)
+    ea, eb = np.where(swap, eb, ea), np.where(swap, ea, eb)
+    key = ka * m + kb
+    pair, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    xa, xb = patches.coords[ea], patches.coords[eb]
+    npair = pair.size
+
+    def seg(v):
+        return np.stack([np.bincount(inv, v[:, c], minlength=npair) for c in range(v.shape[1])], axis=1)
+
+    ma = seg(xa) / cnt[:, None]
+    mb = seg(xb) / cnt[:, None]
+    cross = seg((xb[:, :, None] * xa[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
+    cross -= cnt[:, None, None] * mb[:, :, None] * ma[:, None, :]
+    scat = seg((xa[:, :, None] * xa[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
+    scat -= cnt[:, None, None] * ma[:, :, None] * ma[:, None, :]
+    ev = np.linalg.eigvalsh(scat)
+    ok = (cnt >= SHARED_MIN) & (ev[:, 0] > FLATNESS**2 * np.maximum(ev[:, 2], 1e-300))
+    u, _, vt = np.linalg.svd(cross[ok])
+    return pair[ok] // m, pair[ok] % m, u @ vt, cnt[ok].astype(float)
+
+
+def _synchronize(n_patch: int, k: np.ndarray, l: np.ndarray, o_kl: np.ndarray, w: np.ndarray,
+                 comp: np.ndarray) -> np.ndarray:
+    """O(3) transforms of the patches of one component from the connection Laplacian's lowest eigenvectors."""
+    ks = np.flatnonzero(comp)
+    loc = np.full(n_patch, -1)
+    loc[ks] = np.arange(ks.size)
+    sel = comp[k] & comp[l]
+    a, b, o, ww = loc[k[sel]], loc[l[sel]], o_kl[sel], w[sel]
+    deg = np.bincount(a, ww, minlength=ks.size) + np.bincount(b, ww, minlength=ks.size)
+    r3 = np.arange(3)
+    # block (l, k) = w O_kl and (k, l) = w O_kl^T of H; L = D - H
+    rows = np.concatenate([(3 * b[:, None, None] + r3[:, None] + 0 * r3).reshape(-1),
+                           (3 * a[:, None, None] + r3[:, None] + 0 * r3).reshape(-1)])
+    cols = np.concatenate([(3 * a[:, None, None] + 0 * r3[:, None] + r3).reshape(-1),
+                           (3 * b[:, None, None] + 0 * r3[:, None] + r3).reshape(-1)])
+    vals = np.concatenate([(ww[:, None, None] * o).reshape(-1), (ww[:, None, None] * o.transpose(0, 2, 1)).reshape(-1)])
+    d3 = np.repeat(deg, 3)
+    lap = sp.diags(d3) - sp.csr_matrix((vals, (rows, cols)), shape=(3 * ks.size,) * 2)
+    if 3 * ks.size <= DENSE_SYNC_LIMIT:
+        _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
+    else:
+        try:
+            _, vec = eigsh(lap.tocsc(), k=3, M=sp.diags(d3).tocsc(), sigma=-1e-6 * d3.mean(), which="LM")
+        except ArpackNoConvergence:
+            _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
+    u, _, vt = np.linalg.svd(vec.reshape(ks.size, 3, 3))
+    out = np.full((n_patch, 3, 3), np.nan)
+    out[ks] = (u @ vt).transpose(0, 2, 1)
+    return out
+
+
+def _identity(n_patch: int, comp: np.ndarray) -> np.ndarray:
+    out = np.full((n_patch, 3, 3), np.nan)
+    out[comp] = np.eye(3)
+    return out
+
+
+def _positions(patches: Patches, rot: np.ndarray, use: np.ndarray, n: int, fixed: np.ndarray,
+               fixed_pos: np.ndarray) -> np.ndarray:
+    """Least squares ``(I - 11^T/s) p[P_k] = X_k O_k^T`` over the patches in ``use``, ``fixed`` nodes given."""
+    sizes = np.diff(patches.ptr)
+    kk = np.flatnonzero(use)
+    rows, cols, vals, rhs, r0 = [], [], [], [], 0
+    for s in np.unique(sizes[kk]).tolist():
+        g = kk[sizes[kk] == s]
+        ent = patches.ptr[g][:, None] + np.arange(s)  # (b, s)
+        nodes = patches.nodes[ent]
+        cen = np.eye(s) - 1.0 / s
+        rr = r0 + np.arange(g.size * s).reshape(g.size, s)
+        rows.append(np.repeat(rr[:, :, None], s, axis=2).ravel())
+        cols.append(np.repeat(nodes[:, None, :], s, axis=1).ravel())
+        vals.append(np.broadcast_to(cen, (g.size, s, s)).ravel())
+        rhs.append(np.einsum("bsj,bij->bsi", patches.coords[ent], rot[g]).reshape(-1, 3))
+        r0 += g.size * s
+    a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
+    y = np.concatenate(rhs)
+    covered = np.zeros(n, bool)
+    covered[np.concatenate(cols)] = True
+    is_fixed = np.zeros(n, bool)
+    is_fixed[fixed] = True
+    unk = np.flatnonzero(covered & ~is_fixed)
+    fx = np.flatnonzero(is_fixed & covered)
+    pos = np.full((n, 3), np.nan)
+    full = np.zeros((n, 3))
+    full[fixed] = fixed_pos
+    pos[fx] = full[fx]
+    au = a[:, unk].tocsc()
+    normal = (au.T @ au).tocsc()
+    # a node that only one patch's centring ties is still determined; the diagonal shift guards roundoff only
+    normal = normal + sp.diags(np.full(unk.size, 1e-13 * normal.diagonal().max()))
+    pos[unk] = splu_spd(normal).solve(np.asarray(au.T @ (y - a[:, fx] @ full[fx])))
+    return pos
+
+
+def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` for centred point sets."""
+    u, _, vt = np.linalg.svd(b.T @ a)
+    return u @ vt
+
+
+def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positions: np.ndarray, *,
+                   iterations: int = STITCH_ITERATIONS) -> np.ndarray:
+    """Global positions from patches (module docstring, steps 2-3); NaN rows for nodes left out.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(60, n_anchors=8, degree=12, sensors="distance", seed=1, localizable=False)
+    >>> p = stitch_patches(range_patches(simulate(net)), net.n, net.anchor_indices,
+    ...                    net.positions[net.anchor_indices])
+    >>> ok = np.isfinite(p).all(axis=1)
+    >>> bool(np.allclose(p[ok], net.positions[ok], atol=1e-6))
+    True
+    """
+    m = len(patches)
+    pos = np.full((n, 3), np.nan)
+    if not m:
+        return pos
+    k, l, o_kl, w = _relative_transforms(patches)
+    graph = sp.csr_matrix((np.ones(k.size), (k, l)), shape=(m, m))
+    _, label = connected_components(graph, directed=False)
+    rot = np.full((m, 3, 3), np.nan)
+    use = np.zeros(m, bool)
+    # each component in its own frame, then aligned to what is known: the anchors, then the nodes
+    # of the components already aligned (largest first, until no component can be added)
+    local = []
+    for c in np.unique(label).tolist():
+        comp = label == c
+        r = _synchronize(m, k, l, o_kl, w, comp) if comp.sum() > 1 else _identity(m, comp)
+        first = patches.nodes[patches.ptr[np.flatnonzero(comp)[0]]]
+        local.append((comp, r, _positions(patches, r, comp, n, np.array([first]), np.zeros((1, 3)))))
+    local.sort(key=lambda t: -int(np.isfinite(t[2]).all(axis=1).sum()))
+    known = np.full((n, 3), np.nan)
+    known[anchors] = anchor_positions
+    scale = None if patches.scale_free else 1.0
+    grown = True
+    while grown:
+        grown = False
+        for idx in range(len(local)):
+            comp, r, p = local[idx]
+            if use[comp].any():
+                continue
+            ref = np.flatnonzero(np.isfinite(p).all(axis=1) & np.isfinite(known).all(axis=1))
+            if ref.size < 4 or _flat(known[ref]):
+                continue
+            a, b = p[ref] - p[ref].mean(axis=0), known[ref] - known[ref].mean(axis=0)
+            g = _procrustes(a, b)
+            if patches.scale_free and scale is None:  # one scale for all patches, from the first anchored fit
+                scale = float(np.sum(b * (a @ g.T)) / np.sum(a * a))
+                coords = patches.coords * scale
+                patches = replace(patches, coords=coords)
+                local = [(cm, rr, pp * scale) for cm, rr, pp in local]
+                p, a = local[idx][2], a * scale
+            rot[comp] = g @ r[comp]
+            use |= comp
+            q = (p - p[ref].mean(axis=0)) @ g.T + known[ref].mean(axis=0)
+            new = np.isfinite(q).all(axis=1) & ~np.isfinite(known).all(axis=1)
+            known[new] = q[new]
+            grown = True
+    if not use.any():
+        return pos
+    for it in range(iterations + 1):
+        pos = _positions(patches, rot, use, n, anchors, anchor_positions)
+        if it == iterations:
+            break
+        for kk in np.flatnonzero(use).tolist():
+            nodes, x = patches.members(kk)
+            q = pos[nodes] - pos[nodes].mean(axis=0)
+            rot[kk] = _procrustes(x, q)
+    return pos
+
+
+def stitched_start(measurements: Measurements, *, sigma: float | None = None,
+                   iterations: int = STITCH_ITERATIONS) -> np.ndarray:
+    """Positions of a range network from stitched patch embeddings (module docstring).
+
+    Parameters
+    ----------
+    measurements : Measurements
+        Records with distance records among them (only those are used).
+    sigma : float, optional
+        Sigma of distance records without one.
+    iterations : int
+        Position / Procrustes alternations.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 3)
+        Anchors at their positions; NaN rows for nodes in no stitched patch.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(60, n_anchors=8, degree=12, sensors="distance", seed=1, localizable=False)
+    >>> p = stitched_start(simulate(net, {"distance": 0.05}, seed=2))
+    >>> ok = np.isfinite(p).all(axis=1)
+    >>> bool(np.sqrt(np.mean(np.sum((p[ok] - net.positions[ok]) ** 2, axis=1))) < 1.0)
+    True
+    """
+    net = measurements.network
+    anchors = net.anchor_indices
+    dist, sig, scale_free = _range_matrix(measurements, sigma)
+    pos = stitch_patches(_patches(dist, sig, scale_free), net.n, anchors, net.positions[anchors],
+                         iterations=iterations)
+    pos[anchors] = net.positions[anchors]
+    if np.isfinite(pos).all(axis=1).sum() > anchors.size:
+        _extend(pos, dist, sig, scale_free)
+    return pos
+
+
+def _extend(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool) -> None:
+    """Place, in place, the nodes with ranges to four or more placed nodes (repeatedly), by multilateration.
+
+    A placement is kept when the node's ranges fit it within
+    :data:`PATCH_CHI2_SIGMAS` of their chi-square; nodes with fewer ranges
+    (a mirror ambiguity) are left to the refinement.
+    """
+    d = dist.tocoo()
+    if scale_free:  # the ranges' common scale, from the pairs already placed
+        ok = np.isfinite(pos[d.row]).all(axis=1) & np.isfinite(pos[d.col]).all(axis=1)
+        if not ok.any():
+            return
+        ratio = np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]
+        s = float(np.median(ratio))
+        dist, sig = dist * s, sig * s
+    grown = True
+    while grown:
+        grown = False
+        placed = np.isfinite(pos).all(axis=1)
+        for j in np.flatnonzero(~placed).tolist():
+            nb = dist.indices[dist.indptr[j] : dist.indptr[j + 1]]
+            dk, sk = dist.data[dist.indptr[j] : dist.indptr[j + 1]], sig.data[sig.indptr[j] : sig.indptr[j + 1]]
+            on = placed[nb]
+            if on.sum() < 4 or _flat(pos[nb[on]]):
+                continue
+            pk, dk, sk = pos[nb[on]], dk[on], sk[on]
+            a = 2.0 * (pk[1:] - pk[0])
+            rhs = (pk[1:] ** 2).sum(1) - (pk[0] ** 2).sum() - dk[1:] ** 2 + dk[0] ** 2
+            x = np.linalg.lstsq(a, rhs, rcond=None)[0]
+            for _ in range(10):  # Gauss-Newton on the ranges
+                e = x - pk
+                r = np.linalg.norm(e, axis=1)
+                jac = e / np.maximum(r, 1e-300)[:, None] / sk[:, None]
+                x = x - np.linalg.lstsq(jac, (r - dk) / sk, rcond=None)[0]
+            chi2 = float(np.sum(((np.linalg.norm(x - pk, axis=1) - dk) / sk) ** 2))
+            dof = dk.size - 3
+            if dof > 0 and chi2 > dof + PATCH_CHI2_SIGMAS * np.sqrt(2.0 * dof):
+                continue
+            pos[j] = x
+            placed[j] = True
+            grown = True
