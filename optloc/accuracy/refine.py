@@ -104,6 +104,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.stats as st
 from scipy.optimize import least_squares
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
 
 from .._utils.checks import as_float_array, as_seed_rng, choice, positive
@@ -144,6 +145,8 @@ WAVE_SUPPORT = 4
 WAVE_ITERATIONS = 30
 #: Rounds of re-placing the nodes whose records mostly fail after the fit (:func:`_repair`).
 REPAIR_ROUNDS = 3
+#: Offsets of the starts of each repair round (as :data:`MULTISTART`; more, since the nodes are few).
+REPAIR_STARTS = (0.1, 0.5, 1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 3.0, 3.0)
 _LENGTH_KINDS = ("relative_position", "distance")
 
 
@@ -604,14 +607,21 @@ def _node_cost(meas: Measurements, z: np.ndarray, n: int) -> np.ndarray:
 
 def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave: np.ndarray,
           frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str, f_scale: float, length: float,
-          tolerance: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Place ``wave`` from the nodes in ``cur`` and fit it alone, from several starts (:data:`MULTISTART`)."""
+          tolerance: float, rng: np.random.Generator, starts: tuple = MULTISTART,
+          groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Place ``wave`` from the nodes in ``cur`` and fit it alone, from several starts (:data:`MULTISTART`).
+
+    Each node keeps the start that fits its records best, or, with
+    ``groups`` (a label per node of ``wave``), each group keeps the start
+    that fits its nodes' records best together (nodes that measure one
+    another must come from one start).
+    """
     now = cur.copy()
     now[wave] = True
     wmeas, _ = _subset(sub, now)
     wframes = np.intersect1d(wave, frame_nodes)
     best_p, best_q, best_c = None, None, None
-    for jitter in MULTISTART:
+    for jitter in starts:
         guess = initial_guesses(sub, p, q, wave, seed=rng, jitter=jitter)
         pf = np.where(now[:, None], np.where(np.isnan(p), guess, p), 0.0)
         qq = q.copy()
@@ -625,8 +635,12 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
         c = _node_cost(wmeas, fit.z(_model(wmeas, pf, qq)), p.shape[0])
         if best_p is None:
             best_p, best_q, best_c = pf, qq, c
-        else:  # each node keeps its best start (its frame with it)
+        elif groups is None:  # each node keeps its best start (its frame with it)
             better = wave[c[wave] < best_c[wave]]
+            best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
+        else:
+            gain = np.bincount(groups, c[wave] - best_c[wave])
+            better = wave[(gain < 0)[groups]]
             best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
     p = p.copy()
     if best_p is None:  # no usable start: the mean of the neighbours, unrefined
@@ -670,8 +684,12 @@ def _repair(fit: _Fit, sub: Measurements, p: np.ndarray, q: np.ndarray, run: dic
         wave = np.flatnonzero(bad)
         start = p.copy()
         start[wave] = np.nan
+        adj = sub.network.adjacency[wave][:, wave]
+        groups = connected_components(adj, directed=False)[1]
         cp, cq = _wave(sub, start, q, use & ~bad, wave, frame_nodes, own_frames, sigma, loss, f_scale, length,
-                       tolerance, rng)
+                       tolerance, rng, starts=REPAIR_STARTS, groups=groups)
+        if not np.isfinite(cp[wave]).all():  # no usable start for some of them: keep the fit as it is
+            break
         cp, cq, again = _lm(fit, cp, cq, pos_nodes, frame_nodes, length, max_iterations, tolerance)
         if not again["cost"] < run["cost"]:
             break

@@ -51,8 +51,10 @@ from scipy.sparse.linalg import ArpackNoConvergence, eigsh, lsqr
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements
+from .refine import DEFAULT_RELATIVE_SIGMA
 
-__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "SHARED_MIN",
+__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "refinement_start", "RANGE_KINDS",
+           "SHARED_MIN",
            "STITCH_ITERATIONS", "PATCH_CHI2_SIGMAS"]
 
 #: Shared members two patches need for their relative transform.
@@ -66,6 +68,10 @@ PATCH_CHI2_SIGMAS = 4.0
 FLATNESS = 0.05
 #: Patches of fewer members carry no more information than their edges.
 PATCH_MIN = 5
+#: Error of the placed positions, in range sigmas, allowed when a node is placed from them (:func:`_limit`).
+PLACED_ERROR = 3.0
+#: Largest group of mirror-ambiguous nodes whose combinations :func:`_mirror_search` enumerates.
+MIRROR_GROUP = 10
 #: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
 DENSE_SYNC_LIMIT = 900
 
@@ -90,9 +96,14 @@ class Patches:
         return self.nodes[s], self.coords[s]
 
 
-def _record_sigmas(t, default: float | None) -> np.ndarray:
+def _record_sigmas(t, default: float | None, unit: float) -> np.ndarray:
+    """Record sigmas; missing ones take ``default``, else the kind's median, else
+    :data:`~optloc.accuracy.refine.DEFAULT_RELATIVE_SIGMA` times ``unit`` (as the refinement does)."""
     s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
-    fill = default if default is not None else (np.nanmedian(s) if np.isfinite(s).any() else 0.01)
+    if default is not None:
+        fill = default
+    else:
+        fill = np.nanmedian(s) if np.isfinite(s).any() else DEFAULT_RELATIVE_SIGMA * unit
     return np.where(np.isfinite(s), s, fill)
 
 
@@ -114,7 +125,8 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     if not (has_d or has_r):
         raise InputError("stitched_start: the measurements have no distance or ratio records")
     if not has_r:
-        s = np.maximum(_record_sigmas(d_t, sigma), 1e-12 * max(float(np.max(d_t.value)), 1.0))
+        s = np.maximum(_record_sigmas(d_t, sigma, float(np.median(d_t.value))),
+                       1e-12 * max(float(np.max(d_t.value)), 1.0))
         w = 1.0 / s**2
         i, j = np.concatenate([d_t.at, d_t.to]), np.concatenate([d_t.to, d_t.at])
         wsum = sp.csr_matrix((np.concatenate([w, w]), (i, j)), shape=(n, n))
@@ -130,14 +142,15 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     edge, inv = np.unique(pairs[:, 0] * n + pairs[:, 1], return_inverse=True)
     m_r = len(r_t)
     e1, e2 = inv[:m_r], inv[m_r : 2 * m_r]
-    wr = 1.0 / np.maximum(_record_sigmas(r_t, None), 1e-12)
+    wr = 1.0 / np.maximum(_record_sigmas(r_t, None, 1.0), 1e-12)
     rows = [np.repeat(np.arange(m_r), 2)]
     cols = [np.column_stack([e1, e2]).ravel()]
     vals = [(wr[:, None] * np.array([1.0, -1.0])).ravel()]
     rhs = [wr * np.log(np.maximum(r_t.value, 1e-300))]
     if has_d:
         ed = inv[2 * m_r :]
-        wd = np.maximum(d_t.value, 1e-300) / np.maximum(_record_sigmas(d_t, sigma), 1e-12)
+        wd = np.maximum(d_t.value, 1e-300) / np.maximum(_record_sigmas(d_t, sigma, float(np.median(d_t.value))),
+                                                        1e-12)
         rows.append(m_r + np.arange(ed.size))
         cols.append(ed)
         vals.append(wd)
@@ -246,7 +259,7 @@ def range_patches(measurements: Measurements, *, sigma: float | None = None) -> 
         (:func:`_range_matrix`), at one unknown scale when no distance is given.
     sigma : float, optional
         Sigma of distance records without one (default: the median of those
-        that have one, else 0.01).
+        that have one, else 0.01 times the median distance).
 
     Returns
     -------
@@ -407,15 +420,82 @@ def _positions(patches: Patches, rot: np.ndarray, use: np.ndarray, n: int, fixed
     return pos
 
 
+def _align(p: np.ndarray, ref: np.ndarray, *, scale: bool):
+    """Similarity (``scale``) or rigid motion with reflection taking ``p`` to ``ref`` on their common nodes.
+
+    Returns ``(O, s, move)`` with ``move(x)`` the map applied to a position
+    array, or None when they share fewer than four nodes or only flat ones.
+    """
+    common = np.flatnonzero(np.isfinite(p).all(axis=1) & np.isfinite(ref).all(axis=1))
+    if common.size < 4 or _flat(ref[common]) or _flat(p[common]):
+        return None
+    mp, mr = p[common].mean(axis=0), ref[common].mean(axis=0)
+    a, b = p[common] - mp, ref[common] - mr
+    g = _procrustes(a, b)
+    s = float(np.sum(b * (a @ g.T)) / np.sum(a * a)) if scale else 1.0
+    return g, s, lambda x: s * (x - mp) @ g.T + mr
+
+
 def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` for centred point sets."""
     u, _, vt = np.linalg.svd(b.T @ a)
     return u @ vt
 
 
+def _components(patches: Patches, n: int) -> list:
+    """Per connected component of the overlap graph: its mask, O(3) transforms and positions in its own frame."""
+    m = len(patches)
+    k, l, o_kl, w = _relative_transforms(patches)
+    graph = sp.csr_matrix((np.ones(k.size), (k, l)), shape=(m, m))
+    _, label = connected_components(graph, directed=False)
+    out = []
+    for c in np.unique(label).tolist():
+        comp = label == c
+        r = _synchronize(m, k, l, o_kl, w, comp) if comp.sum() > 1 else _identity(m, comp)
+        first = patches.nodes[patches.ptr[np.flatnonzero(comp)[0]]]
+        out.append((comp, r, _positions(patches, r, comp, n, np.array([first]), np.zeros((1, 3)))))
+    out.sort(key=lambda t: -int(np.isfinite(t[2]).all(axis=1).sum()))
+    return out
+
+
+def _clusters(local: list, ranges) -> list:
+    """Components merged, largest first, by the nodes they share; with ``ranges`` each cluster is also
+    grown by multilateration in its own frame (:func:`_extend`), which bridges components sharing few nodes."""
+    clusters = []
+    while local:
+        comp, r, ref = local.pop(0)
+        rot = np.where(comp[:, None, None], r, np.nan)
+        grown = True
+        while grown:
+            grown = False
+            if ranges is not None:
+                grown = _extend(ref, *ranges) + _mirror_search(ref, *ranges) > 0
+            for idx in range(len(local) - 1, -1, -1):
+                c2, r2, p2 = local[idx]
+                fit = _align(p2, ref, scale=False)
+                if fit is None:
+                    continue
+                g, _, move = fit
+                rot[c2] = g @ r2[c2]
+                new = np.isfinite(p2).all(axis=1) & ~np.isfinite(ref).all(axis=1)
+                ref[new] = move(p2)[new]
+                local.pop(idx)
+                grown = True
+        clusters.append((rot, ref))
+    return clusters
+
+
 def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positions: np.ndarray, *,
+                   ranges: tuple[sp.csr_matrix, sp.csr_matrix] | None = None,
                    iterations: int = STITCH_ITERATIONS) -> np.ndarray:
     """Global positions from patches (module docstring, steps 2-3); NaN rows for nodes left out.
+
+    Each component of the overlap graph is synchronized in its own frame;
+    components are merged, largest first, by the nodes they share into
+    clusters (grown by multilateration when ``ranges``, the ``(distance,
+    sigma)`` matrices of the patches, are given); each cluster is put in the
+    anchors' frame by the known nodes it holds (the anchors, then the nodes
+    of clusters already placed; a similarity when the patches are scale-free).
 
     Examples
     --------
@@ -432,46 +512,30 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
     pos = np.full((n, 3), np.nan)
     if not m:
         return pos
-    k, l, o_kl, w = _relative_transforms(patches)
-    graph = sp.csr_matrix((np.ones(k.size), (k, l)), shape=(m, m))
-    _, label = connected_components(graph, directed=False)
-    rot = np.full((m, 3, 3), np.nan)
-    use = np.zeros(m, bool)
-    # each component in its own frame, then aligned to what is known: the anchors, then the nodes
-    # of the components already aligned (largest first, until no component can be added)
-    local = []
-    for c in np.unique(label).tolist():
-        comp = label == c
-        r = _synchronize(m, k, l, o_kl, w, comp) if comp.sum() > 1 else _identity(m, comp)
-        first = patches.nodes[patches.ptr[np.flatnonzero(comp)[0]]]
-        local.append((comp, r, _positions(patches, r, comp, n, np.array([first]), np.zeros((1, 3)))))
-    local.sort(key=lambda t: -int(np.isfinite(t[2]).all(axis=1).sum()))
+    clusters = _clusters(_components(patches, n), ranges)
     known = np.full((n, 3), np.nan)
     known[anchors] = anchor_positions
+    rot = np.full((m, 3, 3), np.nan)
+    use = np.zeros(m, bool)
     scale = None if patches.scale_free else 1.0
     grown = True
     while grown:
         grown = False
-        for idx in range(len(local)):
-            comp, r, p = local[idx]
-            if use[comp].any():
+        for crot, ref in clusters:
+            done = np.isfinite(crot).all(axis=(1, 2))
+            if use[done].any():
                 continue
-            ref = np.flatnonzero(np.isfinite(p).all(axis=1) & np.isfinite(known).all(axis=1))
-            if ref.size < 4 or _flat(known[ref]):
+            fit = _align(ref, known, scale=scale is None)
+            if fit is None:
                 continue
-            a, b = p[ref] - p[ref].mean(axis=0), known[ref] - known[ref].mean(axis=0)
-            g = _procrustes(a, b)
-            if patches.scale_free and scale is None:  # one scale for all patches, from the first anchored fit
-                scale = float(np.sum(b * (a @ g.T)) / np.sum(a * a))
-                coords = patches.coords * scale
-                patches = replace(patches, coords=coords)
-                local = [(cm, rr, pp * scale) for cm, rr, pp in local]
-                p, a = local[idx][2], a * scale
-            rot[comp] = g @ r[comp]
-            use |= comp
-            q = (p - p[ref].mean(axis=0)) @ g.T + known[ref].mean(axis=0)
-            new = np.isfinite(q).all(axis=1) & ~np.isfinite(known).all(axis=1)
-            known[new] = q[new]
+            g, s, move = fit
+            if scale is None:  # one scale for all patches (one set of ranges), from the first anchored fit
+                scale = s
+                patches = replace(patches, coords=patches.coords * s)
+            rot[done] = g @ crot[done]
+            use |= done
+            new = np.isfinite(ref).all(axis=1) & ~np.isfinite(known).all(axis=1)
+            known[new] = move(ref)[new]
             grown = True
     if not use.any():
         return pos
@@ -518,28 +582,34 @@ def stitched_start(measurements: Measurements, *, sigma: float | None = None,
     anchors = net.anchor_indices
     dist, sig, scale_free = _range_matrix(measurements, sigma)
     pos = stitch_patches(_patches(dist, sig, scale_free), net.n, anchors, net.positions[anchors],
-                         iterations=iterations)
+                         ranges=(dist, sig), iterations=iterations)
     pos[anchors] = net.positions[anchors]
-    if np.isfinite(pos).all(axis=1).sum() > anchors.size:
-        _extend(pos, dist, sig, scale_free)
+    placed = np.isfinite(pos).all(axis=1)
+    if placed.sum() > anchors.size:
+        if scale_free:  # the ranges' common scale, from the pairs placed
+            d = dist.tocoo()
+            ok = placed[d.row] & placed[d.col]
+            s = float(np.median(np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]))
+            dist, sig = dist * s, sig * s
+        while _extend(pos, dist, sig) + _mirror_search(pos, dist, sig):
+            pass
     return pos
 
 
-def _extend(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool) -> None:
+def _limit(dof: int) -> float:
+    """Largest plausible chi-square of a new node's ranges (:data:`PLACED_ERROR` times wider than the test
+    of a patch: the placed nodes they reach are not yet at their maximum-likelihood positions)."""
+    return PLACED_ERROR**2 * (max(dof, 1) + PATCH_CHI2_SIGMAS * np.sqrt(2.0 * max(dof, 1)))
+
+
+def _extend(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix) -> int:
     """Place, in place, the nodes with ranges to four or more placed nodes (repeatedly), by multilateration.
 
     A placement is kept when the node's ranges fit it within
     :data:`PATCH_CHI2_SIGMAS` of their chi-square; nodes with fewer ranges
-    (a mirror ambiguity) are left to the refinement.
+    (a mirror ambiguity) are left to the refinement.  Returns the number placed.
     """
-    d = dist.tocoo()
-    if scale_free:  # the ranges' common scale, from the pairs already placed
-        ok = np.isfinite(pos[d.row]).all(axis=1) & np.isfinite(pos[d.col]).all(axis=1)
-        if not ok.any():
-            return
-        ratio = np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]
-        s = float(np.median(ratio))
-        dist, sig = dist * s, sig * s
+    count = 0
     grown = True
     while grown:
         grown = False
@@ -560,9 +630,123 @@ def _extend(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free
                 jac = e / np.maximum(r, 1e-300)[:, None] / sk[:, None]
                 x = x - np.linalg.lstsq(jac, (r - dk) / sk, rcond=None)[0]
             chi2 = float(np.sum(((np.linalg.norm(x - pk, axis=1) - dk) / sk) ** 2))
-            dof = dk.size - 3
-            if dof > 0 and chi2 > dof + PATCH_CHI2_SIGMAS * np.sqrt(2.0 * dof):
+            if chi2 > _limit(dk.size - 3):
                 continue
             pos[j] = x
             placed[j] = True
             grown = True
+            count += 1
+    return count
+
+
+def _trilaterate(c: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+    """The two points at ranges ``r`` from three centres ``c`` (mirror images in their plane), or None."""
+    ex = c[1] - c[0]
+    d = np.linalg.norm(ex)
+    if d == 0:
+        return None
+    ex = ex / d
+    v = c[2] - c[0]
+    i = ex @ v
+    ey = v - i * ex
+    j = np.linalg.norm(ey)
+    if j <= FLATNESS * max(d, np.linalg.norm(v)):
+        return None
+    ey = ey / j
+    ez = np.cross(ex, ey)
+    x = (r[0] ** 2 - r[1] ** 2 + d**2) / (2 * d)
+    y = (r[0] ** 2 - r[2] ** 2 + i**2 + j**2) / (2 * j) - i * x / j
+    z = np.sqrt(max(r[0] ** 2 - x**2 - y**2, 0.0))
+    base = c[0] + x * ex + y * ey
+    return np.stack([base + z * ez, base - z * ez])
+
+
+def _mirror_search(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix) -> int:
+    """Place groups of nodes with ranges to exactly three placed nodes, choosing their mirror images jointly.
+
+    Each such node has two candidate positions (:func:`_trilaterate`); for
+    each group of them joined by ranges (at most :data:`MIRROR_GROUP`
+    nodes) every combination is scored by the chi-square of the ranges
+    within the group.  The best is kept when it is plausible
+    (:data:`PATCH_CHI2_SIGMAS`) and the runner-up is not.  Returns the
+    number placed.
+    """
+    placed = np.isfinite(pos).all(axis=1)
+    cand = {}
+    for j in np.flatnonzero(~placed).tolist():
+        lo, hi = dist.indptr[j], dist.indptr[j + 1]
+        nb = dist.indices[lo:hi]
+        on = placed[nb]
+        if on.sum() != 3:
+            continue
+        two = _trilaterate(pos[nb[on]], dist.data[lo:hi][on])
+        if two is not None:
+            cand[j] = two
+    if not cand:
+        return 0
+    nodes = np.array(sorted(cand))
+    sub = dist[nodes][:, nodes]
+    _, label = connected_components(sub, directed=False)
+    count = 0
+    for g in np.unique(label).tolist():
+        members = nodes[label == g]
+        if members.size < 2 or members.size > MIRROR_GROUP:
+            continue
+        d = dist[members][:, members].tocoo()
+        sg = sig[members][:, members].tocoo()
+        keep = d.row < d.col
+        a, b, dd, ss = d.row[keep], d.col[keep], d.data[keep], sg.data[keep]
+        choice = (np.arange(2 ** members.size)[:, None] >> np.arange(members.size)) & 1  # (C, g)
+        pts = np.stack([cand[int(v)] for v in members])  # (g, 2, 3)
+        x = pts[np.arange(members.size), choice]  # (C, g, 3)
+        chi2 = (((np.linalg.norm(x[:, a] - x[:, b], axis=2) - dd) / ss) ** 2).sum(axis=1)
+        order = np.argsort(chi2)
+        limit = _limit(a.size)
+        if chi2[order[0]] <= limit < chi2[order[1]]:
+            pos[members] = x[order[0]]
+            count += members.size
+    return count
+
+
+#: Kinds whose records give ranges (a ratio: two, up to the node's scale).
+RANGE_KINDS = ("distance", "ratio")
+
+
+def refinement_start(measurements: Measurements, linear_positions: np.ndarray) -> tuple[np.ndarray, str]:
+    """The start of the refinement: the linear estimate, or the stitched one where it locates more.
+
+    With distance or ratio records, :func:`stitched_start` is computed too;
+    it is chosen when it locates at least as many free nodes as the linear
+    estimate.  On range-only networks it locates nearly all of them, within
+    a few sigmas (the linear estimate of these networks can be tens of units
+    off: ``benchmarks/RESULTS.md``); where other kinds are mixed in, it sees
+    only the range-measuring part and the linear estimate is kept.
+
+    Parameters
+    ----------
+    measurements : Measurements
+    linear_positions : numpy.ndarray, shape (n, 3)
+        E.g. the closed form's positions, NaN where not located.
+
+    Returns
+    -------
+    positions : numpy.ndarray, shape (n, 3)
+    name : {"linear", "stitched"}
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(40, degree=12, sensors="relative_position", seed=0, localizable=False)
+    >>> refinement_start(simulate(net), net.positions)[1]
+    'linear'
+    """
+    net = measurements.network
+    lin = np.asarray(linear_positions, float)
+    if not any(k in measurements.tables and len(measurements.tables[k]) for k in RANGE_KINDS):
+        return lin, "linear"
+    stitched = stitched_start(measurements)
+    free = net.free
+    n_lin = int(np.isfinite(lin[free]).all(axis=1).sum())
+    n_st = int(np.isfinite(stitched[free]).all(axis=1).sum())
+    return (stitched, "stitched") if n_st >= n_lin and n_st > 0 else (lin, "linear")
