@@ -172,10 +172,12 @@ def _solve_refined(args, problem) -> int:
     """Closed form, then maximum likelihood on the measurements; the exit follows what the measurements determine.
 
     The linear start locates what the linear constraints locate (at random placements for noisy data);
-    the refinement places and refines every node the measurements determine, and leaves NaN (exit 1) only
+    on range networks the stitched patch embeddings start the refinement instead where they locate at
+    least as many nodes (:func:`~optloc.accuracy.stitch.refinement_start`); the refinement places and refines every node the measurements determine, and leaves NaN (exit 1) only
     those they do not.
     """
     from .accuracy.refine import refine
+    from .accuracy.stitch import refinement_start
     from .pipeline import build_system, placement_check
     from .solvers.partial import localize_partial, solve_masked
 
@@ -187,7 +189,8 @@ def _solve_refined(args, problem) -> int:
         start = solve_masked(asm.anchored, placement_check(asm).unlocalizable_mask(net.n))
     try:
         with np.errstate(invalid="ignore", divide="ignore"):  # NaN starts of unlocated nodes are expected
-            sol = refine(asm.measurements, start.positions)
+            first, first_name = refinement_start(asm.measurements, start.positions)
+            sol = refine(asm.measurements, first)
     except (SolverError, DegenerateNeighbourhoodError) as exc:  # the start, not the file: a limit of the method
         return _fail(args, "refine", 3, f"refinement failed from the linear start ({exc}); --no-refine gives the "
                      f"linear estimate", status="failed")
@@ -199,7 +202,7 @@ def _solve_refined(args, problem) -> int:
         return _fail(args, "refine", 1, f"not determined by the measurements (to first order): "
                      f"{_names(sol.unlocalizable)} (--partial shows the others)", nodes=sol.unlocalizable)
     chi2 = sol.info.get("chi2", {})
-    extra = {"linear": start.method, "chi2": chi2, "outliers": sol.info.get("outliers", [])[:20],
+    extra = {"linear": start.method, "start": first_name, "chi2": chi2, "outliers": sol.info.get("outliers", [])[:20],
              "std": {str(net.labels[i]): float(v) for i, v in zip(sol.free.tolist(), sol.info.get("std", []))
                      if np.isfinite(v)}}
     _report(args, problem, asm.system, sol, extra, "not determined by the measurements")

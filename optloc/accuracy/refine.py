@@ -560,6 +560,9 @@ def initial_guesses(measurements: Measurements, positions: ArrayLike, frames: Ar
         spread = np.sqrt(np.maximum((sub @ (pz * pz)).sum(axis=1, keepdims=True) / c - (mean * mean).sum(
             axis=1, keepdims=True), 0.0))
         ok = cnt > 0
+        # one located neighbour has no spread: the others' typical one, so the node does not start on it
+        wide = spread[ok & (spread[:, 0] > 0)]
+        spread[ok & (spread[:, 0] == 0)] = float(np.median(wide)) if wide.size else 1.0
         offset = jitter * spread * as_seed_rng(seed).standard_normal(mean.shape)
         out[rest[ok]] = (mean + offset)[ok]
     return out
@@ -630,16 +633,19 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
         if own_frames:
             qk, ok = _frames(wmeas, pf, qq)
             qq[wave[ok[wave]]] = qk[wave[ok[wave]]]
-        fit = _Fit(wmeas, pf, qq, sigma, loss, f_scale)
-        pf, qq, _ = _lm(fit, pf, qq, wave, wframes, length, WAVE_ITERATIONS, max(tolerance, 1e-6))
-        c = _node_cost(wmeas, fit.z(_model(wmeas, pf, qq)), p.shape[0])
+        with np.errstate(invalid="ignore", divide="ignore"):  # a start may put two nodes at one point
+            fit = _Fit(wmeas, pf, qq, sigma, loss, f_scale)
+            pf, qq, _ = _lm(fit, pf, qq, wave, wframes, length, WAVE_ITERATIONS, max(tolerance, 1e-6))
+            c = _node_cost(wmeas, fit.z(_model(wmeas, pf, qq)), p.shape[0])
+        c = np.where(np.isfinite(c), c, np.inf)
         if best_p is None:
             best_p, best_q, best_c = pf, qq, c
         elif groups is None:  # each node keeps its best start (its frame with it)
             better = wave[c[wave] < best_c[wave]]
             best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
         else:
-            gain = np.bincount(groups, c[wave] - best_c[wave])
+            with np.errstate(invalid="ignore"):  # inf - inf: neither start fits
+                gain = np.nan_to_num(np.bincount(groups, c[wave] - best_c[wave]), nan=0.0)
             better = wave[(gain < 0)[groups]]
             best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
     p = p.copy()
@@ -672,12 +678,16 @@ def _repair(fit: _Fit, sub: Measurements, p: np.ndarray, q: np.ndarray, run: dic
     position, a placement from too few located neighbours) sits in a local
     minimum that the joint fit does not leave; with its neighbours now
     located, a fresh placement (:func:`_wave`) usually finds the right one.
-    A round is kept only if the refit lowers the cost.
+    A round is kept only if the refit lowers the cost; the rounds share what is
+    left of ``max_iterations``.
     """
     repaired: list = []
     movable = np.zeros(p.shape[0], bool)
     movable[pos_nodes] = True
     for _ in range(REPAIR_ROUNDS):
+        budget = max_iterations - run["iterations"]
+        if budget <= 0:
+            break
         bad = _misplaced(sub, fit.z(_model(sub, p, q)), fit.c2, p.shape[0]) & movable
         if not bad.any():
             break
@@ -690,7 +700,8 @@ def _repair(fit: _Fit, sub: Measurements, p: np.ndarray, q: np.ndarray, run: dic
                        tolerance, rng, starts=REPAIR_STARTS, groups=groups)
         if not np.isfinite(cp[wave]).all():  # no usable start for some of them: keep the fit as it is
             break
-        cp, cq, again = _lm(fit, cp, cq, pos_nodes, frame_nodes, length, max_iterations, tolerance)
+        with np.errstate(invalid="ignore", divide="ignore"):  # a start may put two nodes at one point
+            cp, cq, again = _lm(fit, cp, cq, pos_nodes, frame_nodes, length, budget, tolerance)
         if not again["cost"] < run["cost"]:
             break
         again = {**again, "iterations": run["iterations"] + again["iterations"], "initial_cost": run["initial_cost"]}

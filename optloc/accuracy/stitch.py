@@ -68,6 +68,8 @@ PATCH_CHI2_SIGMAS = 4.0
 FLATNESS = 0.05
 #: Patches of fewer members carry no more information than their edges.
 PATCH_MIN = 5
+#: Sigma, relative to the kind's unit, at which exact records (sigma 0) are tested: the arithmetic's precision.
+EXACT_FLOOR = 1e-9
 #: Error of the placed positions, in range sigmas, allowed when a node is placed from them (:func:`_limit`).
 PLACED_ERROR = 3.0
 #: Largest group of mirror-ambiguous nodes whose combinations :func:`_mirror_search` enumerates.
@@ -104,7 +106,8 @@ def _record_sigmas(t, default: float | None, unit: float) -> np.ndarray:
         fill = default
     else:
         fill = np.nanmedian(s) if np.isfinite(s).any() else DEFAULT_RELATIVE_SIGMA * unit
-    return np.where(np.isfinite(s), s, fill)
+    # exact records (sigma 0) are compared at the precision of the arithmetic, not at zero
+    return np.maximum(np.where(np.isfinite(s), s, fill), EXACT_FLOOR * unit)
 
 
 def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matrix, sp.csr_matrix, bool]:
@@ -125,8 +128,7 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     if not (has_d or has_r):
         raise InputError("stitched_start: the measurements have no distance or ratio records")
     if not has_r:
-        s = np.maximum(_record_sigmas(d_t, sigma, float(np.median(d_t.value))),
-                       1e-12 * max(float(np.max(d_t.value)), 1.0))
+        s = _record_sigmas(d_t, sigma, float(np.median(d_t.value)))
         w = 1.0 / s**2
         i, j = np.concatenate([d_t.at, d_t.to]), np.concatenate([d_t.to, d_t.at])
         wsum = sp.csr_matrix((np.concatenate([w, w]), (i, j)), shape=(n, n))
@@ -142,15 +144,14 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     edge, inv = np.unique(pairs[:, 0] * n + pairs[:, 1], return_inverse=True)
     m_r = len(r_t)
     e1, e2 = inv[:m_r], inv[m_r : 2 * m_r]
-    wr = 1.0 / np.maximum(_record_sigmas(r_t, None, 1.0), 1e-12)
+    wr = 1.0 / _record_sigmas(r_t, None, 1.0)
     rows = [np.repeat(np.arange(m_r), 2)]
     cols = [np.column_stack([e1, e2]).ravel()]
     vals = [(wr[:, None] * np.array([1.0, -1.0])).ravel()]
     rhs = [wr * np.log(np.maximum(r_t.value, 1e-300))]
     if has_d:
         ed = inv[2 * m_r :]
-        wd = np.maximum(d_t.value, 1e-300) / np.maximum(_record_sigmas(d_t, sigma, float(np.median(d_t.value))),
-                                                        1e-12)
+        wd = np.maximum(d_t.value, 1e-300) / _record_sigmas(d_t, sigma, float(np.median(d_t.value)))
         rows.append(m_r + np.arange(ed.size))
         cols.append(ed)
         vals.append(wd)

@@ -1,0 +1,161 @@
+"""The stitched start of range networks (optloc.accuracy.stitch) and the refinement's repair of misplaced nodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from optloc.accuracy.crb import crb
+from optloc.accuracy.refine import refine
+from optloc.accuracy.stitch import (
+    _trilaterate,
+    range_patches,
+    refinement_start,
+    stitched_start,
+)
+from optloc.exceptions import InputError
+from optloc.generators import random_network
+from optloc.measurements import simulate
+from optloc.network import Network
+
+
+def _net(kind, n=120, seed=3):
+    return random_network(n, n_anchors=8, degree=12, sensors=kind, seed=seed, localizable=False)
+
+
+def _rmse(p, net, nodes=None):
+    nodes = net.free if nodes is None else nodes
+    e = np.linalg.norm(p[nodes] - net.positions[nodes], axis=1)
+    return float(np.sqrt(np.nanmean(e**2)))
+
+
+# ------------------------------------------------------------------ noise-free
+@pytest.mark.parametrize("kind", ["distance", "ratio"])
+def test_noise_free_stitched_start_is_exact(kind):
+    net = _net(kind)
+    p = stitched_start(simulate(net, seed=0))
+    ok = np.isfinite(p).all(axis=1)
+    assert ok[net.free].mean() >= 0.95
+    assert np.abs(p[ok] - net.positions[ok]).max() <= 1e-7 * np.abs(net.positions).max()
+
+
+def test_patches_are_rigid_copies_of_the_truth():
+    net = _net("distance", n=60)
+    patches = range_patches(simulate(net, seed=0))
+    assert len(patches) > 0
+    for k in range(len(patches)):
+        nodes, x = patches.members(k)
+        t = net.positions[nodes] - net.positions[nodes].mean(axis=0)
+        # the pairwise distances of a patch are the true ones (a rigid motion, perhaps a reflection)
+        dx = np.linalg.norm(x[:, None] - x[None], axis=2)
+        dt = np.linalg.norm(t[:, None] - t[None], axis=2)
+        assert np.abs(dx - dt).max() < 1e-7 * dt.max()
+        assert patches.center[k] in nodes
+
+
+def test_rigid_motion_of_the_network_moves_the_start_with_it():
+    net = _net("distance", n=80, seed=5)
+    meas = simulate(net, {"distance": 0.02}, seed=1)
+    rot = Rotation.from_euler("xyz", [0.3, -1.1, 2.0]).as_matrix()
+    moved = Network(net.positions @ rot.T + np.array([5.0, -20.0, 7.0]), net.edges, anchors=net.anchors,
+                    frames=net.frames, sensors=net.sensors)
+    p0 = stitched_start(meas)
+    p1 = stitched_start(simulate(moved, {"distance": 0.02}, seed=1))  # same noise draw: same records
+    ok = np.isfinite(p0).all(axis=1)
+    assert np.array_equal(ok, np.isfinite(p1).all(axis=1))
+    assert np.abs(p1[ok] - (p0[ok] @ rot.T + np.array([5.0, -20.0, 7.0]))).max() < 1e-6
+
+
+def test_ratio_start_takes_its_scale_from_the_anchors():
+    net = _net("ratio", n=80, seed=2)
+    scaled = Network(3.0 * net.positions, net.edges, anchors=net.anchors, frames=net.frames, sensors=net.sensors)
+    p = stitched_start(simulate(scaled, seed=0))
+    ok = np.isfinite(p).all(axis=1)
+    assert ok[net.free].mean() > 0.9
+    assert np.abs(p[ok] - scaled.positions[ok]).max() < 1e-6 * np.abs(scaled.positions).max()
+
+
+# ------------------------------------------------------------------ noisy
+@pytest.mark.parametrize("kind,sigma", [("distance", 0.05), ("ratio", 0.005), ("distance", 0.005)])
+def test_refined_from_the_stitched_start_reaches_the_bound(kind, sigma):
+    # the linear start of these networks is tens of units off and the refinement sticks there
+    net = _net(kind, n=150, seed=4)
+    meas = simulate(net, {kind: sigma}, seed=14)
+    start = stitched_start(meas)
+    assert np.isfinite(start[net.free]).all(axis=1).mean() > 0.9
+    assert _rmse(start, net) < 20 * sigma * (100 if kind == "ratio" else 1)
+    sol = refine(meas, start, compute_std=False)
+    truth = refine(meas, net.positions, loss="linear", compute_std=False, locate_undetermined=False)
+    bound = crb(meas).rmse_determined
+    assert sol.status == "optimal" and sol.unlocalizable == []
+    # one draw: the maximum-likelihood estimate from the truth is the yardstick (the CRB is its mean)
+    assert sol.rmse(net.positions) <= 1.2 * max(truth.rmse(net.positions), bound)
+    assert sol.info["chi2"]["p_value"] > 1e-3
+
+
+def test_a_gross_range_error_does_not_spoil_the_start():
+    net = _net("distance", n=150, seed=4)
+    meas = simulate(net, {"distance": 0.05}, seed=14)
+    t = meas.tables["distance"]
+    bad = meas.offsets["distance"] + 17
+    meas = meas.with_values([bad], [3.0 * t.value[17]])
+    start = stitched_start(meas)
+    assert _rmse(start, net) < 1.0
+    sol = refine(meas, start, compute_std=False)
+    assert [o["record"] for o in sol.info["outliers"]][:1] == [bad]
+    assert sol.rmse(net.positions) < 0.2
+
+
+def test_records_without_sigma_use_a_default():
+    net = _net("distance", n=80, seed=1)
+    meas = simulate(net, {"distance": 0.05}, seed=3)
+    meas.tables["distance"].sigma[:] = np.nan
+    p = stitched_start(meas)
+    assert np.isfinite(p[net.free]).all(axis=1).mean() > 0.8 and _rmse(p, net) < 1.0
+
+
+def test_refinement_start_picks_by_what_each_locates():
+    rp = _net("relative_position", n=60, seed=1)
+    p, name = refinement_start(simulate(rp, seed=0), rp.positions)
+    assert name == "linear" and p is not None
+    dn = _net("distance", n=60, seed=1)
+    lin = dn.positions.copy()
+    lin[dn.free[:10]] = np.nan  # a linear estimate that leaves nodes out
+    assert refinement_start(simulate(dn, seed=0), lin)[1] == "stitched"
+
+
+def test_no_range_records_is_refused():
+    net = _net("bearing", n=30)
+    with pytest.raises(InputError, match="no distance or ratio records"):
+        stitched_start(simulate(net, seed=0))
+
+
+def test_trilaterate_gives_both_mirror_points():
+    rng = np.random.default_rng(0)
+    c = rng.standard_normal((3, 3))
+    x = rng.standard_normal(3) + np.array([0.0, 0.0, 3.0])
+    r = np.linalg.norm(x - c, axis=1)
+    two = _trilaterate(c, r)
+    assert np.allclose(np.linalg.norm(two[:, None] - c[None], axis=2), r[None])
+    assert min(np.linalg.norm(two - x, axis=1)) < 1e-9
+    assert _trilaterate(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.ones(3)) is None
+
+
+# ------------------------------------------------------------------ repair in the refinement
+def test_refine_repairs_nodes_placed_on_the_wrong_side(monkeypatch):
+    # low-degree nodes placed from their neighbours one wave at a time can land in a local minimum the joint
+    # fit keeps (here one node 1.8 off without the repair); re-placing it with its neighbours located fixes it
+    import optloc.accuracy.refine as refine_module
+
+    net = random_network(200, n_anchors=8, degree=12, sensors="ratio", seed=6, localizable=False)
+    meas = simulate(net, {"ratio": 0.005}, seed=7)
+    deg = np.asarray((net.adjacency != 0).sum(axis=1)).ravel()
+    start = net.positions.copy()
+    start[net.free[deg[net.free] <= 7]] = np.nan
+    sol = refine(meas, start, compute_std=False)
+    assert sol.info["repaired"] and (sol.errors(net.positions) > 1).sum() == 0
+    assert sol.rmse(net.positions) < 0.1
+    monkeypatch.setattr(refine_module, "REPAIR_ROUNDS", 0)
+    plain = refine(meas, start, compute_std=False)
+    assert (plain.errors(net.positions) > 1).sum() > 0 and plain.info["repaired"] == []
