@@ -10,6 +10,7 @@ from optloc.accuracy.crb import crb
 from optloc.accuracy.refine import refine
 from optloc.accuracy.stitch import (
     _trilaterate,
+    place_by_ranges,
     range_patches,
     refinement_start,
     stitched_start,
@@ -54,17 +55,21 @@ def test_patches_are_rigid_copies_of_the_truth():
         assert patches.center[k] in nodes
 
 
-def test_rigid_motion_of_the_network_moves_the_start_with_it():
+def test_rigid_motion_of_the_network_moves_the_estimate_with_it():
+    # the start itself makes discrete choices (patches kept, alignments) that roundoff can tip; the refined
+    # estimate from it is the unique maximum-likelihood one and moves exactly with the network
     net = _net("distance", n=80, seed=5)
-    meas = simulate(net, {"distance": 0.02}, seed=1)
     rot = Rotation.from_euler("xyz", [0.3, -1.1, 2.0]).as_matrix()
-    moved = Network(net.positions @ rot.T + np.array([5.0, -20.0, 7.0]), net.edges, anchors=net.anchors,
-                    frames=net.frames, sensors=net.sensors)
-    p0 = stitched_start(meas)
-    p1 = stitched_start(simulate(moved, {"distance": 0.02}, seed=1))  # same noise draw: same records
-    ok = np.isfinite(p0).all(axis=1)
-    assert np.array_equal(ok, np.isfinite(p1).all(axis=1))
-    assert np.abs(p1[ok] - (p0[ok] @ rot.T + np.array([5.0, -20.0, 7.0]))).max() < 1e-6
+    shift = np.array([5.0, -20.0, 7.0])
+    moved = Network(net.positions @ rot.T + shift, net.edges, anchors=net.anchors, frames=net.frames,
+                    sensors=net.sensors)
+    m0, m1 = simulate(net, {"distance": 0.02}, seed=1), simulate(moved, {"distance": 0.02}, seed=1)
+    assert np.allclose(m0.tables["distance"].value, m1.tables["distance"].value)  # the same records
+    p0, p1 = stitched_start(m0), stitched_start(m1)
+    assert _rmse(p0, net) < 0.2 and _rmse(p1 @ rot - shift @ rot, net) < 0.2
+    s0 = refine(m0, p0, compute_std=False, tolerance=1e-12)
+    s1 = refine(m1, p1, compute_std=False, tolerance=1e-12)
+    assert np.abs(s1.positions - (s0.positions @ rot.T + shift)).max() < 1e-6
 
 
 def test_ratio_start_takes_its_scale_from_the_anchors():
@@ -142,20 +147,30 @@ def test_trilaterate_gives_both_mirror_points():
     assert _trilaterate(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.ones(3)) is None
 
 
-# ------------------------------------------------------------------ repair in the refinement
-def test_refine_repairs_nodes_placed_on_the_wrong_side(monkeypatch):
-    # low-degree nodes placed from their neighbours one wave at a time can land in a local minimum the joint
-    # fit keeps (here one node 1.8 off without the repair); re-placing it with its neighbours located fixes it
-    import optloc.accuracy.refine as refine_module
-
-    net = random_network(200, n_anchors=8, degree=12, sensors="ratio", seed=6, localizable=False)
-    meas = simulate(net, {"ratio": 0.005}, seed=7)
+# ------------------------------------------------------------------ unlocated nodes in the refinement
+@pytest.mark.parametrize("kind,sigma", [("distance", 0.05), ("ratio", 0.005)])
+def test_unlocated_low_degree_nodes_are_placed_from_the_fitted_ones(kind, sigma):
+    # a start off by a smooth deformation (as a linear or stitched start is) with the low-degree nodes left
+    # out: the located ones are fitted first, the others placed from ranges to them, none ends far off
+    net = random_network(200, n_anchors=8, degree=12, sensors=kind, seed=3, localizable=False)
+    meas = simulate(net, {kind: sigma}, seed=4)
     deg = np.asarray((net.adjacency != 0).sum(axis=1)).ravel()
-    start = net.positions.copy()
-    start[net.free[deg[net.free] <= 7]] = np.nan
+    start = net.positions + 0.5 * np.sin(net.positions[:, [1, 2, 0]] / 15.0)
+    low = net.free[deg[net.free] <= 7]
+    start[low] = np.nan
     sol = refine(meas, start, compute_std=False)
-    assert sol.info["repaired"] and (sol.errors(net.positions) > 1).sum() == 0
-    assert sol.rmse(net.positions) < 0.1
-    monkeypatch.setattr(refine_module, "REPAIR_ROUNDS", 0)
-    plain = refine(meas, start, compute_std=False)
-    assert (plain.errors(net.positions) > 1).sum() > 0 and plain.info["repaired"] == []
+    assert sol.info["prefit_iterations"] > 0
+    assert set(sol.info["initialized"]) == {net.labels[i] for i in low}
+    truth = refine(meas, net.positions, loss="linear", compute_std=False)
+    assert (sol.errors(net.positions) > 1).sum() == 0
+    assert sol.rmse(net.positions) <= 1.05 * truth.rmse(net.positions)
+
+
+def test_place_by_ranges_leaves_what_the_ranges_do_not_fix():
+    net = _net("distance", n=60, seed=2)
+    meas = simulate(net, seed=0)
+    p = net.positions.copy()
+    p[net.free] = np.nan  # only the anchors: too few ranges to most nodes
+    out = place_by_ranges(meas, p)
+    ok = np.isfinite(out).all(axis=1)
+    assert np.allclose(out[ok], net.positions[ok], atol=1e-6)

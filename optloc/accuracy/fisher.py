@@ -55,7 +55,8 @@ from ..linalg.tolerances import RANK_RTOL
 from ..measurements import Measurements
 from .jacobian import MeasurementJacobian, measurement_jacobian
 
-__all__ = ["FisherInformation", "fisher_information", "row_weights", "record_sigmas", "eliminate_frames",
+__all__ = ["DEFAULT_RELATIVE_SIGMA",
+           "FisherInformation", "fisher_information", "row_weights", "record_sigmas", "eliminate_frames",
            "EXACT_WEIGHT"]
 
 #: Weight of an exact (sigma 0) record relative to the strongest noisy row
@@ -63,6 +64,9 @@ __all__ = ["FisherInformation", "fisher_information", "row_weights", "record_sig
 #: accurate (its condition number grows by at most this factor) while the
 #: bound differs from the exactly constrained one by about 1e-6 relative.
 EXACT_WEIGHT = 1e6
+#: Sigma of records without one when nothing else gives it, in the kind's unit (radians; relative for
+#: ratios; times a typical length for distances and relative positions).
+DEFAULT_RELATIVE_SIGMA = 0.01
 
 
 @dataclass

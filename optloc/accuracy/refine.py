@@ -81,9 +81,14 @@ Nodes left unlocated.  Free nodes with NaN in ``initial_positions`` are
 judged first: the measurement Jacobian (frames as nuisances) at a placement
 where they are drawn at random in the box of the located nodes (seeded) gives
 the nodes the measurements determine (:func:`~optloc.accuracy.identifiability.identifiability`).
-With ``locate_undetermined`` those are initialized in waves, from the nodes
-located so far (:func:`initial_guesses`), each wave refined alone with
-everything else fixed, then refined with the rest.  The others stay NaN and
+With ``locate_undetermined`` the located nodes are first fitted alone (on
+the records among them, so that the others are placed from positions at the
+accuracy of the measurements, not of the start), then the nodes with ranges
+(distances, ratios) to four or more of them are placed by multilateration
+and mirror-ambiguous groups by their joint fit
+(:func:`~optloc.accuracy.stitch.place_by_ranges`), then the rest in waves
+from the nodes located so far (:func:`initial_guesses`), each wave refined
+alone with everything else fixed; then all are refined together.  The others stay NaN and
 are listed in ``Solution.unlocalizable``; records that touch them are left
 out.
 
@@ -104,7 +109,6 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.stats as st
 from scipy.optimize import least_squares
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
 
 from .._utils.checks import as_float_array, as_seed_rng, choice, positive
@@ -114,9 +118,10 @@ from ..linalg.factor import splu_spd
 from ..measurements import Measurements, MeasurementTable, exact_values
 from ..solvers.result import MAX_ITERATIONS, OPTIMAL, PARTIAL, Solution
 from .crb import crb
-from .fisher import EXACT_WEIGHT, row_weights
+from .fisher import DEFAULT_RELATIVE_SIGMA, EXACT_WEIGHT, row_weights
 from .frames import estimate_frames
 from .jacobian import FRAME_KINDS, VALUE_DIM, measurement_jacobian
+from .stitch import RANGE_KINDS, place_by_ranges
 
 __all__ = ["refine", "initial_guesses", "LOSSES", "ENGINES", "RECORD_DOF", "DEFAULT_F_SCALE",
            "DEFAULT_RELATIVE_SIGMA", "OUTLIER_ALPHA"]
@@ -130,8 +135,6 @@ RECORD_DOF = {"relative_position": 3, "bearing": 2, "gravity": 2, "distance": 1,
               "z_angle": 1, "ray_plane_angle": 1}
 #: Robust-loss threshold in sigmas of a scalar record.
 DEFAULT_F_SCALE = 3.0
-#: Sigma of records without one when nothing else gives it (module docstring).
-DEFAULT_RELATIVE_SIGMA = 0.01
 #: Family-wise probability of naming a record an outlier when every record follows its sigma.
 OUTLIER_ALPHA = 0.01
 #: Multilateration is used when the smallest singular value of its system exceeds this fraction of the largest.
@@ -143,10 +146,6 @@ MULTISTART = (0.1, 0.5, 1.0, 1.0)
 WAVE_SUPPORT = 4
 #: Iterations of each initialization wave (its nodes alone, the rest fixed).
 WAVE_ITERATIONS = 30
-#: Rounds of re-placing the nodes whose records mostly fail after the fit (:func:`_repair`).
-REPAIR_ROUNDS = 3
-#: Offsets of the starts of each repair round (as :data:`MULTISTART`; more, since the nodes are few).
-REPAIR_STARTS = (0.1, 0.5, 1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 3.0, 3.0)
 _LENGTH_KINDS = ("relative_position", "distance")
 
 
@@ -610,21 +609,14 @@ def _node_cost(meas: Measurements, z: np.ndarray, n: int) -> np.ndarray:
 
 def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave: np.ndarray,
           frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str, f_scale: float, length: float,
-          tolerance: float, rng: np.random.Generator, starts: tuple = MULTISTART,
-          groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Place ``wave`` from the nodes in ``cur`` and fit it alone, from several starts (:data:`MULTISTART`).
-
-    Each node keeps the start that fits its records best, or, with
-    ``groups`` (a label per node of ``wave``), each group keeps the start
-    that fits its nodes' records best together (nodes that measure one
-    another must come from one start).
-    """
+          tolerance: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Place ``wave`` from the nodes in ``cur`` and fit it alone, from several starts (:data:`MULTISTART`)."""
     now = cur.copy()
     now[wave] = True
     wmeas, _ = _subset(sub, now)
     wframes = np.intersect1d(wave, frame_nodes)
     best_p, best_q, best_c = None, None, None
-    for jitter in starts:
+    for jitter in MULTISTART:
         guess = initial_guesses(sub, p, q, wave, seed=rng, jitter=jitter)
         pf = np.where(now[:, None], np.where(np.isnan(p), guess, p), 0.0)
         qq = q.copy()
@@ -640,13 +632,8 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
         c = np.where(np.isfinite(c), c, np.inf)
         if best_p is None:
             best_p, best_q, best_c = pf, qq, c
-        elif groups is None:  # each node keeps its best start (its frame with it)
+        else:  # each node keeps its best start (its frame with it)
             better = wave[c[wave] < best_c[wave]]
-            best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
-        else:
-            with np.errstate(invalid="ignore"):  # inf - inf: neither start fits
-                gain = np.nan_to_num(np.bincount(groups, c[wave] - best_c[wave]), nan=0.0)
-            better = wave[(gain < 0)[groups]]
             best_p[better], best_q[better], best_c[better] = pf[better], qq[better], c[better]
     p = p.copy()
     if best_p is None:  # no usable start: the mean of the neighbours, unrefined
@@ -656,58 +643,61 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
     return p, best_q
 
 
-def _misplaced(meas: Measurements, z: np.ndarray, c2: np.ndarray, n: int) -> np.ndarray:
-    """Nodes at least half of whose records (and two or more) exceed the robust threshold."""
-    bad, total, r0 = np.zeros(n), np.zeros(n), 0
-    for t in meas.tables.values():
-        nodes = _involved(t)
-        fail = (z[r0 : r0 + len(t)] > c2[r0 : r0 + len(t)]).astype(float)
-        bad += np.bincount(nodes.ravel(), np.repeat(fail, nodes.shape[1]), minlength=n)
-        total += np.bincount(nodes.ravel(), minlength=n)
-        r0 += len(t)
-    return (bad >= 2) & (bad >= 0.5 * total)
+def _waves(sub: Measurements, p: np.ndarray, q: np.ndarray, located: np.ndarray, ranged: list, use: np.ndarray,
+           frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str, f_scale: float, length: float,
+           tolerance: float, rng: np.random.Generator) -> tuple:
+    """Place the nodes of ``use`` not yet located, wave after wave (module docstring).
 
-
-def _repair(fit: _Fit, sub: Measurements, p: np.ndarray, q: np.ndarray, run: dict, use: np.ndarray,
-            pos_nodes: np.ndarray, frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str,
-            f_scale: float, length: float, max_iterations: int, tolerance: float,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict, list]:
-    """Re-place the nodes whose records mostly fail (:func:`_misplaced`) from their neighbours and refit.
-
-    A node started on the wrong side of its neighbours (a range node's mirror
-    position, a placement from too few located neighbours) sits in a local
-    minimum that the joint fit does not leave; with its neighbours now
-    located, a fresh placement (:func:`_wave`) usually finds the right one.
-    A round is kept only if the refit lowers the cost; the rounds share what is
-    left of ``max_iterations``.
+    Returns the positions, frames, the mask of nodes placed or located, the
+    nodes initialized (``ranged`` first) and the number of waves.
     """
-    repaired: list = []
-    movable = np.zeros(p.shape[0], bool)
-    movable[pos_nodes] = True
-    for _ in range(REPAIR_ROUNDS):
-        budget = max_iterations - run["iterations"]
-        if budget <= 0:
+    initialized: list = list(ranged)
+    waves = 0
+    cur = located.copy()
+    cur[ranged] = True
+    pending = np.flatnonzero(use & ~cur)
+    while pending.size:
+        known, _ = _subset(sub, cur)
+        if own_frames:
+            qk, ok = _frames(known, np.where(cur[:, None], p, 0.0), q)
+            q[ok] = qk[ok]
+        support = _support(sub, cur)
+        guess = initial_guesses(sub, p, q, pending, seed=rng, jitter=0.0)
+        direct = np.isfinite(guess[pending]).all(axis=1) & ~_fallback(sub, p, q, pending)
+        ready = pending[direct | (support[pending] >= WAVE_SUPPORT)]
+        if not ready.size:  # sparse support everywhere: the best-supported nodes go first
+            best = support[pending].max(initial=0)
+            ready = pending[support[pending] == best] if best > 0 else ready
+        if not ready.size:
             break
-        bad = _misplaced(sub, fit.z(_model(sub, p, q)), fit.c2, p.shape[0]) & movable
-        if not bad.any():
-            break
-        wave = np.flatnonzero(bad)
-        start = p.copy()
-        start[wave] = np.nan
-        adj = sub.network.adjacency[wave][:, wave]
-        groups = connected_components(adj, directed=False)[1]
-        cp, cq = _wave(sub, start, q, use & ~bad, wave, frame_nodes, own_frames, sigma, loss, f_scale, length,
-                       tolerance, rng, starts=REPAIR_STARTS, groups=groups)
-        if not np.isfinite(cp[wave]).all():  # no usable start for some of them: keep the fit as it is
-            break
-        with np.errstate(invalid="ignore", divide="ignore"):  # a start may put two nodes at one point
-            cp, cq, again = _lm(fit, cp, cq, pos_nodes, frame_nodes, length, budget, tolerance)
-        if not again["cost"] < run["cost"]:
-            break
-        again = {**again, "iterations": run["iterations"] + again["iterations"], "initial_cost": run["initial_cost"]}
-        p, q, run = cp, cq, again
-        repaired += wave.tolist()
-    return p, q, run, sorted(set(repaired))
+        p, q = _wave(sub, p, q, cur, ready, frame_nodes, own_frames, sigma, loss, f_scale, length, tolerance, rng)
+        cur[ready] = True
+        initialized += ready.tolist()
+        pending = np.flatnonzero(use & ~cur)
+        waves += 1
+    return p, q, cur, initialized, waves
+
+
+def _prefit(sub: Measurements, p: np.ndarray, q: np.ndarray, located: np.ndarray, free: np.ndarray,
+            own_frames: bool, sigma: dict, loss: str, f_scale: float, length: float, max_iterations: int,
+            tolerance: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Fit the located nodes on the records among them (the rest ignored); returns the iterations used."""
+    known, _ = _subset(sub, located)
+    if not known.n_records:
+        return p, q, 0
+    pz = np.where(located[:, None], p, 0.0)
+    if own_frames:
+        qk, ok = _frames(known, pz, q)
+        q = q.copy()
+        q[ok] = qk[ok]
+    kframes = np.unique(np.concatenate([known.tables[k].at for k in FRAME_KINDS if k in known.tables]
+                                       + [np.empty(0, np.int64)]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        kfit = _Fit(known, pz, q, sigma, loss, f_scale)
+        pz, q, run = _lm(kfit, pz, q, free[located[free]], kframes, length, max_iterations, tolerance)
+    p = p.copy()
+    p[located] = pz[located]
+    return p, q, int(run["iterations"])
 
 
 # ------------------------------------------------------------------ report
@@ -847,32 +837,23 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     q = np.array(net.frames, float) if frames is None else as_float_array(frames, "frames", (net.n, 3, 3)).copy()
     frame_nodes = np.unique(np.concatenate([sub.tables[k].at for k in FRAME_KINDS if k in sub.tables]
                                            + [np.empty(0, np.int64)]))
+    # the located nodes fitted first: the waves then place the others from positions at their own
+    # accuracy, not the start's (a stitched or linear start can be off by many sigmas)
+    t1 = time.perf_counter()
+    pending = np.flatnonzero(use & ~located)
+    prefit = 0
+    ranged: list = []
+    if pending.size and located[free].any():
+        p, q, prefit = _prefit(sub, p, q, located, free, frames is None, sigma_fill, loss, f_scale, length,
+                               max_iterations, tolerance)
+        if any(k in sub.tables for k in RANGE_KINDS):  # placed from ranges to the fitted nodes where possible
+            p = place_by_ranges(sub, p, sigma=sigma_fill.get("distance"))
+            ranged = np.flatnonzero(np.isfinite(p).all(axis=1) & ~located).tolist()
+    timings["prefit"] = time.perf_counter() - t1
     # waves: place the unlocated nodes from the located ones, fit each wave alone
     t1 = time.perf_counter()
-    initialized: list = []
-    waves = 0
-    cur = located.copy()
-    pending = np.flatnonzero(use & ~cur)
-    while pending.size:
-        known, _ = _subset(sub, cur)
-        if frames is None:
-            qk, ok = _frames(known, np.where(cur[:, None], p, 0.0), q)
-            q[ok] = qk[ok]
-        support = _support(sub, cur)
-        guess = initial_guesses(sub, p, q, pending, seed=rng, jitter=0.0)
-        direct = np.isfinite(guess[pending]).all(axis=1) & ~_fallback(sub, p, q, pending)
-        ready = pending[direct | (support[pending] >= WAVE_SUPPORT)]
-        if not ready.size:  # sparse support everywhere: the best-supported nodes go first
-            best = support[pending].max(initial=0)
-            ready = pending[support[pending] == best] if best > 0 else ready
-        if not ready.size:
-            break
-        p, q = _wave(sub, p, q, cur, ready, frame_nodes, frames is None, sigma_fill, loss, f_scale, length,
-                     tolerance, rng)
-        cur[ready] = True
-        initialized += ready.tolist()
-        pending = np.flatnonzero(use & ~cur)
-        waves += 1
+    p, q, cur, initialized, waves = _waves(sub, p, q, located, ranged, use, frame_nodes, frames is None, sigma_fill,
+                                           loss, f_scale, length, tolerance, rng)
     timings["initialize"] = time.perf_counter() - t1
     lost = np.flatnonzero(use & ~cur)  # no path of records from the located nodes
     if lost.size:
@@ -899,10 +880,6 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         pfull, q, run = _scipy(fit, pfull, q, pos_nodes, frame_nodes, length, int(max_iterations), tolerance,
                                f_scale)
     timings["fit"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    pfull, q, run, repaired = _repair(fit, sub, pfull, q, run, use, pos_nodes, frame_nodes, frames is None,
-                                      sigma_fill, loss, f_scale, length, max_iterations, tolerance, rng)
-    timings["repair"] = time.perf_counter() - t1
 
     # residuals, chi-square, outliers
     z = fit.z(_model(sub, pfull, q))
@@ -953,7 +930,8 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
             "cost": run["cost"], "converged": run["converged"], "lambda": run["lambda"],
             "sigma_defaults": sigma_fill, "record_ids": ids, "normalized_residuals": norm_res, "p_values": pv,
             "chi2": chi2, "outliers": outliers, "std": std, "covariance": cov, "rmse_bound": rmse_bound,
-            "initialized": _labels_of(net, initialized), "waves": waves, "repaired": _labels_of(net, repaired),
+            "initialized": _labels_of(net, initialized), "waves": waves,
+            "prefit_iterations": prefit,
             "undetermined": _labels_of(net, np.flatnonzero(undetermined & ~net.anchors)), "frames": q,
             "timings": timings}
     return Solution(positions=positions, free=free, labels=list(net.labels), method="refine", status=status,

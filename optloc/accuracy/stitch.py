@@ -29,8 +29,9 @@ Trans. Sensor Networks 8(3), 2012 (ASAP):
    out).
 3. **Positions.**  Linear least squares ``p_j - c_k = O_k x_kj`` over all
    patches (the patch translations ``c_k`` eliminated), anchors fixed,
-   alternated :data:`STITCH_ITERATIONS` times with the Procrustes update of
-   every ``O_k`` from the positions.
+   alternated (at most :data:`STITCH_ITERATIONS` times) with the Procrustes
+   update of every ``O_k`` from the positions, which lowers the stitching
+   error ``sum |p_j - c_k - O_k x_kj|^2`` at every step.
 
 Noise-free and with every node in a patch, the result is exact.  Nodes in no
 kept patch are NaN: :func:`~optloc.accuracy.refine.refine` initializes them
@@ -51,21 +52,28 @@ from scipy.sparse.linalg import ArpackNoConvergence, eigsh, lsqr
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements
-from .refine import DEFAULT_RELATIVE_SIGMA
+from .fisher import DEFAULT_RELATIVE_SIGMA
 
-__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "refinement_start", "RANGE_KINDS",
+__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "refinement_start", "place_by_ranges",
+           "RANGE_KINDS",
            "SHARED_MIN",
            "STITCH_ITERATIONS", "PATCH_CHI2_SIGMAS"]
 
 #: Shared members two patches need for their relative transform.
 SHARED_MIN = 4
-#: Positions / Procrustes alternations after the synchronization.
-STITCH_ITERATIONS = 3
+#: Most positions / Procrustes alternations after the synchronization (one factorization for all).
+STITCH_ITERATIONS = 50
+#: The alternations stop when no position moves by more than this fraction of the anchors' extent.
+STITCH_TOL = 1e-6
 #: A patch is dropped when its chi-square exceeds its dof by this many standard deviations.
 PATCH_CHI2_SIGMAS = 4.0
 #: Smallest/largest spread of a point set (singular values of the centred coordinates) below which it is
 #: treated as flat: a seed tetrahedron, a multilateration, or the members two patches share.
 FLATNESS = 0.05
+#: Common nodes, and their least spread, by which two clusters (or a cluster and the anchors) are aligned:
+#: a rotation fitted on a thin set amplifies the position errors by the inverse of its thickness.
+ALIGN_MIN = 4
+ALIGN_FLATNESS = 0.05
 #: Patches of fewer members carry no more information than their edges.
 PATCH_MIN = 5
 #: Sigma, relative to the kind's unit, at which exact records (sigma 0) are tested: the arithmetic's precision.
@@ -100,7 +108,7 @@ class Patches:
 
 def _record_sigmas(t, default: float | None, unit: float) -> np.ndarray:
     """Record sigmas; missing ones take ``default``, else the kind's median, else
-    :data:`~optloc.accuracy.refine.DEFAULT_RELATIVE_SIGMA` times ``unit`` (as the refinement does)."""
+    :data:`~optloc.accuracy.fisher.DEFAULT_RELATIVE_SIGMA` times ``unit`` (as the refinement does)."""
     s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
     if default is not None:
         fill = default
@@ -168,9 +176,9 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     return dist, sig, not has_d
 
 
-def _flat(x: np.ndarray) -> bool:
+def _flat(x: np.ndarray, flatness: float = FLATNESS) -> bool:
     sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
-    return sv.size < 3 or sv[2] <= FLATNESS * sv[0]
+    return sv.size < 3 or sv[2] <= flatness * sv[0]
 
 
 def _seed(sub: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -384,41 +392,56 @@ def _identity(n_patch: int, comp: np.ndarray) -> np.ndarray:
     return out
 
 
+class _Stitch:
+    """Least squares ``(I - 11^T/s) p[P_k] = X_k O_k^T`` over the patches in ``use``, ``fixed`` nodes given.
+
+    The matrix depends only on which nodes each patch holds, so it is factored
+    once and every alternation with the Procrustes update costs one solve.
+    """
+
+    def __init__(self, patches: Patches, use: np.ndarray, n: int, fixed: np.ndarray, fixed_pos: np.ndarray):
+        sizes = np.diff(patches.ptr)
+        kk = np.flatnonzero(use)
+        rows, cols, vals, self.groups, r0 = [], [], [], [], 0
+        for s in np.unique(sizes[kk]).tolist():
+            g = kk[sizes[kk] == s]
+            ent = patches.ptr[g][:, None] + np.arange(s)  # (b, s)
+            nodes = patches.nodes[ent]
+            rr = r0 + np.arange(g.size * s).reshape(g.size, s)
+            rows.append(np.repeat(rr[:, :, None], s, axis=2).ravel())
+            cols.append(np.repeat(nodes[:, None, :], s, axis=1).ravel())
+            vals.append(np.broadcast_to(np.eye(s) - 1.0 / s, (g.size, s, s)).ravel())
+            self.groups.append((g, patches.coords[ent]))
+            r0 += g.size * s
+        a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
+        covered = np.zeros(n, bool)
+        covered[np.concatenate(cols)] = True
+        is_fixed = np.zeros(n, bool)
+        is_fixed[fixed] = True
+        self.unk = np.flatnonzero(covered & ~is_fixed)
+        fx = np.flatnonzero(is_fixed & covered)
+        full = np.zeros((n, 3))
+        full[fixed] = fixed_pos
+        self.base = np.full((n, 3), np.nan)
+        self.base[fx] = full[fx]
+        self.au = a[:, self.unk].tocsc()
+        self.known = a[:, fx] @ full[fx]
+        normal = (self.au.T @ self.au).tocsc()
+        # the diagonal shift guards roundoff only (every covered node is tied by its patches' centring)
+        normal = normal + sp.diags(np.full(self.unk.size, 1e-13 * normal.diagonal().max()))
+        self.factor = splu_spd(normal)
+
+    def solve(self, rot: np.ndarray) -> np.ndarray:
+        y = np.concatenate([np.einsum("bsj,bij->bsi", x, rot[g]).reshape(-1, 3) for g, x in self.groups])
+        pos = self.base.copy()
+        pos[self.unk] = self.factor.solve(np.asarray(self.au.T @ (y - self.known)))
+        return pos
+
+
 def _positions(patches: Patches, rot: np.ndarray, use: np.ndarray, n: int, fixed: np.ndarray,
                fixed_pos: np.ndarray) -> np.ndarray:
-    """Least squares ``(I - 11^T/s) p[P_k] = X_k O_k^T`` over the patches in ``use``, ``fixed`` nodes given."""
-    sizes = np.diff(patches.ptr)
-    kk = np.flatnonzero(use)
-    rows, cols, vals, rhs, r0 = [], [], [], [], 0
-    for s in np.unique(sizes[kk]).tolist():
-        g = kk[sizes[kk] == s]
-        ent = patches.ptr[g][:, None] + np.arange(s)  # (b, s)
-        nodes = patches.nodes[ent]
-        cen = np.eye(s) - 1.0 / s
-        rr = r0 + np.arange(g.size * s).reshape(g.size, s)
-        rows.append(np.repeat(rr[:, :, None], s, axis=2).ravel())
-        cols.append(np.repeat(nodes[:, None, :], s, axis=1).ravel())
-        vals.append(np.broadcast_to(cen, (g.size, s, s)).ravel())
-        rhs.append(np.einsum("bsj,bij->bsi", patches.coords[ent], rot[g]).reshape(-1, 3))
-        r0 += g.size * s
-    a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
-    y = np.concatenate(rhs)
-    covered = np.zeros(n, bool)
-    covered[np.concatenate(cols)] = True
-    is_fixed = np.zeros(n, bool)
-    is_fixed[fixed] = True
-    unk = np.flatnonzero(covered & ~is_fixed)
-    fx = np.flatnonzero(is_fixed & covered)
-    pos = np.full((n, 3), np.nan)
-    full = np.zeros((n, 3))
-    full[fixed] = fixed_pos
-    pos[fx] = full[fx]
-    au = a[:, unk].tocsc()
-    normal = (au.T @ au).tocsc()
-    # a node that only one patch's centring ties is still determined; the diagonal shift guards roundoff only
-    normal = normal + sp.diags(np.full(unk.size, 1e-13 * normal.diagonal().max()))
-    pos[unk] = splu_spd(normal).solve(np.asarray(au.T @ (y - a[:, fx] @ full[fx])))
-    return pos
+    """One solve of :class:`_Stitch`."""
+    return _Stitch(patches, use, n, fixed, fixed_pos).solve(rot)
 
 
 def _align(p: np.ndarray, ref: np.ndarray, *, scale: bool):
@@ -428,7 +451,7 @@ def _align(p: np.ndarray, ref: np.ndarray, *, scale: bool):
     array, or None when they share fewer than four nodes or only flat ones.
     """
     common = np.flatnonzero(np.isfinite(p).all(axis=1) & np.isfinite(ref).all(axis=1))
-    if common.size < 4 or _flat(ref[common]) or _flat(p[common]):
+    if common.size < ALIGN_MIN or _flat(ref[common], ALIGN_FLATNESS) or _flat(p[common], ALIGN_FLATNESS):
         return None
     mp, mr = p[common].mean(axis=0), ref[common].mean(axis=0)
     a, b = p[common] - mp, ref[common] - mr
@@ -540,14 +563,29 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
             grown = True
     if not use.any():
         return pos
-    for it in range(iterations + 1):
-        pos = _positions(patches, rot, use, n, anchors, anchor_positions)
-        if it == iterations:
+    ls = _Stitch(patches, use, n, anchors, anchor_positions)
+    kk = np.flatnonzero(use)
+    ptr = patches.ptr
+    owner = np.repeat(np.arange(len(patches)), np.diff(ptr))
+    pos = ls.solve(rot)
+    extent = float(np.ptp(anchor_positions, axis=0).max()) if anchors.size else 1.0
+    for _ in range(iterations):
+        # Procrustes of every patch at once: cross-covariances by segment sums over the members
+        q = pos[patches.nodes]
+        sel = use[owner]
+        qc = q - np.stack([np.bincount(owner[sel], q[sel][:, c], minlength=len(patches)) for c in range(3)], 1)[
+            owner] / np.diff(ptr)[owner][:, None]
+        cross = np.zeros((len(patches), 9))
+        prod = (qc[:, :, None] * patches.coords[:, None, :]).reshape(-1, 9)
+        for c in range(9):
+            cross[:, c] = np.bincount(owner[sel], prod[sel][:, c], minlength=len(patches))
+        u, _, vt = np.linalg.svd(cross[kk].reshape(-1, 3, 3))
+        rot[kk] = u @ vt
+        new = ls.solve(rot)
+        moved = float(np.nanmax(np.abs(new - pos)))
+        pos = new
+        if moved <= STITCH_TOL * extent:
             break
-        for kk in np.flatnonzero(use).tolist():
-            nodes, x = patches.members(kk)
-            q = pos[nodes] - pos[nodes].mean(axis=0)
-            rot[kk] = _procrustes(x, q)
     return pos
 
 
@@ -585,16 +623,58 @@ def stitched_start(measurements: Measurements, *, sigma: float | None = None,
     pos = stitch_patches(_patches(dist, sig, scale_free), net.n, anchors, net.positions[anchors],
                          ranges=(dist, sig), iterations=iterations)
     pos[anchors] = net.positions[anchors]
+    return _place(pos, dist, sig, scale_free)
+
+
+def _place(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool) -> np.ndarray:
     placed = np.isfinite(pos).all(axis=1)
-    if placed.sum() > anchors.size:
-        if scale_free:  # the ranges' common scale, from the pairs placed
-            d = dist.tocoo()
-            ok = placed[d.row] & placed[d.col]
-            s = float(np.median(np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]))
-            dist, sig = dist * s, sig * s
-        while _extend(pos, dist, sig) + _mirror_search(pos, dist, sig):
-            pass
+    d = dist.tocoo()
+    ok = placed[d.row] & placed[d.col]
+    if not ok.any():
+        return pos
+    if scale_free:  # the ranges' common scale, from the pairs placed
+        s = float(np.median(np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]))
+        dist, sig = dist * s, sig * s
+    while _extend(pos, dist, sig) + _mirror_search(pos, dist, sig):
+        pass
     return pos
+
+
+def place_by_ranges(measurements: Measurements, positions: np.ndarray, *, sigma: float | None = None) -> np.ndarray:
+    """Unlocated nodes placed from the ranges to located ones: multilateration and joint mirror choices.
+
+    Repeatedly, a node with ranges to four or more located nodes that are not
+    coplanar is placed by multilateration, and groups of nodes with ranges to
+    exactly three are placed at the combination of mirror images that fits
+    the ranges among them (:func:`_mirror_search`); a placement is kept only
+    when it fits its ranges.  Ratios give ranges up to a scale, taken from the
+    located pairs.
+
+    Parameters
+    ----------
+    measurements : Measurements
+        With distance or ratio records (others are ignored).
+    positions : numpy.ndarray, shape (n, 3)
+        NaN rows for unlocated nodes.
+    sigma : float, optional
+        Sigma of distance records without one.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 3)
+        A copy with the nodes that could be placed filled in.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(40, degree=12, sensors="distance", seed=0, localizable=False)
+    >>> p = net.positions.copy(); p[net.free[:5]] = np.nan
+    >>> bool(np.allclose(place_by_ranges(simulate(net), p)[net.free[:5]], net.positions[net.free[:5]]))
+    True
+    """
+    pos = np.array(positions, float)
+    return _place(pos, *_range_matrix(measurements, sigma))
 
 
 def _limit(dof: int) -> float:
