@@ -228,6 +228,18 @@ def test_cli_refines_noisy_files_by_default(tmp_path, capsys):
     assert "std" in capsys.readouterr().out.splitlines()[1]
 
 
+def test_cli_refines_a_range_network_from_the_stitched_start(tmp_path, capsys):
+    # the linear estimate of a noisy distance-only network is tens of units off; the stitched start is not
+    net = random_network(120, n_anchors=8, degree=12, sensors="distance", seed=4, localizable=False)
+    path = tmp_path / "d.json"
+    path.write_text(json.dumps(problem_to_dict(Problem(net, noise={"distance": 0.05}, seed=5))))
+    assert main(["solve", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["start"] == "stitched" and out["rmse"] < 0.2
+    assert main(["solve", str(path), "--json", "--no-refine", "--partial"]) == 1
+    assert json.loads(capsys.readouterr().out)["rmse"] > 10 * out["rmse"]
+
+
 def test_cli_refine_applies_to_measurements_and_the_closed_form(capsys):
     assert main(["solve", str(PROBLEMS / "fang2020_fig4.json"), "--refine"]) == 2
     assert "no measurements" in capsys.readouterr().err

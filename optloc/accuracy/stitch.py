@@ -51,7 +51,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, eigsh, lsqr
 
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
-from ..measurements import Measurements
+from ..measurements import Measurements, exact_values
 from .fisher import DEFAULT_RELATIVE_SIGMA
 
 __all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "refinement_start", "place_by_ranges",
@@ -791,17 +791,39 @@ def _mirror_search(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix) -> 
 
 #: Kinds whose records give ranges (a ratio: two, up to the node's scale).
 RANGE_KINDS = ("distance", "ratio")
+#: Share of the linear estimate's located nodes the stitched start must locate to be chosen.
+STITCHED_COVERAGE = 0.8
+
+
+def _range_misfit(meas: Measurements, pos: np.ndarray) -> float:
+    """Median normalized residual of the range records among located nodes (inf if none)."""
+    located = np.isfinite(pos).all(axis=1)
+    z = []
+    for kind in RANGE_KINDS:
+        t = meas.tables.get(kind)
+        if t is None or not len(t):
+            continue
+        nodes = np.column_stack([t.at, t.to.reshape(len(t), -1)])
+        ok = located[nodes].all(axis=1)
+        if not ok.any():
+            continue
+        h = exact_values(kind, t.at[ok], t.to[ok], np.where(located[:, None], pos, 0.0), meas.network.frames)
+        s = _record_sigmas(t, None, float(np.median(t.value)) if kind == "distance" else 1.0)[ok]
+        z.append(np.abs(h - t.value[ok]) / (s if kind == "distance" else s * t.value[ok]))
+    return float(np.median(np.concatenate(z))) if z else float("inf")
 
 
 def refinement_start(measurements: Measurements, linear_positions: np.ndarray) -> tuple[np.ndarray, str]:
-    """The start of the refinement: the linear estimate, or the stitched one where it locates more.
+    """The start of the refinement: the linear estimate, or the stitched one where it is better.
 
-    With distance or ratio records, :func:`stitched_start` is computed too;
-    it is chosen when it locates at least as many free nodes as the linear
-    estimate.  On range-only networks it locates nearly all of them, within
-    a few sigmas (the linear estimate of these networks can be tens of units
-    off: ``benchmarks/RESULTS.md``); where other kinds are mixed in, it sees
-    only the range-measuring part and the linear estimate is kept.
+    With distance or ratio records, :func:`stitched_start` is computed too.
+    It is chosen when it locates at least :data:`STITCHED_COVERAGE` of the
+    free nodes the linear estimate locates and fits the range records
+    better (median normalized residual over the records among the nodes each
+    locates).  On range-only networks it locates nearly every node, within a
+    few sigmas, where the linear estimate can be tens of units off
+    (``benchmarks/RESULTS.md``); where other kinds are mixed in, it sees only
+    the range-measuring part and the linear estimate is kept.
 
     Parameters
     ----------
@@ -830,4 +852,7 @@ def refinement_start(measurements: Measurements, linear_positions: np.ndarray) -
     free = net.free
     n_lin = int(np.isfinite(lin[free]).all(axis=1).sum())
     n_st = int(np.isfinite(stitched[free]).all(axis=1).sum())
-    return (stitched, "stitched") if n_st >= n_lin and n_st > 0 else (lin, "linear")
+    if n_st == 0 or n_st < STITCHED_COVERAGE * n_lin:
+        return lin, "linear"
+    better = _range_misfit(measurements, stitched) < _range_misfit(measurements, lin)
+    return (stitched, "stitched") if better else (lin, "linear")
