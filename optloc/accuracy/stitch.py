@@ -48,6 +48,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import ArpackNoConvergence, eigsh, lsqr
+from scipy.spatial.transform import Rotation
 
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
@@ -80,6 +81,12 @@ PATCH_MIN = 5
 EXACT_FLOOR = 1e-9
 #: Error of the placed positions, in range sigmas, allowed when a node is placed from them (:func:`_limit`).
 PLACED_ERROR = 3.0
+#: Rotations each reflection of a cluster's pose is fitted from (:func:`_pose_by_ranges`).
+POSE_STARTS = 12
+#: Two poses are distinct when they move the cluster by more than this fraction of its RMS radius.
+POSE_DISTINCT = 0.05
+#: A reflection is chosen by the reference positions only when it is this much closer than the other.
+MIRROR_MARGIN = 0.5
 #: Largest group of mirror-ambiguous nodes whose combinations :func:`_mirror_search` enumerates.
 MIRROR_GROUP = 10
 #: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
@@ -460,6 +467,85 @@ def _align(p: np.ndarray, ref: np.ndarray, *, scale: bool):
     return g, s, lambda x: s * (x - mp) @ g.T + mr
 
 
+def _align_three(p: np.ndarray, ref: np.ndarray, reference: np.ndarray, *, scale: bool):
+    """As :func:`_align` on exactly three common nodes, the reflection chosen by ``reference`` (or None)."""
+    common = np.flatnonzero(np.isfinite(p).all(axis=1) & np.isfinite(ref).all(axis=1))
+    both = np.isfinite(p).all(axis=1) & np.isfinite(reference).all(axis=1)
+    if common.size != 3 or both.sum() < PATCH_MIN:
+        return None
+    mp, mr = p[common].mean(axis=0), ref[common].mean(axis=0)
+    a, b = p[common] - mp, ref[common] - mr
+    sv = np.linalg.svd(a, compute_uv=False)
+    if sv[1] <= FLATNESS * sv[0]:  # colinear: a rotation about the line is free too
+        return None
+    normal = np.cross(a[1] - a[0], a[2] - a[0])
+    normal /= np.linalg.norm(normal)
+    g0 = _procrustes(a, b)
+    s = float(np.sum(b * (a @ g0.T)) / np.sum(a * a)) if scale else 1.0
+    cands = [g0, g0 @ (np.eye(3) - 2.0 * np.outer(normal, normal))]
+    miss = [float(np.sqrt(np.mean(np.sum((s * (p[both] - mp) @ g.T + mr - reference[both]) ** 2, axis=1))))
+            for g in cands]
+    best = int(np.argmin(miss))
+    if not miss[best] < MIRROR_MARGIN * miss[1 - best]:
+        return None
+    g = cands[best]
+    return g, s, lambda x: s * (x - mp) @ g.T + mr
+
+
+def _pose_by_ranges(p: np.ndarray, known: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, unit: float):
+    """Rigid motion (reflection allowed) of a cluster fitted to its ranges to known nodes and its common nodes.
+
+    ``p`` are the cluster's positions in its own frame at the ranges' scale
+    (``unit`` times the frame of the cluster, to which the returned map
+    applies).  Each reflection is fitted from :data:`POSE_STARTS` rotations;
+    the best fit is kept when it is plausible (:func:`_limit`) and no
+    distinct pose (cluster moved by more than :data:`POSE_DISTINCT` of its
+    size) is; otherwise None.
+    """
+    inside = np.isfinite(p).all(axis=1)
+    have = np.isfinite(known).all(axis=1)
+    common = np.flatnonzero(inside & have)
+    d = dist.tocoo()
+    sg = sig.tocoo()
+    cross = inside[d.row] & have[d.col] & ~have[d.row] & ~inside[d.col]
+    i, j, dd, ss = d.row[cross], d.col[cross], d.data[cross], sg.data[cross]
+    if i.size + 3 * common.size < 7 or i.size + common.size < 4:
+        return None
+    ps = np.median(ss) if ss.size else 1.0
+    cen = p[inside].mean(axis=0)
+    size = float(np.sqrt(np.mean(np.sum((p[inside] - cen) ** 2, axis=1))))
+    attach = np.concatenate([known[j], known[common]]) if (j.size or common.size) else known[have]
+    target = attach.mean(axis=0)
+
+    def fun(x, flip):
+        o = Rotation.from_rotvec(x[:3]).as_matrix() @ flip
+        y = (p - cen) @ o.T + x[3:]
+        r = (np.linalg.norm(y[i] - known[j], axis=1) - dd) / ss
+        return np.concatenate([r, ((y[common] - known[common]) / ps).ravel()])
+
+    fits = []
+    for flip in (np.eye(3), np.diag([1.0, 1.0, -1.0])):
+        for rv in Rotation.random(POSE_STARTS, random_state=0).as_rotvec():
+            res = least_squares(fun, np.concatenate([rv, target]), args=(flip,), method="lm" if
+                                i.size + 3 * common.size >= 6 else "trf")
+            o = Rotation.from_rotvec(res.x[:3]).as_matrix() @ flip
+            fits.append((float(np.sum(res.fun**2)), o, res.x[3:]))
+    fits.sort(key=lambda f: f[0])
+    chi2, o, t = fits[0]
+    dof = i.size + 3 * common.size - 6
+    if chi2 > _limit(dof):
+        return None
+    moved = (p[inside] - cen) @ o.T + t
+    for c2, o2, t2 in fits[1:]:
+        if c2 > _limit(dof):
+            break
+        other = (p[inside] - cen) @ o2.T + t2
+        if np.sqrt(np.mean(np.sum((other - moved) ** 2, axis=1))) > POSE_DISTINCT * max(size, 1e-300):
+            return None  # two distinct poses fit: ambiguous
+    # in the cluster's own frame: x -> unit (x - cen / unit) O^T + t
+    return o, 1.0, lambda x: (unit * x - cen) @ o.T + t
+
+
 def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` for centred point sets."""
     u, _, vt = np.linalg.svd(b.T @ a)
@@ -510,7 +596,7 @@ def _clusters(local: list, ranges) -> list:
 
 
 def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positions: np.ndarray, *,
-                   ranges: tuple[sp.csr_matrix, sp.csr_matrix] | None = None,
+                   ranges: tuple[sp.csr_matrix, sp.csr_matrix] | None = None, reference: np.ndarray | None = None,
                    iterations: int = STITCH_ITERATIONS) -> np.ndarray:
     """Global positions from patches (module docstring, steps 2-3); NaN rows for nodes left out.
 
@@ -520,6 +606,10 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
     sigma)`` matrices of the patches, are given); each cluster is put in the
     anchors' frame by the known nodes it holds (the anchors, then the nodes
     of clusters already placed; a similarity when the patches are scale-free).
+    A cluster that holds only three known nodes is placed up to a reflection
+    through their plane; with ``reference`` positions (e.g. the linear
+    estimate: its errors are smooth, its handedness right) the reflection
+    closer to them is taken when it is clearly closer.
 
     Examples
     --------
@@ -550,6 +640,10 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
             if use[done].any():
                 continue
             fit = _align(ref, known, scale=scale is None)
+            if fit is None and reference is not None:
+                fit = _align_three(ref, known, reference, scale=scale is None)
+            if fit is None and ranges is not None and scale is not None:
+                fit = _pose_by_ranges(ref * scale, known, *ranges, scale)
             if fit is None:
                 continue
             g, s, move = fit
@@ -589,7 +683,7 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
     return pos
 
 
-def stitched_start(measurements: Measurements, *, sigma: float | None = None,
+def stitched_start(measurements: Measurements, *, sigma: float | None = None, reference: np.ndarray | None = None,
                    iterations: int = STITCH_ITERATIONS) -> np.ndarray:
     """Positions of a range network from stitched patch embeddings (module docstring).
 
@@ -599,8 +693,11 @@ def stitched_start(measurements: Measurements, *, sigma: float | None = None,
         Records with distance records among them (only those are used).
     sigma : float, optional
         Sigma of distance records without one.
+    reference : numpy.ndarray, shape (n, 3), optional
+        Positions that choose the reflection of parts held by only three
+        anchors (:func:`stitch_patches`), e.g. the linear estimate.
     iterations : int
-        Position / Procrustes alternations.
+        Most position / Procrustes alternations.
 
     Returns
     -------
@@ -621,7 +718,7 @@ def stitched_start(measurements: Measurements, *, sigma: float | None = None,
     anchors = net.anchor_indices
     dist, sig, scale_free = _range_matrix(measurements, sigma)
     pos = stitch_patches(_patches(dist, sig, scale_free), net.n, anchors, net.positions[anchors],
-                         ranges=(dist, sig), iterations=iterations)
+                         ranges=(dist, sig), reference=reference, iterations=iterations)
     pos[anchors] = net.positions[anchors]
     return _place(pos, dist, sig, scale_free)
 
@@ -848,7 +945,7 @@ def refinement_start(measurements: Measurements, linear_positions: np.ndarray) -
     lin = np.asarray(linear_positions, float)
     if not any(k in measurements.tables and len(measurements.tables[k]) for k in RANGE_KINDS):
         return lin, "linear"
-    stitched = stitched_start(measurements)
+    stitched = stitched_start(measurements, reference=lin)
     free = net.free
     n_lin = int(np.isfinite(lin[free]).all(axis=1).sum())
     n_st = int(np.isfinite(stitched[free]).all(axis=1).sum())
