@@ -120,14 +120,17 @@ def test_records_without_sigma_use_a_default():
     assert np.isfinite(p[net.free]).all(axis=1).mean() > 0.8 and _rmse(p, net) < 1.0
 
 
-def test_refinement_start_picks_by_what_each_locates():
+def test_refinement_start_picks_by_coverage_and_fit():
     rp = _net("relative_position", n=60, seed=1)
-    p, name = refinement_start(simulate(rp, seed=0), rp.positions)
-    assert name == "linear" and p is not None
+    assert refinement_start(simulate(rp, seed=0), rp.positions)[1] == "linear"  # no ranges
     dn = _net("distance", n=60, seed=1)
-    lin = dn.positions.copy()
-    lin[dn.free[:10]] = np.nan  # a linear estimate that leaves nodes out
-    assert refinement_start(simulate(dn, seed=0), lin)[1] == "stitched"
+    meas = simulate(dn, {"distance": 0.05}, seed=0)
+    soft = dn.positions + 5.0 * np.sin(dn.positions[:, [1, 2, 0]] / 20.0)  # a linear estimate's smooth error
+    soft[dn.anchors] = dn.positions[dn.anchors]
+    assert refinement_start(meas, soft)[1] == "stitched"
+    few = np.full_like(soft, np.nan)
+    few[dn.anchors] = dn.positions[dn.anchors]
+    assert refinement_start(meas, few)[1] == "stitched"  # it locates nothing: coverage decides
 
 
 def test_no_range_records_is_refused():
