@@ -177,3 +177,20 @@ def test_place_by_ranges_leaves_what_the_ranges_do_not_fix():
     out = place_by_ranges(meas, p)
     ok = np.isfinite(out).all(axis=1)
     assert np.allclose(out[ok], net.positions[ok], atol=1e-6)
+
+
+def test_refine_repairs_a_node_left_in_a_local_minimum(monkeypatch):
+    # from the linear estimate of an angle network (RMSE 24) one node ends 8.7 off with most of its records
+    # failing; re-placed from its fitted neighbours it joins the rest
+    import optloc
+    import optloc.accuracy.refine as refine_module
+
+    net = random_network(200, n_anchors=8, degree=12, sensors="angle", seed=5, localizable=False)
+    asm = optloc.build_system(optloc.Problem(net, noise={"angle": 0.01}, seed=6))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lin = optloc.solve_closed_form(asm.anchored, partial=True)
+        sol = refine(asm.measurements, lin.positions, compute_std=False)
+        assert sol.info["repaired"] and (sol.errors(net.positions) > 1).sum() == 0
+        monkeypatch.setattr(refine_module, "REPAIR_ROUNDS", 0)
+        plain = refine(asm.measurements, lin.positions, compute_std=False)
+    assert (plain.errors(net.positions) > 1).sum() == 1 and plain.info["repaired"] == []

@@ -146,6 +146,10 @@ MULTISTART = (0.1, 0.5, 1.0, 1.0)
 WAVE_SUPPORT = 4
 #: Iterations of each initialization wave (its nodes alone, the rest fixed).
 WAVE_ITERATIONS = 30
+#: Rounds of re-placing the nodes whose records mostly fail after the fit (:func:`_repair`).
+REPAIR_ROUNDS = 2
+#: Share of a node's records beyond the robust threshold at which :func:`_repair` re-places it.
+MISPLACED_SHARE = 0.25
 _LENGTH_KINDS = ("relative_position", "distance")
 
 
@@ -700,6 +704,55 @@ def _prefit(sub: Measurements, p: np.ndarray, q: np.ndarray, located: np.ndarray
     return p, q, int(run["iterations"])
 
 
+def _misplaced(meas: Measurements, z: np.ndarray, c2: np.ndarray, n: int) -> np.ndarray:
+    """Nodes with two or more records, and :data:`MISPLACED_SHARE` of them, beyond the robust threshold."""
+    bad, total, r0 = np.zeros(n), np.zeros(n), 0
+    for t in meas.tables.values():
+        nodes = _involved(t)
+        fail = (z[r0 : r0 + len(t)] > c2[r0 : r0 + len(t)]).astype(float)
+        bad += np.bincount(nodes.ravel(), np.repeat(fail, nodes.shape[1]), minlength=n)
+        total += np.bincount(nodes.ravel(), minlength=n)
+        r0 += len(t)
+    return (bad >= 2) & (bad >= MISPLACED_SHARE * total)
+
+
+def _repair(fit: _Fit, sub: Measurements, p: np.ndarray, q: np.ndarray, run: dict, use: np.ndarray,
+            pos_nodes: np.ndarray, frame_nodes: np.ndarray, own_frames: bool, sigma: dict, loss: str,
+            f_scale: float, length: float, max_iterations: int, tolerance: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict, list]:
+    """Re-place the nodes whose records mostly fail (:func:`_misplaced`) from their neighbours and refit.
+
+    A node the start put far off (the linear estimate of a soft network) can
+    sit in a local minimum the joint fit does not leave; with its neighbours
+    now at their fitted positions, a fresh placement (:func:`_wave`) finds
+    the right one.  A round is kept only if the refit lowers the cost; the
+    rounds share what is left of ``max_iterations``.
+    """
+    repaired: list = []
+    movable = np.zeros(p.shape[0], bool)
+    movable[pos_nodes] = True
+    for _ in range(REPAIR_ROUNDS):
+        budget = max_iterations - run["iterations"]
+        bad = _misplaced(sub, fit.z(_model(sub, p, q)), fit.c2, p.shape[0]) & movable
+        if budget <= 0 or not bad.any():
+            break
+        wave = np.flatnonzero(bad)
+        start = p.copy()
+        start[wave] = np.nan
+        cp, cq = _wave(sub, start, q, use & ~bad, wave, frame_nodes, own_frames, sigma, loss, f_scale, length,
+                       tolerance, rng)
+        if not np.isfinite(cp[wave]).all():  # no usable start for some of them: keep the fit as it is
+            break
+        with np.errstate(invalid="ignore", divide="ignore"):  # a start may put two nodes at one point
+            cp, cq, again = _lm(fit, cp, cq, pos_nodes, frame_nodes, length, budget, tolerance)
+        if not again["cost"] < run["cost"]:
+            break
+        p, q = cp, cq
+        run = {**again, "iterations": run["iterations"] + again["iterations"], "initial_cost": run["initial_cost"]}
+        repaired += wave.tolist()
+    return p, q, run, sorted(set(repaired))
+
+
 # ------------------------------------------------------------------ report
 def _labels_of(net, nodes) -> list:
     return [net.labels[int(i)] for i in np.asarray(nodes).reshape(-1)]
@@ -727,7 +780,7 @@ def _outlier_report(meas: Measurements, ids: np.ndarray, kind: np.ndarray, z: np
 # ------------------------------------------------------------------ the public function
 def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: ArrayLike | None = None,
            sigma: Mapping[str, float] | None = None, loss: str = "huber", f_scale: float | None = None,
-           engine: str = "lm", max_iterations: int = 100, tolerance: float = 1e-8,
+           engine: str = "lm", max_iterations: int = 300, tolerance: float = 1e-8,
            locate_undetermined: bool = True, outlier_alpha: float = OUTLIER_ALPHA, compute_std: bool = True,
            seed: Seed = 0) -> Solution:
     """Maximum-likelihood refinement of positions on the raw measurements (module docstring).
@@ -880,6 +933,10 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         pfull, q, run = _scipy(fit, pfull, q, pos_nodes, frame_nodes, length, int(max_iterations), tolerance,
                                f_scale)
     timings["fit"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    pfull, q, run, repaired = _repair(fit, sub, pfull, q, run, use, pos_nodes, frame_nodes, frames is None,
+                                      sigma_fill, loss, f_scale, length, max_iterations, tolerance, rng)
+    timings["repair"] = time.perf_counter() - t1
 
     # residuals, chi-square, outliers
     z = fit.z(_model(sub, pfull, q))
@@ -931,7 +988,7 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
             "sigma_defaults": sigma_fill, "record_ids": ids, "normalized_residuals": norm_res, "p_values": pv,
             "chi2": chi2, "outliers": outliers, "std": std, "covariance": cov, "rmse_bound": rmse_bound,
             "initialized": _labels_of(net, initialized), "waves": waves,
-            "prefit_iterations": prefit,
+            "prefit_iterations": prefit, "repaired": _labels_of(net, repaired),
             "undetermined": _labels_of(net, np.flatnonzero(undetermined & ~net.anchors)), "frames": q,
             "timings": timings}
     return Solution(positions=positions, free=free, labels=list(net.labels), method="refine", status=status,
