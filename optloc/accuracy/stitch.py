@@ -467,11 +467,16 @@ def _align(p: np.ndarray, ref: np.ndarray, *, scale: bool):
     return g, s, lambda x: s * (x - mp) @ g.T + mr
 
 
-def _align_three(p: np.ndarray, ref: np.ndarray, reference: np.ndarray, *, scale: bool):
-    """As :func:`_align` on exactly three common nodes, the reflection chosen by ``reference`` (or None)."""
+def _align_three(p: np.ndarray, ref: np.ndarray, reference: np.ndarray | None, ranges, *, scale: bool):
+    """As :func:`_align` on exactly three common nodes, choosing the reflection through their plane.
+
+    The ranges between the cluster and known nodes outside it decide when
+    there are any (the reflection whose chi-square is lower by more than
+    :data:`MIRROR_MARGIN`); else the ``reference`` positions (the reflection
+    closer to them by that margin); else None.
+    """
     common = np.flatnonzero(np.isfinite(p).all(axis=1) & np.isfinite(ref).all(axis=1))
-    both = np.isfinite(p).all(axis=1) & np.isfinite(reference).all(axis=1)
-    if common.size != 3 or both.sum() < PATCH_MIN:
+    if common.size != 3:
         return None
     mp, mr = p[common].mean(axis=0), ref[common].mean(axis=0)
     a, b = p[common] - mp, ref[common] - mr
@@ -483,13 +488,26 @@ def _align_three(p: np.ndarray, ref: np.ndarray, reference: np.ndarray, *, scale
     g0 = _procrustes(a, b)
     s = float(np.sum(b * (a @ g0.T)) / np.sum(a * a)) if scale else 1.0
     cands = [g0, g0 @ (np.eye(3) - 2.0 * np.outer(normal, normal))]
-    miss = [float(np.sqrt(np.mean(np.sum((s * (p[both] - mp) @ g.T + mr - reference[both]) ** 2, axis=1))))
-            for g in cands]
+    moves = [(lambda x, g=g: s * (x - mp) @ g.T + mr) for g in cands]
+    inside, have = np.isfinite(p).all(axis=1), np.isfinite(ref).all(axis=1)
+    miss = None
+    if ranges is not None and not scale:
+        d, sg = ranges[0].tocoo(), ranges[1].tocoo()
+        cross = inside[d.row] & have[d.col] & ~have[d.row] & ~inside[d.col]
+        if cross.any():
+            i, j = d.row[cross], d.col[cross]
+            miss = [float(np.sum(((np.linalg.norm(mv(p)[i] - ref[j], axis=1) - d.data[cross]) / sg.data[cross])
+                                 ** 2)) for mv in moves]
+    if miss is None and reference is not None:
+        both = inside & np.isfinite(reference).all(axis=1)
+        if both.sum() >= PATCH_MIN:
+            miss = [float(np.mean(np.sum((mv(p)[both] - reference[both]) ** 2, axis=1))) for mv in moves]
+    if miss is None:
+        return None
     best = int(np.argmin(miss))
     if not miss[best] < MIRROR_MARGIN * miss[1 - best]:
         return None
-    g = cands[best]
-    return g, s, lambda x: s * (x - mp) @ g.T + mr
+    return cands[best], s, moves[best]
 
 
 def _pose_by_ranges(p: np.ndarray, known: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, unit: float):
@@ -640,8 +658,8 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
             if use[done].any():
                 continue
             fit = _align(ref, known, scale=scale is None)
-            if fit is None and reference is not None:
-                fit = _align_three(ref, known, reference, scale=scale is None)
+            if fit is None:
+                fit = _align_three(ref, known, reference, ranges, scale=scale is None)
             if fit is None and ranges is not None and scale is not None:
                 fit = _pose_by_ranges(ref * scale, known, *ranges, scale)
             if fit is None:
