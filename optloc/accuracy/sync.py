@@ -423,13 +423,6 @@ class _Directions:
         vals = np.concatenate([blk, blk, -blk, -blk]).reshape(-1)
         self.k = sp.csr_matrix((vals, (rows, cols)), shape=(3 * self.n,) * 2)
 
-    def spread(self) -> np.ndarray:
-        """Per node, the smallest eigenvalue of the sum of its records' projectors."""
-        acc = np.zeros((self.n, 3, 3))
-        np.add.at(acc, self.at, self.proj)
-        np.add.at(acc, self.to, self.proj)
-        return np.linalg.eigvalsh(acc)[:, 0]
-
     def reduced(self, unk: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
         idx = (3 * unk[:, None] + np.arange(3)).ravel()
         a = self.k[idx][:, idx].tocsc()
@@ -483,14 +476,45 @@ def _line(x: np.ndarray) -> bool:
     return sv.size < 2 or sv[1] <= 0.05 * sv[0]
 
 
-def _component_nodes(n: int, at: np.ndarray, to: np.ndarray, g: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Nodes on the records in ``mask`` whose directions there are spread (not all parallel)."""
-    sel = np.flatnonzero(mask)
+def _spread(n: int, at: np.ndarray, to: np.ndarray, g: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Per node, the smallest eigenvalue of the sum of ``I - g g^T`` over its records whose other end is in ``ends``."""
     acc = np.zeros((n, 3, 3))
-    proj = np.eye(3) - g[sel][:, :, None] * g[sel][:, None, :]
-    np.add.at(acc, at[sel], proj)
-    np.add.at(acc, to[sel], proj)
-    return np.flatnonzero(np.linalg.eigvalsh(acc)[:, 0] > DIRECTION_SPREAD)
+    proj = np.eye(3) - g[:, :, None] * g[:, None, :]
+    a, t = ends[to], ends[at]
+    np.add.at(acc, at[a], proj[a])
+    np.add.at(acc, to[t], proj[t])
+    return np.linalg.eigvalsh(acc)[:, 0]
+
+
+def _bodies(n: int, at: np.ndarray, to: np.ndarray, g: np.ndarray) -> list:
+    """Sets of nodes whose relative positions the directions fix up to a translation and a scale.
+
+    Each body grows from a seed pair (a record between the two nodes of most
+    records not yet in a body) by adding, round by round, every node with
+    :data:`DIRECTION_SPREAD` spread directions to the body (two non-parallel
+    records, a triangulation): a sufficient test of parallel rigidity.  Bodies
+    are disjoint, largest first; bodies of fewer than four nodes are dropped.
+    """
+    free = np.ones(n, bool)
+    deg = np.bincount(at, minlength=n) + np.bincount(to, minlength=n)
+    out = []
+    while True:
+        cand = free[at] & free[to]
+        if not cand.any():
+            break
+        r = np.flatnonzero(cand)[int(np.argmax((deg[at] + deg[to])[cand]))]
+        body = np.zeros(n, bool)
+        body[[at[r], to[r]]] = True
+        while True:
+            new = free & ~body & (_spread(n, at, to, g, body) > DIRECTION_SPREAD)
+            if not new.any():
+                break
+            body |= new
+        free &= ~body
+        if body.sum() >= 4:
+            out.append(np.flatnonzero(body))
+    out.sort(key=lambda b: -b.size)
+    return out
 
 
 def _lengths(x: np.ndarray, at: np.ndarray, to: np.ndarray) -> np.ndarray:
@@ -509,10 +533,10 @@ def frame_start(measurements: Measurements, *, reference: np.ndarray | None = No
     measurements : Measurements
         With bearing, relative-position or angle records (only those are used).
     reference : numpy.ndarray, shape (n, 3), optional
-        Positions (e.g. the linear estimate) that pose a component with fewer
-        than :data:`ANCHORS_MIN` anchors not on a line, by a similarity fitted
-        on the nodes both locate (its anchors kept fixed when it has two);
-        without it such components are left NaN.
+        Positions (e.g. the linear estimate) that pose, by a similarity
+        fitted on the nodes both locate, a rigid body with fewer than two
+        anchors or in a component where no body has :data:`ANCHORS_MIN`
+        anchors not on a line; without it such bodies are left NaN.
 
     Returns
     -------
@@ -550,51 +574,68 @@ def frame_start(measurements: Measurements, *, reference: np.ndarray | None = No
     g = np.einsum("mij,mj->mi", frames[at], b)
     is_anchor = np.zeros(n, bool)
     is_anchor[anchors] = True
-    rot = np.full((c_rec.max() + 1 if c_rec.size else 0, 3, 3), np.nan)
-    posed = []
-    for c in range(rot.shape[0]):
+    for c in range(int(c_rec.max()) + 1 if c_rec.size else 0):
         mask = c_rec == c
-        nodes = _component_nodes(n, at, to, g, mask)
-        if nodes.size < 2:
-            continue
-        eq = _Directions(n, at[mask], to[mask], g[mask], 1.0 / var[mask])
-        x = eq.unanchored(nodes)  # unweighted by length, then reweighted by the lengths of this solve
-        eq.set_weight(1.0 / (var[mask] * _lengths(x, at[mask], to[mask])))
-        x = eq.unanchored(nodes)
-        e = x[to[mask]] - x[at[mask]]
-        along = np.einsum("ij,ij->i", e, g[mask])
-        with np.errstate(invalid="ignore"):
-            if np.nansum(np.sign(along)) < 0:
-                x = -x
-        known = nodes[is_anchor[nodes]]
-        if known.size >= ANCHORS_MIN and not _line(net.positions[known]):
-            o, _, _ = _similarity(x[known], net.positions[known])
-        elif reference is not None:
-            both = nodes[np.isfinite(reference[nodes]).all(axis=1)]
-            if both.size < 4 or _line(reference[both]):
+        ca, ct, cg, cv = at[mask], to[mask], g[mask], var[mask]
+        bodies = _bodies(n, ca, ct, cg)
+        posed = []  # (nodes, positions in the sync frame, up to scale and sign)
+        rot = None
+        for nodes in bodies:
+            inside = np.zeros(n, bool)
+            inside[nodes] = True
+            sel = inside[ca] & inside[ct]
+            x = _up_to_scale(n, nodes, ca[sel], ct[sel], cg[sel], cv[sel])
+            posed.append((nodes, sel, x))
+            known = nodes[is_anchor[nodes]]
+            if rot is None and known.size >= ANCHORS_MIN and not _line(net.positions[known]):
+                rot = _similarity(x[known], net.positions[known])[0]
+        for nodes, sel, x in posed:
+            known = nodes[is_anchor[nodes]]
+            if rot is not None and known.size >= 2:
+                got = _anchored(n, nodes[~is_anchor[nodes]], anchors, net.positions[anchors], ca[sel], ct[sel],
+                                cg[sel] @ rot.T, cv[sel])
+            elif reference is not None:
+                got = _pose_by_reference(nodes, x, reference)
+            else:
                 continue
-            o, s, t = _similarity(x[both], reference[both])
-            posed.append((nodes, s * x[nodes] @ o.T + t))
-            if known.size < 2:
-                continue
-        else:
-            continue
-        rot[c] = o
-    ok_rec = np.isfinite(rot[c_rec]).all(axis=(1, 2)) if c_rec.size else np.zeros(0, bool)
-    for nodes, p in posed:  # components posed by the reference: their positions there (anchors fixed below)
-        miss = nodes[~np.isfinite(pos[nodes]).all(axis=1)]
-        pos[miss] = p[np.searchsorted(nodes, miss)]
-    if not ok_rec.any():
-        return pos
-    at, to, var, g = at[ok_rec], to[ok_rec], var[ok_rec], np.einsum("mij,mj->mi", rot[c_rec[ok_rec]], g[ok_rec])
-    nodes = _component_nodes(n, at, to, g, np.ones(at.size, bool))
-    unk = nodes[~is_anchor[nodes]]
+            if got is not None:
+                miss = nodes[~np.isfinite(pos[nodes]).all(axis=1)]
+                pos[miss] = got[miss]
+    return pos
+
+
+def _up_to_scale(n: int, nodes: np.ndarray, at: np.ndarray, to: np.ndarray, g: np.ndarray,
+                 var: np.ndarray) -> np.ndarray:
+    """Positions of a body in the directions' frame, ``nodes[0]`` at the origin, unit norm, most records along g."""
     eq = _Directions(n, at, to, g, 1.0 / var)
-    fixed_pos = net.positions[anchors]
+    x = eq.unanchored(nodes)  # unweighted by length, then reweighted by the lengths of this solve
+    eq.set_weight(1.0 / (var * _lengths(x, at, to)))
+    x = eq.unanchored(nodes)
+    if np.sum(np.sign(np.einsum("ij,ij->i", x[to] - x[at], g))) < 0:
+        x = -x
+    return x
+
+
+def _anchored(n: int, unk: np.ndarray, anchors: np.ndarray, anchor_pos: np.ndarray, at: np.ndarray, to: np.ndarray,
+              g: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """Positions of ``unk`` from global directions with the anchors fixed, reweighted by the edge lengths."""
+    eq = _Directions(n, at, to, g, 1.0 / var)
     lengths = np.ones(at.size)
+    p = None
     for _ in range(POSITION_ROUNDS):
         eq.set_weight(1.0 / (var * lengths))
-        p = eq.anchored(unk, anchors, fixed_pos)
+        p = eq.anchored(unk, anchors, anchor_pos)
         lengths = _lengths(p, at, to)
-    pos[unk] = p[unk]
-    return pos
+    return p
+
+
+def _pose_by_reference(nodes: np.ndarray, x: np.ndarray, reference: np.ndarray) -> np.ndarray | None:
+    """A body put on the reference positions by a similarity, or None when they share too few nodes."""
+    ref = np.asarray(reference, float)
+    both = nodes[np.isfinite(ref[nodes]).all(axis=1)]
+    if both.size < 4 or _line(ref[both]):
+        return None
+    o, s, t = _similarity(x[both], ref[both])
+    out = np.full_like(x, np.nan)
+    out[nodes] = s * x[nodes] @ o.T + t
+    return out
