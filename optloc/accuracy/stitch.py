@@ -293,10 +293,10 @@ def range_patches(measurements: Measurements, *, sigma: float | None = None) -> 
     return _patches(*_range_matrix(measurements, sigma))
 
 
-def _patches(dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool) -> Patches:
+def _patches(dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool, centres: np.ndarray | None = None) -> Patches:
     n = dist.shape[0]
     center, ptr, nodes, coords = [], [0], [], []
-    for i in range(n):
+    for i in (range(n) if centres is None else np.asarray(centres).tolist()):
         nb = dist.indices[dist.indptr[i] : dist.indptr[i + 1]]
         if nb.size < PATCH_MIN - 1:
             continue
@@ -660,8 +660,6 @@ def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positio
             fit = _align(ref, known, scale=scale is None)
             if fit is None:
                 fit = _align_three(ref, known, reference, ranges, scale=scale is None)
-            if fit is None and ranges is not None and scale is not None:
-                fit = _pose_by_ranges(ref * scale, known, *ranges, scale)
             if fit is None:
                 continue
             g, s, move = fit
@@ -738,21 +736,56 @@ def stitched_start(measurements: Measurements, *, sigma: float | None = None, re
     pos = stitch_patches(_patches(dist, sig, scale_free), net.n, anchors, net.positions[anchors],
                          ranges=(dist, sig), reference=reference, iterations=iterations)
     pos[anchors] = net.positions[anchors]
-    return _place(pos, dist, sig, scale_free)
+    # rigid clusters are posed only later, from fitted positions (place_by_ranges in the refinement): posed
+    # against this start's errors they can land in a wrong pose that the fit keeps
+    return _place(pos, dist, sig, scale_free, clusters=False)
 
 
-def _place(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool) -> np.ndarray:
+def _place(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool, clusters: bool) -> np.ndarray:
     placed = np.isfinite(pos).all(axis=1)
     d = dist.tocoo()
     ok = placed[d.row] & placed[d.col]
     if not ok.any():
         return pos
+    s = 1.0
     if scale_free:  # the ranges' common scale, from the pairs placed
         s = float(np.median(np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]))
-        dist, sig = dist * s, sig * s
-    while _extend(pos, dist, sig) + _mirror_search(pos, dist, sig):
+    sdist, ssig = dist * s, sig * s
+    while _extend(pos, sdist, ssig) + _mirror_search(pos, sdist, ssig):
         pass
+    missing = ~np.isfinite(pos).all(axis=1)
+    if clusters and missing.any() and _pose_clusters(pos, dist, sig, scale_free, s, missing):
+        while _extend(pos, sdist, ssig) + _mirror_search(pos, sdist, ssig):
+            pass
     return pos
+
+
+def _pose_clusters(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool, s: float,
+                   missing: np.ndarray) -> int:
+    """Place, in place, rigid clusters of patches around the ``missing`` nodes by their ranges to placed nodes.
+
+    A group of nodes joined mostly among themselves reaches the placed ones
+    through too few ranges per node for multilateration, yet its patches
+    embed it rigidly: each cluster (:func:`_clusters`) is posed as one body
+    (:func:`_pose_by_ranges`: its shared nodes and its ranges, checked together).
+    Returns the number of nodes placed.
+    """
+    near = missing | np.asarray((dist[missing] != 0).sum(axis=0)).ravel().astype(bool)
+    patches = _patches(dist, sig, scale_free, centres=np.flatnonzero(near))
+    if not len(patches):
+        return 0
+    n = pos.shape[0]
+    count = 0
+    for _, ref in _clusters(_components(patches, n), (dist, sig)):
+        todo = np.isfinite(ref).all(axis=1) & ~np.isfinite(pos).all(axis=1)
+        if not todo.any():
+            continue
+        fit = _pose_by_ranges(ref * s, pos, dist * s, sig * s, 1.0)
+        if fit is None:
+            continue
+        pos[todo] = fit[2](ref * s)[todo]
+        count += int(todo.sum())
+    return count
 
 
 def place_by_ranges(measurements: Measurements, positions: np.ndarray, *, sigma: float | None = None) -> np.ndarray:
@@ -761,8 +794,11 @@ def place_by_ranges(measurements: Measurements, positions: np.ndarray, *, sigma:
     Repeatedly, a node with ranges to four or more located nodes that are not
     coplanar is placed by multilateration, and groups of nodes with ranges to
     exactly three are placed at the combination of mirror images that fits
-    the ranges among them (:func:`_mirror_search`); a placement is kept only
-    when it fits its ranges.  Ratios give ranges up to a scale, taken from the
+    the ranges among them (:func:`_mirror_search`); then rigid clusters of
+    patches around the nodes still unlocated are posed by their ranges to
+    located nodes (:func:`_pose_clusters`).  A placement is kept only when it
+    fits its ranges, so the located positions should be fitted ones (the
+    refinement calls this after fitting the located nodes).  Ratios give ranges up to a scale, taken from the
     located pairs.
 
     Parameters
@@ -789,7 +825,7 @@ def place_by_ranges(measurements: Measurements, positions: np.ndarray, *, sigma:
     True
     """
     pos = np.array(positions, float)
-    return _place(pos, *_range_matrix(measurements, sigma))
+    return _place(pos, *_range_matrix(measurements, sigma), clusters=True)
 
 
 def _limit(dof: int) -> float:
