@@ -8,7 +8,10 @@
   measurements with each record's sigma, frames eliminated;
 * :mod:`~optloc.accuracy.crb` -- per-node Cramér-Rao bound and network RMSE
   bound (selected inversion of the sparse information);
-* :mod:`~optloc.accuracy.frames` -- per-node least-squares frames from given positions.
+* :mod:`~optloc.accuracy.frames` -- per-node least-squares frames from given positions;
+* :mod:`~optloc.accuracy.refine` -- maximum-likelihood refinement on the raw measurements;
+* :mod:`~optloc.accuracy.stitch` -- the start of range networks: local patch embeddings stitched
+  by synchronization (the refinement's start where the linear estimate is too far off).
 """
 
 from .crb import CramerRaoBound, crb

@@ -299,7 +299,7 @@ def relative_frames(at: np.ndarray, to: np.ndarray, vector: np.ndarray, variance
     if mirror.any():
         r2, score2 = _wahba(bn[mirror] - bu[mirror])
         miss, miss2 = total[mirror] - score[mirror], total[mirror] - score2
-        flip = miss2 < miss
+        flip = miss2 < -1.0
         sub = r[mirror]
         sub[flip] = -r2[flip]
         r[mirror] = sub
@@ -606,14 +606,13 @@ def frame_start(measurements: Measurements, *, reference: np.ndarray | None = No
 
 def _up_to_scale(n: int, nodes: np.ndarray, at: np.ndarray, to: np.ndarray, g: np.ndarray,
                  var: np.ndarray) -> np.ndarray:
-    """Positions of a body in the directions' frame, ``nodes[0]`` at the origin, unit norm, most records along g."""
+    """Positions of a body in the directions' frame up to scale and sign, ``nodes[0]`` at the origin."""
     eq = _Directions(n, at, to, g, 1.0 / var)
     x = eq.unanchored(nodes)  # unweighted by length, then reweighted by the lengths of this solve
     eq.set_weight(1.0 / (var * _lengths(x, at, to)))
-    x = eq.unanchored(nodes)
-    if np.sum(np.sign(np.einsum("ij,ij->i", x[to] - x[at], g))) < 0:
-        x = -x
-    return x
+    # the sign of x is free: the similarity to the anchors or the reference absorbs it (the projectors
+    # I - g g^T of the anchored solve are those of -g)
+    return eq.unanchored(nodes)
 
 
 def _anchored(n: int, unk: np.ndarray, anchors: np.ndarray, anchor_pos: np.ndarray, at: np.ndarray, to: np.ndarray,
