@@ -299,7 +299,7 @@ def relative_frames(at: np.ndarray, to: np.ndarray, vector: np.ndarray, variance
     if mirror.any():
         r2, score2 = _wahba(bn[mirror] - bu[mirror])
         miss, miss2 = total[mirror] - score[mirror], total[mirror] - score2
-        flip = miss2 < -1.0
+        flip = miss2 < miss
         sub = r[mirror]
         sub[flip] = -r2[flip]
         r[mirror] = sub
