@@ -26,30 +26,38 @@ it implies (parallel rigidity: positions from known global directions):
    :data:`SIN_MIN` at ``i`` or ``j`` are skipped).  Where a node's frame
    may be reflected (angle nodes), the reflected fit ``-R'`` (``n``
    changes sign under a reflection) competes, and the edge is kept only when
-   one of the two clearly fits better (:data:`MIRROR_MARGIN`; at least two
-   triangles).
+   one of the two clearly fits better and the other is implausible
+   (:data:`MIRROR_MARGIN`, :data:`MIRROR_CHI2`; at least two triangles).
 3. **Synchronization.**  Per connected component of the edges, the frames
    are the three lowest eigenvectors of the connection Laplacian (as
-   :func:`optloc.accuracy.stitch._synchronize` does for patches), rounded to
-   SO(3) (all frames proper: the global sign that makes most determinants
-   positive, then each block projected with a determinant correction) or to
-   O(3), then polished by :data:`SYNC_POLISH` rounds of block averaging
-   ``Q_i^T <- proj(sum_j w_ij R_ij Q_j^T)``.
-4. **Positions.**  With the global directions ``g_ij = Q_i b_ij``, weighted
-   linear least squares on ``(I - g g^T)(p_j - p_i) = 0`` over all direction
-   records (weights ``1 / (sigma d)^2``, ``d`` the edge length of the previous
-   solve).  The frames of a component are known up to one global orthogonal
-   ``G``: its positions are first the lowest eigenvector of the system with
-   one node pinned (scale and sign free; the sign that puts most ``p_j -
-   p_i`` along ``g_ij``), aligned to its anchors (a similarity; at least
-   three not on a line), which gives ``G``; then the directions are rotated
-   by ``G`` and the system is solved with the anchors fixed, reweighted
-   :data:`POSITION_ROUNDS` times.
+   :func:`optloc.accuracy.stitch._synchronize` does for patches, degree
+   normalized), rounded to SO(3) (all frames proper: the global sign that
+   makes most determinants positive, then each block projected with a
+   determinant correction) or to O(3).  (Rounds of block averaging,
+   ``Q_i^T <- proj(sum_j w_ij R_ij Q_j^T)``, after the eigenvectors moved
+   the start's RMSE by about 1e-6 units on the bearing and angle networks
+   of 1,000 nodes at 0.01 rad: there are none.)
+4. **Rigid bodies.**  The directions ``g_ij = Q_i b_ij`` fix positions only
+   where the graph is parallel rigid.  Per component, bodies are grown from a
+   seed pair by triangulation (a node joins with two non-parallel directions
+   to the body, :data:`DIRECTION_SPREAD`); nodes in no body of four or more
+   are left out.
+5. **Positions.**  Weighted linear least squares on ``(I - g g^T)(p_j -
+   p_i) = 0`` over the direction records within a body (weights ``1 /
+   (sigma d)^2``, ``d`` the edge length of the previous solve; sparse, one
+   :func:`~optloc.linalg.factor.splu_spd` factorization per solve).  The
+   frames of a component are known up to one global orthogonal ``G``: a
+   body's positions are first the lowest eigenvector of its system with one
+   node pinned (scale and sign free), and the first body with
+   :data:`ANCHORS_MIN` anchors not on a line gives ``G`` by its similarity
+   to them; then the directions are turned by ``G`` and every body with two
+   anchors or more is solved with the anchors fixed, reweighted
+   :data:`POSITION_ROUNDS` times.  Bodies with fewer are posed on the
+   ``reference`` positions when given (a similarity), else left out.
 
 Noise-free, every node the method places is exact (to roundoff).  Nodes it
-cannot place (in no synchronized component with three anchors, or with no two
-non-parallel directions) are NaN: :func:`~optloc.accuracy.refine.refine`
-initializes them from their neighbours.
+cannot place (in no body, or in a body without anchors to pose it) are NaN:
+:func:`~optloc.accuracy.refine.refine` initializes them from their neighbours.
 """
 
 from __future__ import annotations
@@ -66,7 +74,7 @@ from ..measurements import Measurements
 from .stitch import _procrustes, _record_sigmas
 
 __all__ = ["frame_start", "local_directions", "relative_frames", "synchronize_frames", "DIRECTION_KINDS",
-           "SIN_MIN", "MIRROR_MARGIN", "SYNC_POLISH", "POSITION_ROUNDS"]
+           "SIN_MIN", "MIRROR_MARGIN", "POSITION_ROUNDS"]
 
 #: Kinds whose records give local unit vectors (angles through their Gram matrix).
 DIRECTION_KINDS = ("bearing", "relative_position", "angle")
@@ -75,8 +83,9 @@ SIN_MIN = 0.15
 #: A relative frame that may include a reflection is kept when the worse candidate's misfit exceeds the better's
 #: by this factor.
 MIRROR_MARGIN = 4.0
-#: Rounds of block averaging after the spectral synchronization.
-SYNC_POLISH = 20
+#: ... and the worse candidate's chi-square exceeds this many times its 4-sigma limit, in units of the median
+#: misfit per degree of freedom of all such edges (so that noise cannot make it look implausible).
+MIRROR_CHI2 = 10.0
 #: Anchored, reweighted position solves.
 POSITION_ROUNDS = 3
 #: The rank-3 embedding of a node's angles is used when its third eigenvalue is at least this fraction of the
@@ -303,8 +312,14 @@ def relative_frames(at: np.ndarray, to: np.ndarray, vector: np.ndarray, variance
         sub = r[mirror]
         sub[flip] = -r2[flip]
         r[mirror] = sub
-        best, other = np.minimum(miss, miss2), np.maximum(miss, miss2)
-        clear = (tri[mirror] >= 2) & (other > MIRROR_MARGIN * best) & (other > 1e-12 * total[mirror])
+        best, other = 2.0 * np.minimum(miss, miss2), 2.0 * np.maximum(miss, miss2)  # chi-squares
+        t2 = tri[mirror]
+        dof = np.maximum(2 * t2 - 1, 1)  # the line and each normal: two each, less the rotation's three
+        # the misfit per degree of freedom typical of these edges calibrates the (approximate) weights
+        fits = t2 >= 2
+        unit = float(np.median(best[fits] / dof[fits])) if fits.any() else 0.0
+        unit = max(unit, 1e-12 * float(np.median(total[mirror])))
+        clear = fits & (other > MIRROR_MARGIN * best) & (other > MIRROR_CHI2 * unit * (dof + 4.0 * np.sqrt(2 * dof)))
         use[np.flatnonzero(mirror)[~clear]] = False
     weight = 1.0 / (1.0 / wu + 1.0 / np.maximum(wn, 1e-300))
     return i[use], j[use], r[use], weight[use]
@@ -366,13 +381,7 @@ def synchronize_frames(n: int, i: np.ndarray, j: np.ndarray, r: np.ndarray, w: n
         loc[nodes] = np.arange(nodes.size)
         sel = (label[i] == lab)
         a, b, rr, ww = loc[i[sel]], loc[j[sel]], r[sel], w[sel]
-        x = _spectral(nodes.size, a, b, rr, ww, proper)
-        for _ in range(SYNC_POLISH):  # block averaging: X_i <- proj(sum_j w_ij R_ij X_j)
-            acc = np.zeros_like(x)
-            np.add.at(acc, a, ww[:, None, None] * (rr @ x[b]))
-            np.add.at(acc, b, ww[:, None, None] * (rr.transpose(0, 2, 1) @ x[a]))
-            x = _round(acc, proper)
-        frames[nodes] = x.transpose(0, 2, 1)
+        frames[nodes] = _spectral(nodes.size, a, b, rr, ww, proper).transpose(0, 2, 1)
     return frames, comp
 
 
