@@ -135,3 +135,23 @@ def test_no_direction_records_is_an_input_error():
     net = _net("distance", n=30)
     with pytest.raises(InputError, match="bearing"):
         frame_start(simulate(net, seed=0))
+
+
+def test_no_wrong_reflection_is_kept_on_a_noisy_angle_network():
+    # at 1,000 nodes, a few edges whose triangles are nearly coplanar let noise make the wrong reflection look
+    # four times worse than the right one; the calibrated chi-square test rejects them (one was kept without it,
+    # and its node ended 4 units off)
+    net = random_network(1000, n_anchors=8, degree=12, sensors="angle", seed=4, localizable=False)
+    at, to, b, var, proper = local_directions(simulate(net, {"angle": 0.01}, seed=4))
+    e = net.positions[to] - net.positions[at]
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    ptr = np.searchsorted(at, np.arange(net.n + 1))
+    f = np.full((net.n, 3, 3), np.nan)  # each node's embedding frame: F_i b_ij ~ e_ij
+    for i in np.flatnonzero(np.diff(ptr)).tolist():
+        s = slice(ptr[i], ptr[i + 1])
+        u, _, vt = np.linalg.svd(e[s].T @ b[s])
+        f[i] = u @ vt
+    i, j, r, _ = relative_frames(at, to, b, var, proper, net.n)
+    err = np.linalg.norm(r - f[i].transpose(0, 2, 1) @ f[j], axis=(1, 2))
+    assert i.size > 5 * net.n
+    assert err.max() < 0.2
