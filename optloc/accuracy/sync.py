@@ -71,7 +71,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements
-from .stitch import _procrustes, _record_sigmas
+from .fisher import DEFAULT_RELATIVE_SIGMA
 
 __all__ = ["frame_start", "local_directions", "relative_frames", "synchronize_frames", "DIRECTION_KINDS",
            "SIN_MIN", "MIRROR_MARGIN", "POSITION_ROUNDS"]
@@ -97,9 +97,27 @@ DIRECTION_SPREAD = 0.01
 #: Anchors in a component, not on a line, that fix its global orthogonal transform.
 ANCHORS_MIN = 3
 #: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
-DENSE_SYNC_LIMIT = 900
+DENSE_SYNC_LIMIT = 150
 #: Inverse iterations for the unanchored positions (lowest eigenvector).
 INVERSE_ITERATIONS = 30
+
+
+#: Sigma, relative to the kind's unit, at which exact records (sigma 0) are weighed: the arithmetic's precision.
+EXACT_FLOOR = 1e-9
+
+
+def _record_sigmas(t, unit: float) -> np.ndarray:
+    """Record sigmas; missing ones take the kind's median, else :data:`DEFAULT_RELATIVE_SIGMA` times ``unit``
+    (as :mod:`~optloc.accuracy.stitch` and the refinement do); exact ones :data:`EXACT_FLOOR` times ``unit``."""
+    s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
+    fill = np.nanmedian(s) if np.isfinite(s).any() else DEFAULT_RELATIVE_SIGMA * unit
+    return np.maximum(np.where(np.isfinite(s), s, fill), EXACT_FLOOR * unit)
+
+
+def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` for centred point sets."""
+    u, _, vt = np.linalg.svd(b.T @ a)
+    return u @ vt
 
 
 def _lookup(keys: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -121,9 +139,9 @@ def _vector_records(meas: Measurements) -> tuple[list, list, list, list]:
         norm = np.linalg.norm(v, axis=1)
         ok = (norm > 0) & np.isfinite(norm) & (t.at != t.to)
         if kind == "bearing":
-            s = _record_sigmas(t, None, 1.0)
+            s = _record_sigmas(t, 1.0)
         else:  # a length sigma per component: the angular sigma of the direction
-            s = _record_sigmas(t, None, float(np.median(norm[ok])) if ok.any() else 1.0)
+            s = _record_sigmas(t, float(np.median(norm[ok])) if ok.any() else 1.0)
             s = s / np.where(ok, norm, 1.0)
         ats.append(t.at[ok])
         tos.append(t.to[ok])
@@ -155,7 +173,7 @@ def _angle_directions(meas: Measurements, skip: np.ndarray) -> tuple[list, list,
     if t is None or not len(t):
         return [], [], [], []
     n = meas.network.n
-    s = _record_sigmas(t, None, 1.0)
+    s = _record_sigmas(t, 1.0)
     ok = np.isfinite(t.value) & (t.to[:, 0] != t.to[:, 1]) & (t.to != t.at[:, None]).all(axis=1) & ~skip[t.at]
     at, to, val, s = t.at[ok], np.sort(t.to[ok], axis=1), t.value[ok], s[ok]
     order = np.argsort(at, kind="stable")
@@ -389,6 +407,7 @@ def _spectral(m: int, a: np.ndarray, b: np.ndarray, r: np.ndarray, w: np.ndarray
     """Blocks ``X_i ~ Q_i^T`` from the three lowest eigenvectors of the connection Laplacian."""
     if m == 1:
         return np.eye(3)[None]
+    w = w / np.median(w)  # exact records weigh ~1e18: scale-free weights keep the arithmetic in range
     deg = np.bincount(a, w, minlength=m) + np.bincount(b, w, minlength=m)
     r3 = np.arange(3)
     rows_ab = (3 * a[:, None, None] + r3[:, None] + 0 * r3).reshape(-1)
@@ -402,7 +421,8 @@ def _spectral(m: int, a: np.ndarray, b: np.ndarray, r: np.ndarray, w: np.ndarray
         _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
     else:
         try:
-            _, vec = eigsh(lap.tocsc(), k=3, M=sp.diags(d3).tocsc(), sigma=-1e-6 * d3.mean(), which="LM")
+            # the generalized eigenvalues lie in [0, 2] whatever the weights: shift just below zero
+            _, vec = eigsh(lap.tocsc(), k=3, M=sp.diags(d3).tocsc(), sigma=-1e-6, which="LM")
         except ArpackNoConvergence:  # pragma: no cover - the shift-invert converges on these matrices
             _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
     x = vec.reshape(m, 3, 3)
