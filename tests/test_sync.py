@@ -155,3 +155,9 @@ def test_no_wrong_reflection_is_kept_on_a_noisy_angle_network():
     err = np.linalg.norm(r - f[i].transpose(0, 2, 1) @ f[j], axis=(1, 2))
     assert i.size > 5 * net.n
     assert err.max() < 0.2
+
+
+def test_reference_of_the_wrong_shape_is_an_input_error():
+    net = _net("bearing", n=30)
+    with pytest.raises(InputError, match="reference"):
+        frame_start(simulate(net, seed=0), reference=np.zeros((3, 3)))

@@ -575,7 +575,7 @@ def frame_start(measurements: Measurements, *, reference: np.ndarray | None = No
     Raises
     ------
     InputError
-        No bearing, relative-position or angle records.
+        No bearing, relative-position or angle records, or a reference of the wrong shape.
 
     Examples
     --------
@@ -589,6 +589,10 @@ def frame_start(measurements: Measurements, *, reference: np.ndarray | None = No
     """
     net = measurements.network
     n = net.n
+    if reference is not None:
+        reference = np.asarray(reference, float)
+        if reference.shape != (n, 3):
+            raise InputError(f"frame_start: reference must have shape ({n}, 3), got {reference.shape}")
     at, to, b, var, proper = local_directions(measurements)
     anchors = net.anchor_indices
     pos = np.full((n, 3), np.nan)
@@ -607,7 +611,7 @@ def frame_start(measurements: Measurements, *, reference: np.ndarray | None = No
         mask = c_rec == c
         ca, ct, cg, cv = at[mask], to[mask], g[mask], var[mask]
         bodies = _bodies(n, ca, ct, cg)
-        posed = []  # (nodes, positions in the sync frame, up to scale and sign)
+        posed = []  # (nodes, their records, positions in the component's frame up to scale and sign)
         rot = None
         for nodes in bodies:
             inside = np.zeros(n, bool)
