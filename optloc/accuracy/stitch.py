@@ -34,8 +34,9 @@ Trans. Sensor Networks 8(3), 2012 (ASAP):
    error ``sum |p_j - c_k - O_k x_kj|^2`` at every step.
 
 Noise-free and with every node in a patch, the result is exact.  Nodes in no
-kept patch are NaN: :func:`~optloc.accuracy.refine.refine` initializes them
-from their neighbours.
+kept patch are NaN: :func:`~optloc.accuracy.refine.refine` fits the others
+first and then places them (:func:`place_by_ranges`, then from their
+neighbours).
 """
 
 from __future__ import annotations
@@ -87,6 +88,9 @@ POSE_STARTS = 12
 POSE_DISTINCT = 0.05
 #: A reflection is chosen by the reference positions only when it is this much closer than the other.
 MIRROR_MARGIN = 0.5
+#: A stitched node whose ranges misfit this many times more than the median node's is dropped (:func:`_drop_misfits`).
+MISFIT_FACTOR = 10.0
+MISFIT_QUANTILE = 0.7
 #: Largest group of mirror-ambiguous nodes whose combinations :func:`_mirror_search` enumerates.
 MIRROR_GROUP = 10
 #: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
@@ -249,15 +253,20 @@ def _embed(sub: np.ndarray, sig: np.ndarray, known: np.ndarray) -> tuple[np.ndar
         y = v.reshape(-1, 3)
         return w * (np.linalg.norm(y[ii] - y[jj], axis=1) - d)
 
-    def jac(v):
+    rows = np.arange(ii.size)[:, None]
+    ci, cj = 3 * ii[:, None] + np.arange(3), 3 * jj[:, None] + np.arange(3)
+
+    def jac(v):  # dense: a patch has tens of unknowns, and MINPACK's LM is fastest on it
         y = v.reshape(-1, 3)
         u = y[ii] - y[jj]
         u = w[:, None] * u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
-        rows = np.repeat(np.arange(ii.size), 6)
-        cols = np.concatenate([3 * ii[:, None] + np.arange(3), 3 * jj[:, None] + np.arange(3)], axis=1).ravel()
-        return sp.csr_matrix((np.concatenate([u, -u], axis=1).ravel(), (rows, cols)), shape=(ii.size, v.size))
+        out = np.zeros((ii.size, v.size))
+        out[rows, ci] = u
+        out[rows, cj] = -u
+        return out
 
-    fit = least_squares(fun, x[keep].ravel(), jac=jac, method="trf", x_scale="jac")
+    method = "lm" if ii.size >= 3 * keep.size else "trf"
+    fit = least_squares(fun, x[keep].ravel(), jac=jac, method=method, x_scale="jac")
     y = fit.x.reshape(-1, 3)
     chi2 = float(np.sum(fit.fun**2))
     dof = int(ii.size - (3 * keep.size - 6))
@@ -736,9 +745,11 @@ def stitched_start(measurements: Measurements, *, sigma: float | None = None, re
     pos = stitch_patches(_patches(dist, sig, scale_free), net.n, anchors, net.positions[anchors],
                          ranges=(dist, sig), reference=reference, iterations=iterations)
     pos[anchors] = net.positions[anchors]
-    # rigid clusters are posed only later, from fitted positions (place_by_ranges in the refinement): posed
-    # against this start's errors they can land in a wrong pose that the fit keeps
-    return _place(pos, dist, sig, scale_free, clusters=False)
+    _drop_misfits(pos, dist, sig, anchors, scale_free)
+    # the nodes in no stitched patch are left to place_by_ranges in the refinement, after the patches' nodes
+    # are fitted: placed against this start's errors (a fraction of a unit, more than the ranges' sigmas) a
+    # node can take a mirror position that the fit keeps
+    return pos
 
 
 def _place(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool, clusters: bool) -> np.ndarray:
@@ -826,6 +837,38 @@ def place_by_ranges(measurements: Measurements, positions: np.ndarray, *, sigma:
     """
     pos = np.array(positions, float)
     return _place(pos, *_range_matrix(measurements, sigma), clusters=True)
+
+
+def _drop_misfits(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, anchors: np.ndarray,
+                  scale_free: bool) -> None:
+    """Set to NaN, in place, the nodes whose ranges misfit far more than the others'.
+
+    A node's misfit is the :data:`MISFIT_QUANTILE` quantile of the normalized
+    residuals of its ranges to placed nodes; a node above
+    :data:`MISFIT_FACTOR` times the median over all nodes
+    (the stitched start's own error level) is one the stitching got wrong (a
+    member mis-embedded in the patches that hold it) and is left to the
+    refinement to place.
+    """
+    placed = np.isfinite(pos).all(axis=1)
+    d, sg = dist.tocoo(), sig.tocoo()
+    ok = placed[d.row] & placed[d.col]
+    if ok.sum() < 10:
+        return
+    length = np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1)
+    s = float(np.median(length / d.data[ok])) if scale_free else 1.0
+    z = np.abs(length - s * d.data[ok]) / (s * sg.data[ok])
+    rows = d.row[ok]
+    order = np.argsort(rows, kind="stable")
+    rows, z = rows[order], z[order]
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    ends = np.r_[starts[1:], rows.size]
+    # an upper quantile, not the median: a misplaced group fits its own ranges, only those leaving it misfit
+    score = np.array([np.quantile(z[a:b], MISFIT_QUANTILE) for a, b in zip(starts, ends)])
+    who = rows[starts]
+    bad = who[(score > MISFIT_FACTOR * np.median(score)) & (ends - starts >= 2)]
+    bad = bad[~np.isin(bad, anchors)]
+    pos[bad] = np.nan
 
 
 def _limit(dof: int) -> float:
