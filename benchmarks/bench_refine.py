@@ -27,8 +27,7 @@ import scipy
 
 import optloc
 from optloc.accuracy import crb
-from optloc.accuracy.refine import refine
-from optloc.accuracy.stitch import refinement_start
+from optloc.accuracy.refine import refine, refinement_start
 from optloc.generators import random_network
 from optloc.measurements import simulate
 

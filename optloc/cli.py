@@ -172,12 +172,11 @@ def _solve_refined(args, problem) -> int:
     """Closed form, then maximum likelihood on the measurements; the exit follows what the measurements determine.
 
     The linear start locates what the linear constraints locate (at random placements for noisy data);
-    on range networks the stitched patch embeddings start the refinement instead where they locate at
-    least as many nodes (:func:`~optloc.accuracy.stitch.refinement_start`); the refinement places and refines every node the measurements determine, and leaves NaN (exit 1) only
-    those they do not.
+    on range, bearing and angle networks the stitched or frames-first starts compete with it
+    (:func:`~optloc.accuracy.refine.refinement_start`); the refinement places and refines every node the
+    measurements determine, and leaves NaN (exit 1) only those they do not.
     """
-    from .accuracy.refine import refine
-    from .accuracy.stitch import refinement_start
+    from .accuracy.refine import refine, refinement_start
     from .pipeline import build_system, placement_check
     from .solvers.partial import localize_partial, solve_masked
 

@@ -7,12 +7,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from optloc.accuracy.crb import crb
-from optloc.accuracy.refine import refine
+from optloc.accuracy.refine import refine, refinement_start
 from optloc.accuracy.stitch import (
     _trilaterate,
     place_by_ranges,
     range_patches,
-    refinement_start,
     stitched_start,
 )
 from optloc.exceptions import InputError

@@ -121,9 +121,10 @@ from .crb import crb
 from .fisher import DEFAULT_RELATIVE_SIGMA, EXACT_WEIGHT, row_weights
 from .frames import estimate_frames
 from .jacobian import FRAME_KINDS, VALUE_DIM, measurement_jacobian
-from .stitch import RANGE_KINDS, place_by_ranges
+from .stitch import RANGE_KINDS, place_by_ranges, stitched_start
+from .sync import DIRECTION_KINDS, frame_start
 
-__all__ = ["refine", "initial_guesses", "LOSSES", "ENGINES", "RECORD_DOF", "DEFAULT_F_SCALE",
+__all__ = ["refine", "refinement_start", "initial_guesses", "LOSSES", "ENGINES", "RECORD_DOF", "DEFAULT_F_SCALE",
            "DEFAULT_RELATIVE_SIGMA", "OUTLIER_ALPHA"]
 
 #: Robust losses on records (module docstring).
@@ -146,6 +147,8 @@ MULTISTART = (0.1, 0.5, 1.0, 1.0)
 WAVE_SUPPORT = 4
 #: Iterations of each initialization wave (its nodes alone, the rest fixed).
 WAVE_ITERATIONS = 30
+#: A candidate start must locate this share of the free nodes the best-covering one locates (:func:`refinement_start`).
+START_COVERAGE = 0.8
 #: Rounds of re-placing the nodes whose records mostly fail after the fit (:func:`_repair`).
 REPAIR_ROUNDS = 2
 #: Share of a node's records beyond the robust threshold at which :func:`_repair` re-places it.
@@ -775,6 +778,79 @@ def _outlier_report(meas: Measurements, ids: np.ndarray, kind: np.ndarray, z: np
                     "at": net.labels[int(t.at[r])], "to": _labels_of(net, t.to[r]),
                     "normalized_residual": float(np.sqrt(z[b])), "dof": int(dof[b]), "p_value": float(pval[b])})
     return out, pval
+
+
+# ------------------------------------------------------------------ the start
+def _misfit(meas: Measurements, pos: np.ndarray, sigma: dict) -> float:
+    """Median normalized residual (per degree of freedom) of the records among the nodes ``pos`` locates."""
+    located = np.isfinite(pos).all(axis=1)
+    sub, _ = _subset(meas, located)
+    if not sub.n_records:
+        return float("inf")
+    p = np.where(located[:, None], pos, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q, _ = _frames(sub, p, np.array(meas.network.frames, float))
+        fit = _Fit(sub, p, q, sigma, "linear", DEFAULT_F_SCALE)
+        z = fit.z(_model(sub, p, q)) / fit.dof
+    z = z[np.isfinite(z)]
+    return float(np.sqrt(np.median(z))) if z.size else float("inf")
+
+
+def refinement_start(measurements: Measurements, linear_positions: ArrayLike) -> tuple[np.ndarray, str]:
+    """The start of the refinement: the linear estimate, the stitched one or the frames-first one.
+
+    Besides the linear estimate, :func:`~optloc.accuracy.stitch.stitched_start`
+    is computed when the records include ranges (distances, ratios) and
+    :func:`~optloc.accuracy.sync.frame_start` when they include bearings or
+    angles (both take the linear estimate as the reference that orients the
+    parts with too few anchors).  Among the candidates that locate at least
+    :data:`START_COVERAGE` of the free nodes the best-covering one locates,
+    the one whose records fit best is chosen (median normalized residual per
+    degree of freedom over the records among the nodes it locates, frames
+    estimated from it).  The linear estimate of range, bearing and angle
+    networks can be tens of units off, the others within a few sigmas
+    (``benchmarks/RESULTS.md``).
+
+    Parameters
+    ----------
+    measurements : Measurements
+    linear_positions : array_like, shape (n, 3)
+        E.g. the closed form's positions, NaN where not located.
+
+    Returns
+    -------
+    positions : numpy.ndarray, shape (n, 3)
+    name : {"linear", "stitched", "frames"}
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(40, degree=12, sensors="relative_position", seed=0, localizable=False)
+    >>> refinement_start(simulate(net, {"relative_position": 0.01}, seed=1), net.positions)[1]
+    'linear'
+    """
+    net = measurements.network
+    lin = as_float_array(linear_positions, "linear_positions", (net.n, 3))
+    kinds = {k for k, t in measurements.tables.items() if len(t)}
+    cands = [("linear", lin)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if kinds & set(RANGE_KINDS):
+            cands.append(("stitched", stitched_start(measurements, reference=lin)))
+        if kinds & (set(DIRECTION_KINDS) - {"relative_position"}):  # relative positions: the linear one is good
+            cands.append(("frames", frame_start(measurements, reference=lin)))
+    if len(cands) == 1:
+        return lin, "linear"
+    cover = [int(np.isfinite(p[net.free]).all(axis=1).sum()) for _, p in cands]
+    sigma = _fill_sigmas(measurements, None, _median_edge(net, lin))
+    best, best_score = 0, float("inf")
+    for k, (_, p) in enumerate(cands):
+        if cover[k] == 0 or cover[k] < START_COVERAGE * max(cover):
+            continue
+        score = _misfit(measurements, p, sigma)
+        if score < best_score:
+            best, best_score = k, score
+    return cands[best][1], cands[best][0]
 
 
 # ------------------------------------------------------------------ the public function

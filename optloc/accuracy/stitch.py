@@ -53,11 +53,10 @@ from scipy.spatial.transform import Rotation
 
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
-from ..measurements import Measurements, exact_values
+from ..measurements import Measurements
 from .fisher import DEFAULT_RELATIVE_SIGMA
 
-__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "refinement_start", "place_by_ranges",
-           "RANGE_KINDS",
+__all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "place_by_ranges", "RANGE_KINDS",
            "SHARED_MIN",
            "STITCH_ITERATIONS", "PATCH_CHI2_SIGMAS"]
 
@@ -500,13 +499,13 @@ def _align_three(p: np.ndarray, ref: np.ndarray, reference: np.ndarray | None, r
     moves = [(lambda x, g=g: s * (x - mp) @ g.T + mr) for g in cands]
     inside, have = np.isfinite(p).all(axis=1), np.isfinite(ref).all(axis=1)
     miss = None
-    if ranges is not None and not scale:
+    if ranges is not None:  # the ranges are at the patches' scale: s of the similarity brings them to ref's
         d, sg = ranges[0].tocoo(), ranges[1].tocoo()
         cross = inside[d.row] & have[d.col] & ~have[d.row] & ~inside[d.col]
         if cross.any():
             i, j = d.row[cross], d.col[cross]
-            miss = [float(np.sum(((np.linalg.norm(mv(p)[i] - ref[j], axis=1) - d.data[cross]) / sg.data[cross])
-                                 ** 2)) for mv in moves]
+            miss = [float(np.sum(((np.linalg.norm(mv(p)[i] - ref[j], axis=1) - s * d.data[cross])
+                                  / (s * sg.data[cross])) ** 2)) for mv in moves]
     if miss is None and reference is not None:
         both = inside & np.isfinite(reference).all(axis=1)
         if both.sum() >= PATCH_MIN:
@@ -985,68 +984,4 @@ def _mirror_search(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix) -> 
 
 #: Kinds whose records give ranges (a ratio: two, up to the node's scale).
 RANGE_KINDS = ("distance", "ratio")
-#: Share of the linear estimate's located nodes the stitched start must locate to be chosen.
-STITCHED_COVERAGE = 0.8
 
-
-def _range_misfit(meas: Measurements, pos: np.ndarray) -> float:
-    """Median normalized residual of the range records among located nodes (inf if none)."""
-    located = np.isfinite(pos).all(axis=1)
-    z = []
-    for kind in RANGE_KINDS:
-        t = meas.tables.get(kind)
-        if t is None or not len(t):
-            continue
-        nodes = np.column_stack([t.at, t.to.reshape(len(t), -1)])
-        ok = located[nodes].all(axis=1)
-        if not ok.any():
-            continue
-        h = exact_values(kind, t.at[ok], t.to[ok], np.where(located[:, None], pos, 0.0), meas.network.frames)
-        s = _record_sigmas(t, None, float(np.median(t.value)) if kind == "distance" else 1.0)[ok]
-        z.append(np.abs(h - t.value[ok]) / (s if kind == "distance" else s * t.value[ok]))
-    return float(np.median(np.concatenate(z))) if z else float("inf")
-
-
-def refinement_start(measurements: Measurements, linear_positions: np.ndarray) -> tuple[np.ndarray, str]:
-    """The start of the refinement: the linear estimate, or the stitched one where it is better.
-
-    With distance or ratio records, :func:`stitched_start` is computed too.
-    It is chosen when it locates at least :data:`STITCHED_COVERAGE` of the
-    free nodes the linear estimate locates and fits the range records
-    better (median normalized residual over the records among the nodes each
-    locates).  On range-only networks it locates nearly every node, within a
-    few sigmas, where the linear estimate can be tens of units off
-    (``benchmarks/RESULTS.md``); where other kinds are mixed in, it sees only
-    the range-measuring part and the linear estimate is kept.
-
-    Parameters
-    ----------
-    measurements : Measurements
-    linear_positions : numpy.ndarray, shape (n, 3)
-        E.g. the closed form's positions, NaN where not located.
-
-    Returns
-    -------
-    positions : numpy.ndarray, shape (n, 3)
-    name : {"linear", "stitched"}
-
-    Examples
-    --------
-    >>> from optloc.generators import random_network
-    >>> from optloc.measurements import simulate
-    >>> net = random_network(40, degree=12, sensors="relative_position", seed=0, localizable=False)
-    >>> refinement_start(simulate(net), net.positions)[1]
-    'linear'
-    """
-    net = measurements.network
-    lin = np.asarray(linear_positions, float)
-    if not any(k in measurements.tables and len(measurements.tables[k]) for k in RANGE_KINDS):
-        return lin, "linear"
-    stitched = stitched_start(measurements, reference=lin)
-    free = net.free
-    n_lin = int(np.isfinite(lin[free]).all(axis=1).sum())
-    n_st = int(np.isfinite(stitched[free]).all(axis=1).sum())
-    if n_st == 0 or n_st < STITCHED_COVERAGE * n_lin:
-        return lin, "linear"
-    better = _range_misfit(measurements, stitched) < _range_misfit(measurements, lin)
-    return (stitched, "stitched") if better else (lin, "linear")
