@@ -758,13 +758,17 @@ def _place(pos: np.ndarray, dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free:
     if not ok.any():
         return pos
     s = 1.0
+    length = np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1)
     if scale_free:  # the ranges' common scale, from the pairs placed
-        s = float(np.median(np.linalg.norm(pos[d.row[ok]] - pos[d.col[ok]], axis=1) / d.data[ok]))
-    sdist, ssig = dist * s, sig * s
+        s = float(np.median(length / d.data[ok]))
+    # the sigmas calibrated on the placed pairs (first-order sigmas of ranges derived from ratios are optimistic)
+    z = (length - s * d.data[ok]) / (s * sig.tocoo().data[ok])
+    spread = max(1.4826 * float(np.median(np.abs(z - np.median(z)))), 1.0) if z.size >= 10 else 1.0
+    sdist, ssig = dist * s, sig * (s * spread)
     while _extend(pos, sdist, ssig) + _mirror_search(pos, sdist, ssig):
         pass
     missing = ~np.isfinite(pos).all(axis=1)
-    if clusters and missing.any() and _pose_clusters(pos, dist, sig, scale_free, s, missing):
+    if clusters and missing.any() and _pose_clusters(pos, dist, sig * spread, scale_free, s, missing):
         while _extend(pos, sdist, ssig) + _mirror_search(pos, sdist, ssig):
             pass
     return pos
