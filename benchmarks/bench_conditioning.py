@@ -18,7 +18,7 @@ bearing and angle 0.01 rad, ratio 0.005), each kind alone and mixed, N =
 localizable), ``partial=True`` (RMSE over the located nodes), mean over
 ``--draws`` noise draws.
 
-Run: ``python benchmarks/bench_conditioning.py [--part 1|2|all] [--draws D] [--sizes 200 1000]``.
+Run: ``python benchmarks/bench_conditioning.py [--part 1|2|3|all] [--draws D] [--sizes 200 1000]``.
 """
 
 from __future__ import annotations
@@ -91,9 +91,24 @@ def part2(sizes, draws: int) -> None:
                   f"{np.mean(tw):.2f} | {np.mean(tt):.2f} |", flush=True)
 
 
+def part3() -> None:
+    """kappa of the stitching least squares (optloc.accuracy.stitch) on the graph of part 1."""
+    from optloc.accuracy import stitch
+
+    print("| kind | patches | free nodes in a patch | kappa(stitching normal matrix) |")
+    print("|---|---|---|---|")
+    for kind in ("distance", "ratio"):
+        net = optloc.random_network(300, n_anchors=8, degree=14, sensors=kind, seed=3, localizable=False)
+        patches = stitch.range_patches(optloc.simulate(net, seed=0))
+        an = net.anchor_indices
+        ls = stitch._Stitch(patches, np.ones(len(patches), bool), net.n, an, net.positions[an])
+        k = kappa((ls.au.T @ ls.au).tocsr())[0]
+        print(f"| {kind} | {len(patches)} | {ls.unk.size} of {net.free.size} | {k:.3g} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", default="all", choices=("1", "2", "all"))
+    ap.add_argument("--part", default="all", choices=("1", "2", "3", "all"))
     ap.add_argument("--draws", type=int, default=3)
     ap.add_argument("--sizes", type=int, nargs="+", default=[200, 1000])
     args = ap.parse_args()
@@ -101,6 +116,8 @@ def main() -> None:
         part1()
     if args.part in ("2", "all"):
         part2(args.sizes, args.draws)
+    if args.part in ("3", "all"):
+        part3()
 
 
 if __name__ == "__main__":
