@@ -241,3 +241,20 @@ def test_invariant_under_rotation_translation_scaling(structure):
     ok = np.isfinite(sol.positions).all(axis=1)
     assert np.array_equal(ok, np.isfinite(sol2.positions).all(axis=1))
     np.testing.assert_allclose(sol2.positions[ok], c * sol.positions[ok] @ rot.T + shift, atol=1e-6 * c * 100)
+
+
+def test_the_cvxpy_layer_takes_the_sigmas_through_the_whitened_system():
+    """The CVXPY least squares on the whitened constraints equals the weighted closed form, and follows a sigma."""
+    net = optloc.random_network(25, sensors={"relative_position": 0.5, "distance": 0.5}, degree=16, seed=2)
+    meas = simulate(net, {"relative_position": 0.05, "distance": 0.05}, seed=5)
+    anchored = _anchored(meas)
+    out = {}
+    for s_d in (0.05, 1e3):
+        m = _with_sigma(meas, {"relative_position": 0.05, "distance": s_d})
+        w = propagated_weights(anchored.system, m, net.positions).system.anchored(net.anchors,
+                                                                                    net.positions[net.anchors])
+        closed = optloc.solve_closed_form(w).positions
+        convex = optloc.solve_cvxpy(w).positions
+        assert np.abs(convex[net.free] - closed[net.free]).max() < 1e-5 * np.abs(net.positions).max()
+        out[s_d] = convex
+    assert not np.allclose(out[0.05][net.free], out[1e3][net.free], atol=1e-6)
