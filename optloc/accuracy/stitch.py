@@ -57,6 +57,7 @@ from ..measurements import Measurements
 from .fisher import DEFAULT_RELATIVE_SIGMA
 
 __all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "place_by_ranges", "RANGE_KINDS",
+           "lowest_connection_eigenvectors",
            "SHARED_MIN",
            "STITCH_ITERATIONS", "PATCH_CHI2_SIGMAS"]
 
@@ -94,6 +95,8 @@ MISFIT_QUANTILE = 0.7
 MIRROR_GROUP = 10
 #: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
 DENSE_SYNC_LIMIT = 900
+#: Largest connection Laplacian solved densely when ARPACK does not converge (about 300 MB).
+DENSE_FALLBACK_LIMIT = 6000
 
 
 @dataclass
@@ -309,7 +312,7 @@ def _patches(dist: sp.csr_matrix, sig: sp.csr_matrix, scale_free: bool, centres:
         if nb.size < PATCH_MIN - 1:
             continue
         members = np.concatenate([[i], nb])
-        sub = dist[members][:, members].toarray()
+        sub = dist[members][:, members].toarray()  # one neighbourhood: (degree + 1) square
         sg = sig[members][:, members].toarray()
         out = _embed(sub, np.where(sub > 0, sg, 1.0), sub > 0)
         if out is None:
@@ -370,6 +373,32 @@ def _relative_transforms(patches: Patches) -> tuple[np.ndarray, np.ndarray, np.n
     return pair[ok] // m, pair[ok] % m, u @ vt, cnt[ok].astype(float)
 
 
+def lowest_connection_eigenvectors(lap: sp.spmatrix, degrees: np.ndarray) -> np.ndarray | None:
+    """The three lowest eigenvectors of ``lap v = lambda D v`` (``D = diag(degrees)``), or None.
+
+    A connection Laplacian of O(3) blocks normalized by its degrees has its
+    generalized eigenvalues in [0, 2] whatever the weights, so ARPACK's
+    shift-invert just below 0 finds the three smallest; LAPACK (dense) is
+    used up to :data:`DENSE_SYNC_LIMIT` unknowns, and up to
+    :data:`DENSE_FALLBACK_LIMIT` when ARPACK does not converge.
+
+    Examples
+    --------
+    >>> lap = sp.csr_matrix(np.kron(np.array([[1.0, -1.0], [-1.0, 1.0]]), np.eye(3)))
+    >>> lowest_connection_eigenvectors(lap, np.ones(6)).shape
+    (6, 3)
+    """
+    m = lap.shape[0]
+    if m <= DENSE_SYNC_LIMIT:  # small by the branch condition
+        return sla.eigh(lap.toarray(), np.diag(degrees), subset_by_index=[0, 2])[1]
+    try:
+        return eigsh(lap.tocsc(), k=3, M=sp.diags(degrees).tocsc(), sigma=-1e-6, which="LM")[1]
+    except ArpackNoConvergence:
+        if m > DENSE_FALLBACK_LIMIT:
+            return None
+        return sla.eigh(lap.toarray(), np.diag(degrees), subset_by_index=[0, 2])[1]  # at most the fallback limit
+
+
 def _synchronize(n_patch: int, k: np.ndarray, l: np.ndarray, o_kl: np.ndarray, w: np.ndarray,
                  comp: np.ndarray) -> np.ndarray:
     """O(3) transforms of the patches of one component from the connection Laplacian's lowest eigenvectors."""
@@ -388,15 +417,11 @@ def _synchronize(n_patch: int, k: np.ndarray, l: np.ndarray, o_kl: np.ndarray, w
     vals = np.concatenate([(ww[:, None, None] * o).reshape(-1), (ww[:, None, None] * o.transpose(0, 2, 1)).reshape(-1)])
     d3 = np.repeat(deg, 3)
     lap = sp.diags(d3) - sp.csr_matrix((vals, (rows, cols)), shape=(3 * ks.size,) * 2)
-    if 3 * ks.size <= DENSE_SYNC_LIMIT:
-        _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
-    else:
-        try:
-            _, vec = eigsh(lap.tocsc(), k=3, M=sp.diags(d3).tocsc(), sigma=-1e-6 * d3.mean(), which="LM")
-        except ArpackNoConvergence:
-            _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
-    u, _, vt = np.linalg.svd(vec.reshape(ks.size, 3, 3))
+    vec = lowest_connection_eigenvectors(lap, d3)
     out = np.full((n_patch, 3, 3), np.nan)
+    if vec is None:  # ARPACK failed on a component too large for LAPACK: its patches are left out
+        return out
+    u, _, vt = np.linalg.svd(vec.reshape(ks.size, 3, 3))
     out[ks] = (u @ vt).transpose(0, 2, 1)
     return out
 

@@ -63,15 +63,14 @@ cannot place (in no body, or in a body without anchors to pose it) are NaN:
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements
 from .fisher import DEFAULT_RELATIVE_SIGMA
+from .stitch import lowest_connection_eigenvectors
 
 __all__ = ["frame_start", "local_directions", "relative_frames", "synchronize_frames", "DIRECTION_KINDS",
            "SIN_MIN", "MIRROR_MARGIN", "POSITION_ROUNDS"]
@@ -96,8 +95,6 @@ GRAM_FLATNESS = 0.02
 DIRECTION_SPREAD = 0.01
 #: Anchors in a component, not on a line, that fix its global orthogonal transform.
 ANCHORS_MIN = 3
-#: Above this many unknowns the connection Laplacian's eigenvectors come from ARPACK, below from LAPACK.
-DENSE_SYNC_LIMIT = 150
 #: Inverse iterations for the unanchored positions (lowest eigenvector).
 INVERSE_ITERATIONS = 30
 
@@ -417,14 +414,9 @@ def _spectral(m: int, a: np.ndarray, b: np.ndarray, r: np.ndarray, w: np.ndarray
                                                          np.concatenate([cols_ab, rows_ab]))), shape=(3 * m,) * 2)
     d3 = np.repeat(deg, 3)
     lap = sp.diags(d3) - h
-    if 3 * m <= DENSE_SYNC_LIMIT:
-        _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
-    else:
-        try:
-            # the generalized eigenvalues lie in [0, 2] whatever the weights: shift just below zero
-            _, vec = eigsh(lap.tocsc(), k=3, M=sp.diags(d3).tocsc(), sigma=-1e-6, which="LM")
-        except ArpackNoConvergence:  # pragma: no cover - the shift-invert converges on these matrices
-            _, vec = sla.eigh(lap.toarray(), np.diag(d3), subset_by_index=[0, 2])
+    vec = lowest_connection_eigenvectors(lap, d3)
+    if vec is None:  # ARPACK failed on a component too large for LAPACK: no frames for it
+        return np.full((m, 3, 3), np.nan)
     x = vec.reshape(m, 3, 3)
     if proper and np.sum(np.linalg.det(x) < 0) > m / 2:
         x = -x
