@@ -625,11 +625,9 @@ def _clusters(local: list, ranges) -> list:
     components sharing few nodes, and, when that stalls, by posing a component as one body on its ranges
     to the cluster (:func:`_pose_by_ranges`, kept only when one pose fits)."""
     clusters = []
-    adj = (abs(ranges[0]) > 0).astype(float).tocsr() if ranges is not None else None
     while local:
         comp, r, ref = local.pop(0)
         rot = np.where(comp[:, None, None], r, np.nan)
-        tried: dict = {}
         grown = True
         while grown:
             grown = False
@@ -644,19 +642,11 @@ def _clusters(local: list, ranges) -> list:
                 local.pop(idx)
                 grown = True
             if not grown and ranges is not None:  # stalled: a component posed as a body by its cross ranges
-                have = np.isfinite(ref).all(axis=1)
-                reach = np.asarray(adj @ have.astype(float)).ravel()  # ranges from each node into the cluster
                 for idx, (c2, r2, p2) in enumerate(local):
-                    inside = np.isfinite(p2).all(axis=1)
-                    links = float(reach[inside & ~have].sum())
-                    if links < 7 or tried.get(idx) == int(have.sum()):  # too few, or nothing new since
-                        continue
-                    tried[idx] = int(have.sum())
                     fit = _pose_by_ranges(p2, ref, *ranges, 1.0)
                     if fit is not None:
                         _merge(rot, ref, c2, r2, p2, fit)
                         local.pop(idx)
-                        tried.clear()
                         grown = True
                         break
         clusters.append((rot, ref))
