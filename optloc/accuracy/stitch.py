@@ -621,9 +621,7 @@ def _components(patches: Patches, n: int) -> list:
 
 def _clusters(local: list, ranges) -> list:
     """Components merged, largest first, by the nodes they share; with ``ranges`` each cluster is also
-    grown by multilateration in its own frame (:func:`_extend`, :func:`_mirror_search`), which bridges
-    components sharing few nodes, and, when that stalls, by posing a component as one body on its ranges
-    to the cluster (:func:`_pose_by_ranges`, kept only when one pose fits)."""
+    grown by multilateration in its own frame (:func:`_extend`), which bridges components sharing few nodes."""
     clusters = []
     while local:
         comp, r, ref = local.pop(0)
@@ -638,27 +636,14 @@ def _clusters(local: list, ranges) -> list:
                 fit = _align(p2, ref, scale=False)
                 if fit is None:
                     continue
-                _merge(rot, ref, c2, r2, p2, fit)
+                g, _, move = fit
+                rot[c2] = g @ r2[c2]
+                new = np.isfinite(p2).all(axis=1) & ~np.isfinite(ref).all(axis=1)
+                ref[new] = move(p2)[new]
                 local.pop(idx)
                 grown = True
-            if not grown and ranges is not None:  # stalled: a component posed as a body by its cross ranges
-                for idx, (c2, r2, p2) in enumerate(local):
-                    fit = _pose_by_ranges(p2, ref, *ranges, 1.0)
-                    if fit is not None:
-                        _merge(rot, ref, c2, r2, p2, fit)
-                        local.pop(idx)
-                        grown = True
-                        break
         clusters.append((rot, ref))
     return clusters
-
-
-def _merge(rot: np.ndarray, ref: np.ndarray, comp: np.ndarray, r: np.ndarray, p: np.ndarray, fit) -> None:
-    """Bring component ``comp`` (transforms ``r``, positions ``p``) into a cluster's frame by ``fit``."""
-    g, _, move = fit
-    rot[comp] = g @ r[comp]
-    new = np.isfinite(p).all(axis=1) & ~np.isfinite(ref).all(axis=1)
-    ref[new] = move(p)[new]
 
 
 def stitch_patches(patches: Patches, n: int, anchors: np.ndarray, anchor_positions: np.ndarray, *,
