@@ -52,10 +52,10 @@ import scipy.sparse as sp
 from ..data_types import ArrayLike
 from ..exceptions import MeasurementError
 from ..linalg.tolerances import RANK_RTOL
-from ..measurements import Measurements
+from ..measurements import Measurements, MeasurementTable
 from .jacobian import MeasurementJacobian, measurement_jacobian
 
-__all__ = ["DEFAULT_RELATIVE_SIGMA",
+__all__ = ["DEFAULT_RELATIVE_SIGMA", "EXACT_FLOOR", "table_sigmas",
            "FisherInformation", "fisher_information", "row_weights", "record_sigmas", "eliminate_frames",
            "EXACT_WEIGHT"]
 
@@ -67,6 +67,8 @@ EXACT_WEIGHT = 1e6
 #: Sigma of records without one when nothing else gives it, in the kind's unit (radians; relative for
 #: ratios; times a typical length for distances and relative positions).
 DEFAULT_RELATIVE_SIGMA = 0.01
+#: Sigma, relative to a kind's unit, at which the starts test exact records (sigma 0): the arithmetic's precision.
+EXACT_FLOOR = 1e-9
 
 
 @dataclass
@@ -127,6 +129,29 @@ def record_sigmas(measurements: Measurements, sigma: Mapping[str, float] | None 
             raise MeasurementError(f"{kind}: expected sigma >= 0 and finite, got {s[(s < 0) | ~np.isfinite(s)][0]}")
         out.append(s)
     return np.concatenate(out) if out else np.empty(0)
+
+
+def table_sigmas(t: MeasurementTable, unit: float, default: float | None = None) -> np.ndarray:
+    """Sigmas of one :class:`~optloc.measurements.MeasurementTable` for the starts' plausibility tests.
+
+    Missing sigmas take ``default``, else the median of the table's given
+    ones, else :data:`DEFAULT_RELATIVE_SIGMA` times ``unit`` (a typical value of
+    the kind: 1 for radians and ratios, a typical length for distances);
+    exact records (0) are floored at :data:`EXACT_FLOOR` times ``unit``.
+
+    Examples
+    --------
+    >>> from optloc.measurements import MeasurementTable
+    >>> t = MeasurementTable("distance", np.array([0, 1]), np.array([1, 2]), np.ones(2), np.array([np.nan, 0.1]))
+    >>> table_sigmas(t, 1.0).tolist()
+    [0.1, 0.1]
+    """
+    s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
+    if default is not None:
+        fill = default
+    else:
+        fill = np.nanmedian(s) if np.isfinite(s).any() else DEFAULT_RELATIVE_SIGMA * unit
+    return np.maximum(np.where(np.isfinite(s), s, fill), EXACT_FLOOR * unit)
 
 
 def row_weights(measurements: Measurements, jac: MeasurementJacobian,

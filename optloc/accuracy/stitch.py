@@ -46,6 +46,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from scipy.linalg import orthogonal_procrustes
 from scipy.optimize import least_squares
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import ArpackNoConvergence, eigsh, lsqr
@@ -54,7 +55,7 @@ from scipy.spatial.transform import Rotation
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements
-from .fisher import DEFAULT_RELATIVE_SIGMA
+from .fisher import table_sigmas
 
 __all__ = ["Patches", "range_patches", "stitch_patches", "stitched_start", "place_by_ranges", "RANGE_KINDS",
            "lowest_connection_eigenvectors",
@@ -78,8 +79,6 @@ ALIGN_MIN = 4
 ALIGN_FLATNESS = 0.05
 #: Patches of fewer members carry no more information than their edges.
 PATCH_MIN = 5
-#: Sigma, relative to the kind's unit, at which exact records (sigma 0) are tested: the arithmetic's precision.
-EXACT_FLOOR = 1e-9
 #: Error of the placed positions, in range sigmas, allowed when a node is placed from them (:func:`_limit`).
 PLACED_ERROR = 3.0
 #: Rotations each reflection of a cluster's pose is fitted from (:func:`_pose_by_ranges`).
@@ -119,18 +118,6 @@ class Patches:
         return self.nodes[s], self.coords[s]
 
 
-def _record_sigmas(t, default: float | None, unit: float) -> np.ndarray:
-    """Record sigmas; missing ones take ``default``, else the kind's median, else
-    :data:`~optloc.accuracy.fisher.DEFAULT_RELATIVE_SIGMA` times ``unit`` (as the refinement does)."""
-    s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
-    if default is not None:
-        fill = default
-    else:
-        fill = np.nanmedian(s) if np.isfinite(s).any() else DEFAULT_RELATIVE_SIGMA * unit
-    # exact records (sigma 0) are compared at the precision of the arithmetic, not at zero
-    return np.maximum(np.where(np.isfinite(s), s, fill), EXACT_FLOOR * unit)
-
-
 def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matrix, sp.csr_matrix, bool]:
     """Per measured pair, its distance and sigma; ``True`` when the distances share an unknown scale.
 
@@ -149,7 +136,7 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     if not (has_d or has_r):
         raise InputError("stitched_start: the measurements have no distance or ratio records")
     if not has_r:
-        s = _record_sigmas(d_t, sigma, float(np.median(d_t.value)))
+        s = table_sigmas(d_t, float(np.median(d_t.value)), sigma)
         w = 1.0 / s**2
         i, j = np.concatenate([d_t.at, d_t.to]), np.concatenate([d_t.to, d_t.at])
         wsum = sp.csr_matrix((np.concatenate([w, w]), (i, j)), shape=(n, n))
@@ -165,14 +152,14 @@ def _range_matrix(meas: Measurements, sigma: float | None) -> tuple[sp.csr_matri
     edge, inv = np.unique(pairs[:, 0] * n + pairs[:, 1], return_inverse=True)
     m_r = len(r_t)
     e1, e2 = inv[:m_r], inv[m_r : 2 * m_r]
-    wr = 1.0 / _record_sigmas(r_t, None, 1.0)
+    wr = 1.0 / table_sigmas(r_t, 1.0)
     rows = [np.repeat(np.arange(m_r), 2)]
     cols = [np.column_stack([e1, e2]).ravel()]
     vals = [(wr[:, None] * np.array([1.0, -1.0])).ravel()]
     rhs = [wr * np.log(np.maximum(r_t.value, 1e-300))]
     if has_d:
         ed = inv[2 * m_r :]
-        wd = np.maximum(d_t.value, 1e-300) / _record_sigmas(d_t, sigma, float(np.median(d_t.value)))
+        wd = np.maximum(d_t.value, 1e-300) / table_sigmas(d_t, float(np.median(d_t.value)), sigma)
         rows.append(m_r + np.arange(ed.size))
         cols.append(ed)
         vals.append(wd)
@@ -598,9 +585,8 @@ def _pose_by_ranges(p: np.ndarray, known: np.ndarray, dist: sp.csr_matrix, sig: 
 
 
 def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` for centred point sets."""
-    u, _, vt = np.linalg.svd(b.T @ a)
-    return u @ vt
+    """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` (SciPy's, transposed)."""
+    return orthogonal_procrustes(a, b)[0].T
 
 
 def _components(patches: Patches, n: int) -> list:

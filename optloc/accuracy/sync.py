@@ -64,12 +64,13 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import orthogonal_procrustes
 from scipy.sparse.csgraph import connected_components
 
 from ..exceptions import InputError
 from ..linalg.factor import splu_spd
 from ..measurements import Measurements
-from .fisher import DEFAULT_RELATIVE_SIGMA
+from .fisher import table_sigmas
 from .stitch import lowest_connection_eigenvectors
 
 __all__ = ["frame_start", "local_directions", "relative_frames", "synchronize_frames", "DIRECTION_KINDS",
@@ -99,22 +100,6 @@ ANCHORS_MIN = 3
 INVERSE_ITERATIONS = 30
 
 
-#: Sigma, relative to the kind's unit, at which exact records (sigma 0) are weighed: the arithmetic's precision.
-EXACT_FLOOR = 1e-9
-
-
-def _record_sigmas(t, unit: float) -> np.ndarray:
-    """Record sigmas; missing ones take the kind's median, else :data:`DEFAULT_RELATIVE_SIGMA` times ``unit``
-    (as :mod:`~optloc.accuracy.stitch` and the refinement do); exact ones :data:`EXACT_FLOOR` times ``unit``."""
-    s = np.where(np.isfinite(t.sigma), t.sigma, np.nan)
-    fill = np.nanmedian(s) if np.isfinite(s).any() else DEFAULT_RELATIVE_SIGMA * unit
-    return np.maximum(np.where(np.isfinite(s), s, fill), EXACT_FLOOR * unit)
-
-
-def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Orthogonal ``O`` (reflections allowed) minimizing ``|b - a O^T|`` for centred point sets."""
-    u, _, vt = np.linalg.svd(b.T @ a)
-    return u @ vt
 
 
 def _lookup(keys: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -136,9 +121,9 @@ def _vector_records(meas: Measurements) -> tuple[list, list, list, list]:
         norm = np.linalg.norm(v, axis=1)
         ok = (norm > 0) & np.isfinite(norm) & (t.at != t.to)
         if kind == "bearing":
-            s = _record_sigmas(t, 1.0)
+            s = table_sigmas(t, 1.0)
         else:  # a length sigma per component: the angular sigma of the direction
-            s = _record_sigmas(t, float(np.median(norm[ok])) if ok.any() else 1.0)
+            s = table_sigmas(t, float(np.median(norm[ok])) if ok.any() else 1.0)
             s = s / np.where(ok, norm, 1.0)
         ats.append(t.at[ok])
         tos.append(t.to[ok])
@@ -170,7 +155,7 @@ def _angle_directions(meas: Measurements, skip: np.ndarray) -> tuple[list, list,
     if t is None or not len(t):
         return [], [], [], []
     n = meas.network.n
-    s = _record_sigmas(t, 1.0)
+    s = table_sigmas(t, 1.0)
     ok = np.isfinite(t.value) & (t.to[:, 0] != t.to[:, 1]) & (t.to != t.at[:, None]).all(axis=1) & ~skip[t.at]
     at, to, val, s = t.at[ok], np.sort(t.to[ok], axis=1), t.value[ok], s[ok]
     order = np.argsort(at, kind="stable")
@@ -487,7 +472,7 @@ def _similarity(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float, np.nda
     """Orthogonal ``O``, scale ``s`` and shift ``t`` with ``y ~ s O x + t``."""
     mx, my = x.mean(axis=0), y.mean(axis=0)
     a, b = x - mx, y - my
-    o = _procrustes(a, b)
+    o = orthogonal_procrustes(a, b)[0].T  # b ~ a o^T, reflections allowed
     s = float(np.sum(b * (a @ o.T)) / max(np.sum(a * a), 1e-300))
     return o, s, my - s * (o @ mx)
 
