@@ -239,6 +239,25 @@ def test_scipy_engine_agrees_with_lm():
     assert a.info["engine"] == "lm" and b.info["engine"] == "scipy"
 
 
+@pytest.mark.parametrize("kind", ["mixed", "distance"])
+def test_cg_steps_with_a_lagged_preconditioner_reach_the_factored_optimum(kind, monkeypatch):
+    # Large systems take CG steps preconditioned by a lagged factor of the frames-fixed block; forced
+    # here on a small one, the fit must end where factoring every step ends, with fewer factorizations.
+    import optloc.accuracy.refine as refine_module
+
+    net = random_network(60, sensors=kind, seed=4)
+    meas = simulate(net, NOISE, seed=5)
+    start = _perturbed(net, 0.5, 6)
+    direct = refine(meas, start, loss="linear", compute_std=False)
+    monkeypatch.setattr(refine_module, "ITERATIVE_MIN", 0)
+    cg = refine(meas, start, loss="linear", compute_std=False)
+    assert direct.status == cg.status == "optimal"
+    assert direct.info["cg_iterations"] == 0 and direct.info["factorizations"] == direct.iterations
+    assert cg.info["cg_iterations"] > 0 and cg.info["factorizations"] < cg.iterations
+    np.testing.assert_allclose(cg.positions, direct.positions, atol=1e-6 * NOISE["distance"])
+    assert cg.info["cost"] == pytest.approx(direct.info["cost"], rel=1e-9)
+
+
 def test_bad_options_and_budget():
     net = random_network(20, sensors="distance", seed=0)
     meas = simulate(net, {"distance": 0.05}, seed=1)

@@ -43,8 +43,18 @@ class _Permuted:
     def __init__(self, lu, perm: np.ndarray) -> None:
         self._lu, self._perm = lu, perm
         inv = np.argsort(perm)
-        self.L, self.U, self.shape = lu.L, lu.U, lu.shape
+        self.shape = lu.shape
         self.perm_c, self.perm_r = lu.perm_c[inv], lu.perm_r[inv]
+
+    # SuperLU builds L and U as new sparse matrices on every access (1.8 s for a
+    # 3e4-unknown factor): only the singularity tests read them, so not the solves.
+    @property
+    def L(self) -> sp.csc_matrix:  # noqa: N802 - SuperLU's name
+        return self._lu.L
+
+    @property
+    def U(self) -> sp.csc_matrix:  # noqa: N802 - SuperLU's name
+        return self._lu.U
 
     def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
         out = np.empty_like(np.asarray(b, float))
