@@ -153,15 +153,24 @@ WAVE_SUPPORT = 4
 WAVE_ITERATIONS = 30
 #: A candidate start must locate this share of the free nodes the best-covering one locates (:func:`refinement_start`).
 START_COVERAGE = 0.8
+#: A start whose records' median normalized residual (per degree of freedom) is at most this fits about as
+#: well as the noise allows (sqrt of the median of chi2(1) is 0.67): costlier starts are not computed.
+GOOD_START_MISFIT = 1.5
 #: Rounds of re-placing the nodes whose records mostly fail after the fit (:func:`_repair`).
 REPAIR_ROUNDS = 2
 #: Share of a node's records beyond the robust threshold at which :func:`_repair` re-places it.
 MISPLACED_SHARE = 0.25
 #: Reduced position systems with at least this many unknowns are solved by preconditioned CG (:class:`_StepSolver`).
 ITERATIVE_MIN = 9000
-#: Relative residual of the CG steps, and the iterations after which the lagged preconditioner is refreshed.
+#: Relative residual of the CG steps: ``min(CG_FORCING, max(CG_RTOL, |g| / |g_0|))`` (an inexact Newton forcing
+#: term: loose while the gradient is large, tight near the optimum); and the CG iterations after which the
+#: lagged preconditioner is refreshed.
 CG_RTOL = 1e-6
+CG_FORCING = 1e-2
 CG_MAXITER = 60
+#: Step tolerance of the fit of the located nodes before the others are placed (:func:`_prefit`): it only
+#: feeds their placement, and the joint fit converges after it.
+PREFIT_TOLERANCE = 1e-3
 _LENGTH_KINDS = ("relative_position", "distance")
 
 
@@ -172,11 +181,18 @@ def _involved(t: MeasurementTable) -> np.ndarray:
     return np.column_stack([t.at, to])
 
 
-def _subset(meas: Measurements, keep_nodes: np.ndarray) -> tuple[Measurements, np.ndarray]:
-    """The records whose nodes are all in ``keep_nodes`` (mask), and their global ids in ``meas``."""
+def _subset(meas: Measurements, keep_nodes: np.ndarray,
+            touching: np.ndarray | None = None) -> tuple[Measurements, np.ndarray]:
+    """The records whose nodes are all in ``keep_nodes`` (mask), and their global ids in ``meas``.
+
+    With ``touching`` (mask), only those of them that involve one of its nodes.
+    """
     tables, ids = {}, []
     for (kind, t), off in zip(meas.tables.items(), meas.offsets.values()):
-        keep = keep_nodes[_involved(t)].all(axis=1)
+        nodes = _involved(t)
+        keep = keep_nodes[nodes].all(axis=1)
+        if touching is not None:
+            keep &= touching[nodes].any(axis=1)
         if keep.any():
             tables[kind] = MeasurementTable(kind, t.at[keep], t.to[keep], t.value[keep], t.sigma[keep],
                                             t.source_index[keep])
@@ -331,12 +347,15 @@ class _StepSolver:
         self.factor = None
         self.factorizations = 0
         self.cg_iterations = 0
+        self.rtol = CG_RTOL
+        self._g0 = None
 
     def _factor(self, m: sp.spmatrix):
         self.factorizations += 1
         return splu_spd(m.tocsc())
 
     def _cg(self, app: sp.csr_matrix, apw, binv, b: np.ndarray) -> np.ndarray | None:
+        """CG on ``S`` to the current forcing term; None when it does not get there within :data:`CG_MAXITER`."""
         n = self.npos
         if apw is None:
             op = spla.aslinearoperator(app)
@@ -348,7 +367,7 @@ class _StepSolver:
         def tick(_):
             count[0] += 1
 
-        x, info = spla.cg(op, b, rtol=CG_RTOL, maxiter=CG_MAXITER, M=pre, callback=tick)
+        x, info = spla.cg(op, b, rtol=self.rtol, maxiter=CG_MAXITER, M=pre, callback=tick)
         self.cg_iterations += count[0]
         return x if info == 0 and np.isfinite(x).all() else None
 
@@ -368,8 +387,15 @@ class _StepSolver:
         return self._factor(0.5 * (m + m.T)).solve(b)
 
     def step(self, a: sp.csr_matrix, g: np.ndarray, lam: float) -> np.ndarray:
-        """The damped step; ``RuntimeError`` on an exactly singular pivot, as SuperLU."""
+        """The damped step; ``RuntimeError`` on an exactly singular pivot, as SuperLU.
+
+        A truncated CG step still decreases the damped model (CG from zero
+        does at every iteration), so the gain ratio of the LM loop stays valid.
+        """
         npos = self.npos
+        gn = float(np.linalg.norm(g))
+        self._g0 = gn if self._g0 is None else self._g0
+        self.rtol = min(CG_FORCING, max(CG_RTOL, gn / self._g0)) if self._g0 > 0 else CG_RTOL
         diag = a.diagonal()
         floor = 1e-12 * (float(diag.max()) if diag.size else 1.0)
         dp = np.maximum(diag[:npos], floor)
@@ -687,7 +713,9 @@ def _wave(sub: Measurements, p: np.ndarray, q: np.ndarray, cur: np.ndarray, wave
     """Place ``wave`` from the nodes in ``cur`` and fit it alone, from several starts (:data:`MULTISTART`)."""
     now = cur.copy()
     now[wave] = True
-    wmeas, _ = _subset(sub, now)
+    inwave = np.zeros_like(now)
+    inwave[wave] = True
+    wmeas, _ = _subset(sub, now, inwave)  # the records among the fixed nodes only add a constant
     wframes = np.intersect1d(wave, frame_nodes)
     best_p, best_q, best_c = None, None, None
     for jitter in MULTISTART:
@@ -768,7 +796,8 @@ def _prefit(sub: Measurements, p: np.ndarray, q: np.ndarray, located: np.ndarray
                                        + [np.empty(0, np.int64)]))
     with np.errstate(invalid="ignore", divide="ignore"):
         kfit = _Fit(known, pz, q, sigma, loss, f_scale)
-        pz, q, run = _lm(kfit, pz, q, free[located[free]], kframes, length, max_iterations, tolerance)
+        pz, q, run = _lm(kfit, pz, q, free[located[free]], kframes, length, max_iterations,
+                         max(tolerance, PREFIT_TOLERANCE))
     p = p.copy()
     p[located] = pz[located]
     return p, q, int(run["iterations"])
@@ -867,17 +896,21 @@ def _misfit(meas: Measurements, pos: np.ndarray, sigma: dict) -> float:
 def refinement_start(measurements: Measurements, linear_positions: ArrayLike) -> tuple[np.ndarray, str]:
     """The start of the refinement: the linear estimate, the stitched one or the frames-first one.
 
-    Besides the linear estimate, :func:`~optloc.accuracy.stitch.stitched_start`
-    is computed when the records include ranges (distances, ratios) and
-    :func:`~optloc.accuracy.sync.frame_start` when they include bearings or
-    angles (both take the linear estimate as the reference that orients the
-    parts with too few anchors).  Among the candidates that locate at least
-    :data:`START_COVERAGE` of the free nodes the best-covering one locates,
-    the one whose records fit best is chosen (median normalized residual per
-    degree of freedom over the records among the nodes it locates, frames
-    estimated from it).  The linear estimate of range, bearing and angle
-    networks can be tens of units off, the others within a few sigmas
-    (``benchmarks/RESULTS.md``).
+    Besides the linear estimate, :func:`~optloc.accuracy.sync.frame_start`
+    is a candidate when the records include bearings or angles and
+    :func:`~optloc.accuracy.stitch.stitched_start` when they include ranges
+    (distances, ratios); both take the linear estimate as the reference that
+    orients the parts with too few anchors.  Among the candidates that locate
+    at least :data:`START_COVERAGE` of the free nodes the best-covering one
+    locates, the one whose records fit best is chosen (median normalized
+    residual per degree of freedom over the records among the nodes it
+    locates, frames estimated from it).  Candidates are computed cheapest
+    first (linear, frames, stitched) and the search stops at one that locates
+    :data:`START_COVERAGE` of all free nodes with a misfit of at most
+    :data:`GOOD_START_MISFIT` (no later candidate could exclude it or fit
+    much better; at 10^4 mixed nodes this skips a 108 s stitching).  The
+    linear estimate of range, bearing and angle networks can be tens of units
+    off, the others within a few sigmas (``benchmarks/RESULTS.md``).
 
     Parameters
     ----------
@@ -901,24 +934,26 @@ def refinement_start(measurements: Measurements, linear_positions: ArrayLike) ->
     net = measurements.network
     lin = as_float_array(linear_positions, "linear_positions", (net.n, 3))
     kinds = {k for k, t in measurements.tables.items() if len(t)}
-    cands = [("linear", lin)]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        if kinds & set(RANGE_KINDS):
-            cands.append(("stitched", stitched_start(measurements, reference=lin)))
-        if kinds & (set(DIRECTION_KINDS) - {"relative_position"}):  # relative positions: the linear one is good
-            cands.append(("frames", frame_start(measurements, reference=lin)))
-    if len(cands) == 1:
+    makers = [("linear", lambda: lin)]
+    if kinds & (set(DIRECTION_KINDS) - {"relative_position"}):  # relative positions: the linear one is good
+        makers.append(("frames", lambda: frame_start(measurements, reference=lin)))
+    if kinds & set(RANGE_KINDS):
+        makers.append(("stitched", lambda: stitched_start(measurements, reference=lin)))
+    if len(makers) == 1:
         return lin, "linear"
-    cover = [int(np.isfinite(p[net.free]).all(axis=1).sum()) for _, p in cands]
     sigma = _fill_sigmas(measurements, None, _median_edge(net, lin))
-    best, best_score = 0, float("inf")
-    for k, (_, p) in enumerate(cands):
-        if cover[k] == 0 or cover[k] < START_COVERAGE * max(cover):
-            continue
-        score = _misfit(measurements, p, sigma)
-        if score < best_score:
-            best, best_score = k, score
-    return cands[best][1], cands[best][0]
+    cands = []  # (name, positions, cover, misfit), cheapest first
+    for name, make in makers:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            p = make()
+        cover = int(np.isfinite(p[net.free]).all(axis=1).sum())
+        cands.append((name, p, cover, _misfit(measurements, p, sigma) if cover else float("inf")))
+        if cover >= START_COVERAGE * net.free.size and cands[-1][3] <= GOOD_START_MISFIT:
+            break  # no later start can exclude it, and none can fit much better than the noise allows
+    top = max(c[2] for c in cands)
+    ok = [c for c in cands if c[2] and c[2] >= START_COVERAGE * top]
+    best = min(ok, key=lambda c: c[3]) if ok else cands[0]
+    return best[1], best[0]
 
 
 # ------------------------------------------------------------------ the public function
