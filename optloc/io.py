@@ -7,7 +7,6 @@ fault, e.g. ``nodes[3].frame`` or ``edges[12]``.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +14,7 @@ from pathlib import Path
 import networkx as nx
 import numpy as np
 
+from ._utils.fields import flag, json_list, known_fields, node_id, number, numbers, text
 from .constraints.base import ConstraintBatch, constraints_from_dicts
 from .data_types import Seed
 from .exceptions import InputError, OptlocError, ProblemFileError
@@ -65,154 +65,187 @@ def _fail(where: str, msg: str) -> None:
     raise ProblemFileError(f"{where}: {msg}")
 
 
-def _vector(value, where: str, shape) -> np.ndarray:
+@dataclass
+class _Nodes:
+    """The ``nodes`` section, column by column."""
+
+    labels: list
+    positions: np.ndarray
+    anchors: np.ndarray
+    sensors: list
+    knows_z: list
+    knows_gravity: list
+    frames: np.ndarray
+    has_frame: np.ndarray
+    initial: np.ndarray
+
+    @property
+    def index(self) -> dict:
+        return {lab: k for k, lab in enumerate(self.labels)}
+
+
+def _header(data, source: str) -> tuple[str, str]:
+    """Format, version and the top-level fields; returns the name and description."""
+    if not isinstance(data, Mapping):
+        _fail(source, "expected a JSON object at the top level")
+    if data.get("format") != FORMAT:
+        _fail(f"{source}.format", f"expected {FORMAT!r}, got {data.get('format')!r}")
+    version = data.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version != VERSION:
+        _fail(f"{source}.version", f"expected the integer {VERSION}, got {version!r}")
+    known_fields(data, _TOP_FIELDS, source, error=ProblemFileError)
+    return text(data, "name", source, error=ProblemFileError), text(data, "description", source,
+                                                                   error=ProblemFileError)
+
+
+def _node(nd, k: int, cols: _Nodes, keys: dict, source: str) -> None:
+    """Read ``nodes[k]`` into row ``k`` of ``cols``; ``keys`` maps ids as text to rows (collisions refused)."""
+    where = f"{source}: nodes[{k}]"
+    known_fields(nd, _NODE_FIELDS, where, required=("id",), error=ProblemFileError)
+    nid = nd["id"]
+    if isinstance(nid, bool) or not isinstance(nid, (int, str)):
+        _fail(f"{where}.id", f"expected an integer or a string, got {nid!r:.60}")
+    where = f"{source}: node {nid!r:.40}: nodes[{k}]"
+    if str(nid) in keys:  # 5 and "5" would share one output key (solve --json): refuse, never drop one
+        other = keys[str(nid)]
+        _fail(f"{where}.id", f"duplicate node id: {nid!r} collides with the id {cols.labels[other]!r} of "
+              f"nodes[{other}] (ids must differ as text)")
+    keys[str(nid)] = k
+    cols.labels.append(nid)
+    cols.anchors[k] = flag(nd, "anchor", where, error=ProblemFileError)
+    if nd.get("position") is not None:
+        cols.positions[k] = numbers(nd["position"], f"{where}.position", (3,), error=ProblemFileError)
+    elif cols.anchors[k]:
+        _fail(f"{where}.position", "an anchor needs a position")
+    sensor = nd.get("sensor")
+    if sensor is not None and (not isinstance(sensor, str) or sensor not in SENSOR_KINDS):
+        _fail(f"{where}.sensor", f"expected one of {list(SENSOR_KINDS)} or null, got {sensor!r}")
+    cols.sensors.append(sensor)
+    cols.knows_z.append(flag(nd, "knows_z", where, error=ProblemFileError))
+    cols.knows_gravity.append(flag(nd, "knows_gravity", where, error=ProblemFileError))
+    text(nd, "label", where, error=ProblemFileError)
+    if nd.get("frame") is not None:
+        cols.frames[k] = numbers(nd["frame"], f"{where}.frame", (3, 3), error=ProblemFileError)
+        cols.has_frame[k] = True
+    if nd.get("initial") is not None:
+        cols.initial[k] = numbers(nd["initial"], f"{where}.initial", (3,), error=ProblemFileError)
+
+
+def _nodes(data: Mapping, source: str) -> _Nodes:
+    """The ``nodes`` section (frames not given are left for :func:`_network` to draw)."""
+    nodes = data.get("nodes")
+    if not isinstance(nodes, list) or not nodes:
+        _fail(f"{source}.nodes", "expected a non-empty list of node objects")
+    n = len(nodes)
+    cols = _Nodes([], np.full((n, 3), np.nan), np.zeros(n, bool), [], [], [], np.zeros((n, 3, 3)),
+                  np.zeros(n, bool), np.full((n, 3), np.nan))
+    keys: dict = {}
+    for k, nd in enumerate(nodes):
+        _node(nd, k, cols, keys, source)
+    return cols
+
+
+def _tuples(data: Mapping, key: str, width: int, what: str, source: str, index: Mapping) -> list[tuple]:
+    """``edges`` or ``tetrahedra``: lists of ``width`` distinct node ids, as tuples of ids."""
+    out = []
+    for k, item in enumerate(json_list(data, key, source, what, error=ProblemFileError)):
+        where = f"{source}: {key}[{k}]"
+        if not isinstance(item, list) or len(item) != width:
+            _fail(where, f"expected {what}, got {item!r:.60}")
+        rows = [node_id(v, f"{where}[{j}]", index, error=ProblemFileError) for j, v in enumerate(item)]
+        if len(set(rows)) < width:
+            _fail(where, f"a node appears twice: {item!r}" if width > 2 else f"self-loop at node {item[0]!r}")
+        out.append(tuple(item))
+    return out
+
+
+def _noise(data: Mapping, source: str) -> dict:
+    """The ``noise`` section: ``{kind: sigma}`` (absent or null: no noise)."""
+    noise = data.get("noise")
+    if noise is None:
+        return {}
+    if not isinstance(noise, Mapping):
+        _fail(f"{source}.noise", f"expected an object {{kind: sigma}}, got {noise!r:.60}")
+    for kind, sigma in noise.items():
+        if kind not in NOISE_KINDS:
+            _fail(f"{source}.noise", f"unknown kind {kind!r}; expected keys among {list(NOISE_KINDS)}")
+        number(sigma, f"{source}.noise.{kind}", low=0.0, error=ProblemFileError)
+    return dict(noise)
+
+
+def _seed(data: Mapping, source: str) -> int | None:
+    seed = data.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
+        _fail(f"{source}.seed", f"expected an integer >= 0, got {seed!r}")
+    return seed
+
+
+def _network(cols: _Nodes, edges: list, tetrahedra: list, directed: bool, rng, source: str) -> Network:
+    if not cols.has_frame.all():
+        from .geometry import random_rotations
+
+        cols.frames[~cols.has_frame] = random_rotations(int((~cols.has_frame).sum()), rng)
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        _fail(where, f"expected numbers of shape {shape}, got {value!r:.60}")
-    if arr.shape != shape:
-        _fail(where, f"expected shape {shape}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        _fail(where, "NaN or infinite value")
-    return arr
+        return Network(cols.positions, edges, anchors=cols.anchors, sensors=cols.sensors, frames=cols.frames,
+                       knows_z=cols.knows_z, knows_gravity=cols.knows_gravity, tetrahedra=tetrahedra,
+                       labels=cols.labels, directed=directed)
+    except ProblemFileError:
+        raise
+    except InputError as exc:
+        _fail(source, str(exc))
 
 
-def _flag(obj: Mapping, key: str, where: str) -> bool:
-    """``obj[key]`` (default false), which must be a JSON boolean."""
-    value = obj.get(key, False)
-    if not isinstance(value, bool):
-        _fail(f"{where}.{key}", f"expected true or false, got {value!r}")
-    return value
+def _measurements(data: Mapping, source: str, net: Network) -> Measurements | None:
+    if data.get("measurements") is None:
+        return None
+    records = json_list(data, "measurements", source, "records", error=ProblemFileError)
+    try:
+        return Measurements.from_records(net, records)
+    except OptlocError as exc:
+        _fail(source, str(exc))
 
 
-def _node_ids(value, where: str, width: int, expected: str, index: Mapping, repr_limit: int | None = None) -> None:
-    """Check that ``value`` is a list of ``width`` known node ids (``expected`` describes it)."""
-    if not isinstance(value, list) or len(value) != width:
-        got = repr(value) if repr_limit is None else repr(value)[:repr_limit]
-        _fail(where, f"expected {expected}, got {got}")
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, str)) or v not in index:
-            _fail(where, f"unknown node id {v!r}")
+def _constraints(data: Mapping, source: str, net: Network) -> list[ConstraintBatch]:
+    items = json_list(data, "constraints", source, "{nodes, weights} objects", error=ProblemFileError)
+    try:
+        return constraints_from_dicts(items, net.index) if items else []
+    except OptlocError as exc:
+        _fail(source, str(exc))
 
 
-def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:  # noqa: C901 - split by issue 14
-    """Build a :class:`Problem` from the parsed JSON object.
+def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
+    """Build a :class:`Problem` from the parsed JSON object, section by section.
+
+    The reader is strict (README, "Problem files"): one accepted type per
+    field, no unknown fields, numbers finite and within
+    :data:`~optloc._utils.fields.MAX_MAGNITUDE`.
 
     Raises
     ------
     ProblemFileError
         On any malformed field (the message names it).
-    """
-    if not isinstance(data, Mapping):
-        _fail(source, "expected a JSON object at the top level")
-    if data.get("format") != FORMAT:
-        _fail(f"{source}.format", f"expected {FORMAT!r}, got {data.get('format')!r}")
-    if data.get("version") != VERSION:
-        _fail(f"{source}.version", f"expected {VERSION}, got {data.get('version')!r}")
-    unknown = set(data) - _TOP_FIELDS
-    if unknown:
-        _fail(source, f"unknown field {sorted(unknown)[0]!r}; expected fields among {sorted(_TOP_FIELDS)}")
-    nodes = data.get("nodes")
-    if not isinstance(nodes, list) or not nodes:
-        _fail(f"{source}.nodes", "expected a non-empty list of node objects")
-    n = len(nodes)
-    labels, pos, anchors, sensors, knows_z = [], np.full((n, 3), np.nan), np.zeros(n, bool), [], []
-    knows_gravity = []
-    frames = np.zeros((n, 3, 3))
-    has_frame = np.zeros(n, bool)
-    initial = np.full((n, 3), np.nan)
-    keys: dict = {}  # id as text -> position in nodes
-    for k, nd in enumerate(nodes):
-        where = f"nodes[{k}]"
-        if not isinstance(nd, Mapping):
-            _fail(where, "expected an object")
-        extra = set(nd) - _NODE_FIELDS
-        if extra:
-            _fail(where, f"unknown field {sorted(extra)[0]!r}")
-        if "id" not in nd:
-            _fail(where, "missing field 'id'")
-        nid = nd["id"]
-        if isinstance(nid, bool) or not isinstance(nid, (int, str)):
-            _fail(f"{where}.id", f"expected an integer or a string, got {nid!r}")
-        if str(nid) in keys:  # 5 and "5" would share one output key (solve --json): refuse, never drop one
-            other = keys[str(nid)]
-            _fail(f"{where}.id", f"duplicate node id: {nid!r} collides with the id {labels[other]!r} of "
-                  f"nodes[{other}] (ids must differ as text)")
-        keys[str(nid)] = k
-        labels.append(nid)
-        anchor = _flag(nd, "anchor", where)
-        anchors[k] = anchor
-        if nd.get("position") is not None:
-            pos[k] = _vector(nd["position"], f"{where}.position", (3,))
-        elif anchor:
-            _fail(f"{where}.position", "an anchor needs a position")
-        s = nd.get("sensor")
-        if s is not None and s not in SENSOR_KINDS:
-            _fail(f"{where}.sensor", f"expected one of {list(SENSOR_KINDS)} or null, got {s!r}")
-        sensors.append(s)
-        knows_z.append(_flag(nd, "knows_z", where))
-        knows_gravity.append(_flag(nd, "knows_gravity", where))
-        if nd.get("frame") is not None:
-            frames[k] = _vector(nd["frame"], f"{where}.frame", (3, 3))
-            has_frame[k] = True
-        if nd.get("initial") is not None:
-            initial[k] = _vector(nd["initial"], f"{where}.initial", (3,))
-    index = {lab: k for k, lab in enumerate(labels)}
-    edges = data.get("edges", [])
-    if not isinstance(edges, list):
-        _fail(f"{source}.edges", "expected a list of [i, j] pairs")
-    for k, e in enumerate(edges):
-        _node_ids(e, f"edges[{k}]", 2, "a pair [i, j]", index)
-        if e[0] == e[1]:
-            _fail(f"edges[{k}]", f"self-loop at node {e[0]!r}")
-    tetrahedra = data.get("tetrahedra", [])
-    if not isinstance(tetrahedra, list):
-        _fail(f"{source}.tetrahedra", "expected a list of [z, a, b, c] node-id lists")
-    for k, t in enumerate(tetrahedra):
-        _node_ids(t, f"tetrahedra[{k}]", 4, "four node ids [z, a, b, c]", index, repr_limit=60)
-    directed = _flag(data, "directed", source)
-    seed = data.get("seed")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-        _fail(f"{source}.seed", f"expected an integer >= 0, got {seed!r}")
-    rng = np.random.default_rng(seed)
-    if not has_frame.all():
-        from .geometry import random_rotations
 
-        frames[~has_frame] = random_rotations(int((~has_frame).sum()), rng)
-    noise = data.get("noise") or {}
-    if not isinstance(noise, Mapping):
-        _fail(f"{source}.noise", "expected an object {kind: sigma}")
-    for kind, sigma in noise.items():
-        if kind not in NOISE_KINDS:
-            _fail(f"{source}.noise", f"unknown kind {kind!r}; expected keys among {list(NOISE_KINDS)}")
-        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
-            _fail(f"{source}.noise.{kind}", f"expected a finite number >= 0, got {sigma!r}")
-    try:
-        net = Network(pos, [tuple(e) for e in edges], anchors=anchors, sensors=sensors, frames=frames,
-                      knows_z=knows_z, knows_gravity=knows_gravity, tetrahedra=tetrahedra, labels=labels,
-                      directed=directed)
-    except ProblemFileError:
-        raise
-    except InputError as exc:
-        _fail(source, str(exc))
-    meas = None
-    if data.get("measurements") is not None:
-        if not isinstance(data["measurements"], list):
-            _fail(f"{source}.measurements", "expected a list of records")
-        try:
-            meas = Measurements.from_records(net, data["measurements"])
-        except OptlocError as exc:
-            _fail(source, str(exc))
-    cons: list[ConstraintBatch] = []
-    if data.get("constraints") is not None:
-        if not isinstance(data["constraints"], list):
-            _fail(f"{source}.constraints", "expected a list of {nodes, weights} objects")
-        try:
-            cons = constraints_from_dicts(data["constraints"], net.index)
-        except OptlocError as exc:
-            _fail(source, str(exc))
-    return Problem(net, meas, cons, dict(noise), seed, initial if np.isfinite(initial).any() else None,
-                   str(data.get("name", "")), str(data.get("description", "")))
+    Examples
+    --------
+    >>> p = problem_from_dict({"format": FORMAT, "version": 1, "nodes": [
+    ...     {"id": "a", "anchor": True, "position": [0, 0, 0]}, {"id": "b", "position": None}],
+    ...     "edges": [["a", "b"]]})
+    >>> p.network.n, p.network.labels
+    (2, ['a', 'b'])
+    """
+    name, description = _header(data, source)
+    cols = _nodes(data, source)
+    index = cols.index
+    edges = _tuples(data, "edges", 2, "a pair [i, j]", source, index)
+    tetrahedra = _tuples(data, "tetrahedra", 4, "four node ids [z, a, b, c]", source, index)
+    directed = flag(data, "directed", source, error=ProblemFileError)
+    seed = _seed(data, source)
+    noise = _noise(data, source)
+    net = _network(cols, edges, tetrahedra, directed, np.random.default_rng(seed), source)
+    meas = _measurements(data, source, net)
+    cons = _constraints(data, source, net)
+    initial = cols.initial if np.isfinite(cols.initial).any() else None
+    return Problem(net, meas, cons, noise, seed, initial, name, description)
 
 
 def load_problem(path: str | Path) -> Problem:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._utils.checks import as_float_array, as_seed_rng, check_finite
+from ._utils.fields import known_fields, node_id, number, numbers
 from .data_types import ArrayLike, Seed
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
@@ -375,38 +376,7 @@ class Measurements:
         """
         buckets: dict[str, list] = {}
         for k, rec in enumerate(records):
-            where = f"measurements[{k}]"
-            if not isinstance(rec, Mapping) or "kind" not in rec:
-                raise MeasurementError(f"{where}: expected an object with a 'kind' field, got {rec!r:.80}")
-            kind = rec["kind"]
-            if kind not in _RECORD_FIELDS:
-                raise MeasurementError(f"{where}.kind: expected one of {sorted(_RECORD_FIELDS)}, got {kind!r}")
-            for f in _RECORD_FIELDS[kind]:
-                if f not in rec:
-                    raise MeasurementError(f"{where}: missing field {f!r} for kind {kind!r}")
-            try:
-                at = network.index(rec["at"])
-                to = _record_targets(network, rec, kind, where)
-            except InputError as exc:
-                if isinstance(exc, MeasurementError):
-                    raise
-                raise MeasurementError(f"{where}: {exc}") from None
-            sigma = rec.get("sigma")
-            if sigma is None:
-                sigma = np.nan  # not given: the consumers' documented default
-            elif isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not np.isfinite(sigma) \
-                    or sigma < 0:
-                raise MeasurementError(f"{where}.sigma: expected a finite number >= 0 (0: exact), got {sigma!r:.80}")
-            try:
-                value = np.asarray(rec["value"], dtype=float)
-                sigma = float(sigma)
-            except (TypeError, ValueError):
-                raise MeasurementError(f"{where}.value: expected numbers, got {rec['value']!r:.80}") from None
-            want = (3,) if kind in VECTOR_KINDS or kind == "gravity" else ()
-            if value.shape != want:
-                raise MeasurementError(f"{where}.value: expected shape {want}, got {value.shape}")
-            if not np.isfinite(value).all():
-                raise MeasurementError(f"{where}.value: NaN or infinite value")
+            kind, at, to, value, sigma = _read_record(network, rec, f"measurements[{k}]")
             buckets.setdefault(kind, []).append((at, to, value, sigma, k))
         tables = {}
         for kind, rows in buckets.items():
@@ -472,21 +442,38 @@ _TO_SHAPE = {"angle": (2,), "ratio": (2,), "ray_plane_angle": (3,), "gravity": (
 _ANGLE_KINDS = ("angle", "z_angle", "ray_plane_angle")
 
 
-def _record_targets(network: Network, rec: Mapping, kind: str, where: str):
-    """Node indices a record refers to (besides ``at``), in the table's layout."""
+def _read_record(network: Network, rec, where: str) -> tuple:
+    """``(kind, at, to, value, sigma)`` of one file-style record, strictly typed (:mod:`optloc._utils.fields`)."""
+    if not isinstance(rec, Mapping) or "kind" not in rec:
+        raise MeasurementError(f"{where}: expected an object with a 'kind' field, got {rec!r:.80}")
+    kind = rec["kind"]
+    if not isinstance(kind, str) or kind not in _RECORD_FIELDS:
+        raise MeasurementError(f"{where}.kind: expected one of {sorted(_RECORD_FIELDS)}, got {kind!r:.60}")
+    need = _RECORD_FIELDS[kind]
+    known_fields(rec, ("kind", "sigma", *need), where, required=need, error=MeasurementError)
+    index = network.label_index
+    at = node_id(rec["at"], f"{where}.at", index, error=MeasurementError)
+    where = f"{kind} at {rec['at']!r:.40}: {where}"
     if kind in PAIR_KINDS:
-        to = [network.index(x) for x in rec["between"]]
-        if len(to) != 2:
-            raise MeasurementError(f"{where}.between: expected two node ids, got {rec['between']!r}")
-        return to
-    if kind == "ray_plane_angle":
-        plane = rec["plane"]
-        if isinstance(plane, (str, bytes)) or not hasattr(plane, "__len__") or len(plane) != 2:
-            raise MeasurementError(f"{where}.plane: expected two node ids, got {plane!r}")
-        return [network.index(rec["ray"]), *(network.index(x) for x in plane)]
-    if kind == "gravity":
-        return []
-    return network.index(rec["to"])
+        to = _id_list(rec["between"], f"{where}.between", 2, index)
+    elif kind == "ray_plane_angle":
+        to = [node_id(rec["ray"], f"{where}.ray", index, error=MeasurementError),
+              *_id_list(rec["plane"], f"{where}.plane", 2, index)]
+    elif kind == "gravity":
+        to = []
+    else:
+        to = node_id(rec["to"], f"{where}.to", index, error=MeasurementError)
+    shape = (3,) if kind in VECTOR_KINDS or kind == "gravity" else ()
+    value = numbers(rec["value"], f"{where}.value", shape, error=MeasurementError)
+    sigma = rec.get("sigma")  # None: not given, the consumers' documented default
+    sigma = np.nan if sigma is None else number(sigma, f"{where}.sigma", low=0.0, error=MeasurementError)
+    return kind, at, to, value, sigma
+
+
+def _id_list(value, where: str, width: int, index: Mapping) -> list[int]:
+    if not isinstance(value, (list, tuple)) or len(value) != width:
+        raise MeasurementError(f"{where}: expected a list of {width} node ids, got {value!r:.60}")
+    return [node_id(v, f"{where}[{j}]", index, error=MeasurementError) for j, v in enumerate(value)]
 
 
 def _validate_table(net: Network, t: MeasurementTable) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Hashable, Iterable, Mapping, Sequence
+from types import MappingProxyType
 
 import networkx as nx
 import numpy as np
@@ -137,6 +138,11 @@ class Network:
         self._graph: nx.Graph | None = None
 
     # ------------------------------------------------------------ validation
+    @property
+    def label_index(self) -> Mapping:
+        """Read-only ``{label: index}``."""
+        return MappingProxyType(self._index)
+
     def index(self, label: NodeLabel) -> int:
         """Index of the node with ``label``; :class:`InputError` if unknown."""
         try:

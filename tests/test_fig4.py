@@ -1,11 +1,15 @@
 """fang2020-mixed-measurements Fig. 4 and eq. (43)."""
 
 
+import json
+
 import numpy as np
 from known_answers import PROBLEMS
 from numpy.testing import assert_allclose
 
 from optloc import load_problem, localize
+from optloc.constraints import ConstraintBatch
+from optloc.system import ConstraintSystem
 
 # Derived by hand from the three printed constraints (see problems/make_problems.py):
 # free-part weights c1 = [-2/3, 0, 0], c2 = [5/2, -3/2, 0], c3 = [-7/8, 1, -1/2].
@@ -36,13 +40,33 @@ def test_exact_recovery():
     assert_allclose(loc.solution.positions[net.free], net.positions[net.free], atol=1e-12)
 
 
+def _raw_system(prob):
+    """The printed constraints with the paper's own weights: the file reader rescales each constraint to a
+    largest weight in [0.5, 1) (a constraint means the same at any scale), the paper's matrices do not."""
+    raw = json.loads((PROBLEMS / "fang2020_fig4.json").read_text())["constraints"]
+    net = prob.network
+    batches = [ConstraintBatch([[net.index(v) for v in c["nodes"]]], weights=[c["weights"]]) for c in raw]
+    return ConstraintSystem(batches, net.n, labels=net.labels)
+
+
 def test_matrices_match_derivation():
     prob = _load()
-    loc = localize(prob)
-    part = loc.system.partition(prob.network.anchors)
+    part = _raw_system(prob).partition(prob.network.anchors)
     assert_allclose(part.K_ff.toarray(), TRUE_KFF, atol=1e-12)
     assert_allclose(part.K_fa.toarray(), TRUE_KFA, atol=1e-12)
     assert_allclose(part.M_ff.toarray(), np.kron(TRUE_KFF, np.eye(3)), atol=1e-12)
+
+
+def test_the_reader_rescales_each_constraint_by_a_power_of_two():
+    raw = json.loads((PROBLEMS / "fang2020_fig4.json").read_text())["constraints"]
+    read = [c for b in _load().constraints for c in b]
+    assert len(read) == len(raw) == 3
+    for c_raw, c_read in zip(raw, read):
+        w_raw, w_read = np.array(c_raw["weights"]), c_read.blocks[:, 0, 0]
+        nz = w_raw != 0
+        ratio = w_raw[nz] / w_read[nz]
+        assert np.all(ratio == ratio[0]) and np.log2(ratio[0]) == round(np.log2(ratio[0]))
+        assert 0.5 <= np.abs(w_read).max() < 1
 
 
 def test_printed_matrices_disagree():

@@ -31,11 +31,15 @@ because the ids stay exact int64 (no data array).
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._utils.fields import known_fields
+from .._utils.fields import numbers as read_numbers
 from ..data_types import ArrayLike
 from ..exceptions import ConstraintError
 
@@ -390,34 +394,57 @@ def constraints_from_dicts(items: Sequence[Mapping], index: Callable[[object], i
     batches = []
     for c, item in enumerate(items):
         at = f"{where}[{c}]"
-        if not isinstance(item, Mapping) or "nodes" not in item or "weights" not in item:
-            raise ConstraintError(f"{at}: expected an object with 'nodes' and 'weights'")
-        try:
-            nodes = [index(v) for v in item["nodes"]]
-        except Exception as exc:  # the index function raises InputError with the label
-            raise ConstraintError(f"{at}.nodes: {exc}") from None
-        try:
-            w = np.asarray(item["weights"], dtype=float)
-        except (TypeError, ValueError):
-            raise ConstraintError(f"{at}.weights: expected numbers or r x 3 blocks") from None
-        if w.shape[:1] != (len(nodes),) or w.ndim not in (1, 3) or (w.ndim == 3 and w.shape[2] != 3):
-            raise ConstraintError(
-                f"{at}.weights: expected {len(nodes)} scalars or {len(nodes)} blocks of shape (r, 3), got {w.shape}"
-            )
+        known_fields(item, ("nodes", "weights", "owner", "source"), at, required=("nodes", "weights"),
+                     error=ConstraintError)
+        labels = item["nodes"]
+        if not isinstance(labels, (list, tuple)) or len(labels) < 2:
+            raise ConstraintError(f"{at}.nodes: expected a list of at least two node ids, got {labels!r:.60}")
+        nodes = [_index_of(index, v, f"{at}.nodes[{j}]") for j, v in enumerate(labels)]
+        w = _weights(item["weights"], len(nodes), f"{at}.weights")
         owner = item.get("owner")
-        own = [index(owner)] if owner is not None else None
-        src = str(item.get("source", "user"))
+        own = [_index_of(index, owner, f"{at}.owner")] if owner is not None else None
+        src = item.get("source", "user")
+        if not isinstance(src, str):
+            raise ConstraintError(f"{at}.source: expected a string, got {src!r:.60}")
         prov = dict(source=src, owner=own, records=(_EMPTY_PTR1, _EMPTY_IDX), user_index=[c])
         try:
             if w.ndim == 1:
                 b = ConstraintBatch([nodes], weights=[w], check=False, **prov)
             else:
                 b = ConstraintBatch([nodes], blocks=[w], check=False, **prov)
-            b.validate(labels=dict(zip(nodes, item["nodes"])))  # messages name the file's ids
+            b.validate(labels=dict(zip(nodes, labels)))  # messages name the file's ids
             batches.append(b)
         except ConstraintError as exc:
             raise ConstraintError(f"{at}: {exc}") from None
     return ConstraintBatch.concatenate(batches)
+
+
+def _index_of(index: Callable[[object], int], label, where: str) -> int:
+    """``index(label)`` for a node id that is an integer or a string (never a boolean or a float)."""
+    if isinstance(label, (bool, np.bool_)) or not isinstance(label, (numbers.Integral, str)):
+        raise ConstraintError(f"{where}: expected a node id (an integer or a string), got {label!r:.60}")
+    try:
+        return index(label)
+    except Exception as exc:  # the index function raises InputError with the label
+        raise ConstraintError(f"{where}: {exc}") from None
+
+
+def _weights(value, k: int, where: str) -> np.ndarray:
+    """``k`` scalar weights or ``k`` blocks of shape ``(r, 3)``, scaled to a largest entry in [0.5, 1).
+
+    ``sum_j w_j p_j = 0`` means the same at any scale, so a constraint's scale
+    must not change a rank decision (a row 10^5 times the others makes them
+    negligible at the relative rank tolerance) nor weigh it against the
+    others.  The scale is a power of two, so rescaling is exact and a file
+    scaled by a power of two gives bit-identical results.
+    """
+    nested = isinstance(value, (list, tuple, np.ndarray)) and len(value) and \
+        isinstance(value[0], (list, tuple, np.ndarray))
+    w = read_numbers(value, where, (k, -1, 3) if nested else (k,), error=ConstraintError)
+    top = float(np.abs(w).max(initial=0.0))
+    if top == 0.0:
+        raise ConstraintError(f"{where}: every weight is zero (the constraint says nothing)")
+    return w / 2.0 ** (math.frexp(top)[1])
 
 
 def _has(labels, v: int) -> bool:
