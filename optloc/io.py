@@ -264,7 +264,7 @@ def load_problem(path: str | Path) -> Problem:
     except OSError as exc:
         raise ProblemFileError(f"{path}: cannot read file ({exc.strerror})") from None
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a byte-order mark, which some Windows editors write, is dropped
     except UnicodeDecodeError as exc:  # JSON files are UTF-8 (RFC 8259)
         raise ProblemFileError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
                                f"save the file as UTF-8") from None
