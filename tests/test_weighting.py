@@ -258,3 +258,26 @@ def test_the_cvxpy_layer_takes_the_sigmas_through_the_whitened_system():
         assert np.abs(convex[net.free] - closed[net.free]).max() < 1e-5 * np.abs(net.positions).max()
         out[s_d] = convex
     assert not np.allclose(out[0.05][net.free], out[1e3][net.free], atol=1e-6)
+
+
+@pytest.mark.parametrize("sigmas", [(1e3, 1e-3), (1e5, 1e-5)])
+def test_sigmas_change_the_estimate_never_the_verdict(sigmas):
+    # Whitening by sigmas 10^6-10^10 apart pushes eigenvalues of M_ff under the relative rank threshold:
+    # on this network the whitened closed form alone lists 5-6 nodes as unlocalizable, the unweighted one 1.
+    from optloc.exceptions import IllConditionedWarning
+    from optloc.generators import random_network
+
+    net = random_network(150, n_anchors=6, degree=12, sensors="mixed", seed=0, localizable=False)
+    meas = _with_sigma(simulate(net, seed=1), {k: sigmas[0] if k == "distance" else sigmas[1] for k in NOISE})
+    asm = optloc.build_system(optloc.Problem(net, measurements=meas))
+    with pytest.warns(IllConditionedWarning):
+        plain = optloc.solve_closed_form(asm.anchored, partial=True)
+        weighted = solve_weighted(asm, partial=True)
+        whitened_alone = optloc.solve_closed_form(
+            propagated_weights(asm.system, meas, plain.positions).system.anchored(net.anchors, net.positions[
+                net.anchors]), partial=True)
+    assert len(whitened_alone.unlocalizable) > len(plain.unlocalizable)  # the flip this guards against
+    assert weighted.unlocalizable == plain.unlocalizable and weighted.status == plain.status
+    located = np.isfinite(plain.positions).all(axis=1)
+    assert np.array_equal(np.isfinite(weighted.positions).all(axis=1), located)
+    assert weighted.rmse(net.positions) < 1e-5 * np.abs(net.positions).max()  # noise-free: still exact

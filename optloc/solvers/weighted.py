@@ -12,12 +12,13 @@ percent on the benchmarks of ``benchmarks/RESULTS.md``).
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
 
 from ..constraints.weighting import EXACT_WEIGHT, propagated_weights
-from ..exceptions import InputError
+from ..exceptions import IllConditionedWarning, InputError
 from ..linalg.tolerances import RANK_RTOL
 from ..measurements import Measurements
 from ..system import AnchoredSystem
@@ -92,6 +93,7 @@ def solve_weighted(problem: object, measurements: Measurements | None = None, *,
     anchored = problem
     sol = solve_closed_form(anchored, partial=partial, rank_tolerance=rank_tolerance)
     first = sol.positions.copy()
+    located = np.isfinite(first).all(axis=1)  # the verdict: weights change the estimate, never which nodes
     rules: dict = {}
     t_w = 0.0
     for _ in range(int(rounds)):
@@ -102,9 +104,34 @@ def solve_weighted(problem: object, measurements: Measurements | None = None, *,
         if ws.exact:
             break
         weighted = ws.system.anchored(anchored.anchors, anchored.anchor_positions)
-        sol = solve_closed_form(weighted, partial=partial, rank_tolerance=rank_tolerance)
+        sol = _reweighted(weighted, sol, located, rank_tolerance, anchored.system.labels)
     sol.method = "weighted"
     sol.info = {**sol.info, "rounds": int(rounds), "weighting_seconds": t_w, "rules": rules, "unweighted": first}
     sol.residual_norm = float(np.linalg.norm(anchored.system.residuals(np.nan_to_num(sol.positions))))
     sol.solve_time = time.perf_counter() - t0
+    return sol
+
+
+def _reweighted(weighted: AnchoredSystem, previous: Solution, located: np.ndarray, rank_tolerance: float,
+                labels: list) -> Solution:
+    """Solve the whitened system, keeping the unweighted verdict.
+
+    Positive row weights leave the null space of the constraints unchanged,
+    but not the relative rank test: sigmas 10^6 apart put eigenvalues of the
+    whitened ``M_ff`` below the threshold that the unweighted one clears (a
+    150-node mixed network, distance sigma 1e3 and the others 1e-3: 1
+    unlocalizable node unweighted, 5 whitened).  So which nodes are located
+    is decided on the unweighted rows; a node the whitened solve loses keeps
+    its previous estimate (with a warning), a node it adds stays unlocated.
+    """
+    sol = solve_closed_form(weighted, partial=True, rank_tolerance=rank_tolerance)
+    lost = located & ~np.isfinite(sol.positions).all(axis=1)
+    if lost.any():
+        names = ", ".join(repr(labels[i]) for i in np.flatnonzero(lost)[:10])
+        warnings.warn(f"solve_weighted: the whitened system is too ill-conditioned at these sigmas to locate "
+                      f"{int(lost.sum())} node(s) the constraints determine ({names}); their previous estimates "
+                      f"are kept", IllConditionedWarning, stacklevel=3)
+        sol.positions[lost] = previous.positions[lost]
+    sol.positions[~located] = np.nan
+    sol.unlocalizable, sol.status = list(previous.unlocalizable), previous.status
     return sol
