@@ -488,6 +488,8 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
             who += f" between {lab[t.to[r, 0]]!r} and {lab[t.to[r, 1]]!r}"
         elif t.to.ndim == 1:
             who += f" to {lab[t.to[r]]!r}"
+        if t.source_index[r] >= 0:  # loaded from a file: its place there
+            who += f": measurements[{int(t.source_index[r])}]"
         raise MeasurementError(f"{who}: {msg}")
 
     val = t.value.reshape(len(t), -1)
