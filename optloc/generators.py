@@ -58,6 +58,8 @@ def random_network(
     seed: Seed = None,
     size: float = 100.0,
     localizable: bool = True,
+    radius: float | None = None,
+    gravity: float = 0.0,
 ) -> Network:
     """A random geometric network in a cube with random local frames.
 
@@ -94,6 +96,13 @@ def random_network(
         Edge length of the cube.
     localizable : bool
         Densify until every free node is localizable (see above).
+    radius : float, optional
+        Join every pair closer than ``radius`` (the unit-disk graph), plus
+        each node's ``min_degree`` nearest, instead of aiming at ``degree``;
+        densification then grows the radius by 1.25^(1/3) per attempt.
+    gravity : float
+        Share of the nodes that know the gravity direction in their frame
+        (``knows_gravity``; the simulator gives them a ``gravity`` record).
 
     Returns
     -------
@@ -113,11 +122,21 @@ def random_network(
     >>> sparse = random_network(100, seed=0, localizable=False)  # the plain geometric graph
     >>> len(sparse.edges) < len(random_network(100, seed=0).edges)
     True
+    >>> disk = random_network(30, seed=1, radius=40.0, min_degree=0, localizable=False, gravity=0.5)
+    >>> e = disk.edges
+    >>> bool((np.linalg.norm(disk.positions[e[:, 0]] - disk.positions[e[:, 1]], axis=1) < 40.0).all())
+    True
+    >>> int(disk.knows_gravity.sum())
+    17
     """
     if n_free < 1:
         raise InputError(f"n_free: expected at least 1, got {n_free}")
     if n_anchors < 4:
         raise InputError(f"n_anchors: expected at least 4 non-coplanar anchors, got {n_anchors}")
+    if radius is not None and not (np.isfinite(radius) and radius > 0):
+        raise InputError(f"radius: expected a positive number, got {radius!r}")
+    if not 0.0 <= gravity <= 1.0:
+        raise InputError(f"gravity: expected a share in [0, 1], got {gravity!r}")
     rng = as_seed_rng(seed)
     n = n_free + n_anchors
     pos = rng.uniform(0.0, size, (n, 3))
@@ -132,14 +151,32 @@ def random_network(
         anchors[int(np.argmin(d))] = True
     kinds = _sensor_kinds(sensors, n, rng)
     frames = random_rotations(n, rng)
+    knows_g = np.zeros(n, bool)
+    if gravity > 0:  # no draw otherwise: a caller's generator stream is unchanged by the default
+        knows_g[rng.permutation(n)[: int(round(gravity * n))]] = True
     for attempt in range(DENSIFY_ATTEMPTS + 1):
-        edges = random_geometric_edges(pos, degree * 1.25**attempt, min_degree + 2 * attempt)
-        net = Network(pos, edges, anchors=anchors, sensors=kinds, frames=frames)
+        if radius is None:
+            edges = random_geometric_edges(pos, degree * 1.25**attempt, min_degree + 2 * attempt)
+        else:
+            edges = _disk_edges(pos, radius * 1.25 ** (attempt / 3), min_degree + 2 * attempt)
+        net = Network(pos, edges, anchors=anchors, sensors=kinds, frames=frames, knows_gravity=knows_g)
         if not localizable or _localizable(net):
             return net
     raise InputError(f"random_network: no localizable network within {DENSIFY_ATTEMPTS} densifications "
                      f"(mean degree up to {degree * 1.25**DENSIFY_ATTEMPTS:.0f}); pass more anchors, a larger "
                      f"degree, or localizable=False")
+
+
+def _disk_edges(points: np.ndarray, radius: float, min_degree: int) -> np.ndarray:
+    """Pairs closer than ``radius``, plus each point's ``min_degree`` nearest."""
+    n = len(points)
+    tree = cKDTree(points)
+    pairs = tree.query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+    if min_degree > 0 and n > 1:
+        _, nn = tree.query(points, k=min(min_degree, n - 1) + 1)
+        knn = np.stack([np.repeat(np.arange(n), nn.shape[1] - 1), nn[:, 1:].ravel()], axis=1)
+        pairs = np.unique(np.sort(np.concatenate([pairs, knn]), axis=1), axis=0)
+    return pairs
 
 
 def _localizable(net: Network) -> bool:
