@@ -25,6 +25,7 @@ _NAMES = {
     "gravity_constraints": "optloc.constraints",
     "tetrahedral_constraints": "optloc.constraints",
     "CollocatedNodesError": "optloc.exceptions",
+    "CheckpointError": "optloc.exceptions",
     "ConstraintError": "optloc.exceptions",
     "ConvergenceError": "optloc.exceptions",
     "RankFailure": "optloc.exceptions",
@@ -91,6 +92,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and IDEs
         tetrahedral_constraints,
     )
     from .exceptions import (
+        CheckpointError,
         CollocatedNodesError,
         ConstraintError,
         ConvergenceError,
@@ -180,6 +182,7 @@ __all__ = [
     "DegenerateGeometryWarning",
     "MeasurementError",
     "ConstraintError",
+    "CheckpointError",
     "NotLocalizableError",
     "SolverError",
     "ConvergenceError",

@@ -19,6 +19,7 @@ __all__ = [
     "DegenerateGeometryError",
     "MeasurementError",
     "ConstraintError",
+    "CheckpointError",
     "NotLocalizableError",
     "SolverError",
     "ConvergenceError",
@@ -84,6 +85,15 @@ class MeasurementError(InputError):
 
 class ConstraintError(InputError):
     """A linear constraint is malformed (weights do not sum to zero, NaN...)."""
+
+
+class CheckpointError(InputError):
+    """The partitioned engine's checkpoints cannot be read, written or resumed from.
+
+    An unreadable file, a set from another problem, partition, method or
+    rank count, or an incomplete set; the message names the rank and file.
+    Under MPI every rank raises the same one (the decision is collective).
+    """
 
 
 # ----------------------------------------------------------------- outcomes
