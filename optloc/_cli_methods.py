@@ -16,6 +16,7 @@ them for the command line, which has none of these options.
 
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,12 +32,15 @@ if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--he
     from .system import AnchoredSystem, ConstraintSystem
 
 __all__ = ["CLI_METHODS", "builder_options", "METHOD_CHOICES", "NOT_CONVERGED", "check_options", "run_method",
-           "is_root", "for_command_line", "retry_hint", "LIBRARY_HINTS"]
+           "is_root", "for_command_line", "retry_hint", "LIBRARY_HINTS", "ENGINE_OPTIONS", "launcher_rank", "mpi_first"]
 
 CLI_OPTIONS = COMMAND_LINE_OPTIONS
 CLI_METHODS = COMMAND_LINE_METHODS
 #: Methods the partitioned engine runs (``--engine``).
 ENGINE_METHODS = ("admm", "gradient")
+#: Options of the partitioned engine only (``args`` attribute -> option).
+ENGINE_OPTIONS = {"checkpoint_dir": "--checkpoint-dir", "checkpoint_every": "--checkpoint-every",
+                  "resume": "--resume", "out": "--out"}
 #: Advice in library messages (keywords a caller of the library can pass) -> the command line's words.
 LIBRARY_HINTS = {
     "pass force=True to run it anyway": "choose a smaller --gain or other --intervals (a divergent schedule "
@@ -101,6 +105,25 @@ def check_options(args) -> None:
         raise InputError("--huber-threshold: applies to --loss huber")
     if args.n_parts is not None and args.engine != "inprocess":
         raise InputError("--n-parts: applies to --engine inprocess (under MPI: one partition per rank)")
+    _check_engine_options(args)
+
+
+def _check_engine_options(args) -> None:
+    """Checkpoint and output options: only with ``--engine``, and only in combinations that do something."""
+    for dest, option in ENGINE_OPTIONS.items():
+        if getattr(args, dest) not in (None, False) and args.engine is None:
+            raise InputError(f"{option}: applies to --engine inprocess/mpi (with --method "
+                             f"{'/'.join(ENGINE_METHODS)})")
+    if args.resume and args.checkpoint_dir is None:
+        raise InputError("--resume: needs --checkpoint-dir (the directory of the checkpoints to resume from)")
+    if args.checkpoint_every is not None:
+        if args.checkpoint_dir is None:
+            raise InputError("--checkpoint-every: needs --checkpoint-dir (where to write the checkpoints)")
+        if args.checkpoint_every < 1:
+            raise InputError(f"--checkpoint-every: expected a positive number of rounds, got {args.checkpoint_every}")
+    if args.checkpoint_dir is not None and args.checkpoint_every is None and not args.resume:
+        raise InputError("--checkpoint-dir: needs --checkpoint-every N (to write checkpoints) or --resume (to "
+                         "read them)")
 
 
 def builder_options(args) -> dict:
@@ -147,16 +170,60 @@ def _partitioned(args, anchored: AnchoredSystem, initial: np.ndarray | None, opt
     from .distributed.engine import solve_partitioned
 
     return solve_partitioned(anchored, method=args.method, engine=args.engine, n_parts=args.n_parts,
-                             initial=np.zeros((anchored.n, 3)) if initial is None else initial, **options)
+                             initial=np.zeros((anchored.n, 3)) if initial is None else initial,
+                             checkpoint_dir=args.checkpoint_dir, checkpoint_every=args.checkpoint_every or 0,
+                             resume=args.resume, **options)
 
 
 def is_root(engine: str | None) -> bool:
-    """False on MPI ranks other than 0 (they print nothing)."""
-    if engine != "mpi":
-        return True
-    from .distributed.engine import mpi_rank
+    """False on MPI ranks other than 0 (they print nothing).
 
-    return mpi_rank() == 0
+    Under ``--engine mpi`` the rank is MPI's; otherwise (and when mpi4py is
+    missing) the launcher's (``mpiexec`` sets ``OMPI_COMM_WORLD_RANK``,
+    ``PMIX_RANK`` or ``PMI_RANK``), so that a job prints one error line, not
+    one per rank.
+
+    Examples
+    --------
+    >>> is_root(None)  # not under mpiexec
+    True
+    """
+    if engine == "mpi":
+        from .distributed.engine import mpi_rank
+        from .exceptions import OptlocError
+
+        try:
+            return mpi_rank() == 0
+        except OptlocError:  # no mpi4py: the error that says so is printed by rank 0 of the launcher
+            pass
+    return launcher_rank() == 0
+
+
+def launcher_rank() -> int:
+    """This process's rank as the MPI launcher's environment gives it (0 outside a launcher).
+
+    Examples
+    --------
+    >>> launcher_rank()  # not under mpiexec
+    0
+    """
+    for var in ("OMPI_COMM_WORLD_RANK", "PMIX_RANK", "PMI_RANK"):
+        value = os.environ.get(var, "")
+        if value.isdigit():
+            return int(value)
+    return 0
+
+
+def mpi_first(message: str | None) -> str | None:
+    """Rank 0's ``message`` on every MPI rank (a collective: every rank calls it).
+
+    Examples
+    --------
+    >>> mpi_first(None)  # doctest: +SKIP
+    """
+    from .distributed.engine import mpi_allgather
+
+    return mpi_allgather(message)[0]
 
 
 #: Former spellings accepted by ``--method`` (not listed in ``--help``).

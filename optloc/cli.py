@@ -10,7 +10,8 @@ Exit status
     localizable nodes' estimates are shown and the others listed.
 2
     Bad input: unreadable or malformed file, unknown or inapplicable option,
-    bad step or schedule (one line on stderr, no traceback, no estimates).
+    bad step or schedule, unusable checkpoints (one line on stderr, no
+    traceback, no estimates).
 3
     The method stopped without a converged answer: an iterative method ran
     out of iterations or diverged, or a numerical solver failed.  No
@@ -20,6 +21,9 @@ Exit status
 141
     Standard output was closed early (``optloc check FILE | head -1``):
     the command stops quietly, as a tool killed by SIGPIPE would.
+
+Under ``mpiexec ... --engine mpi`` every rank exits with the same status and
+only rank 0 prints (estimates, warnings and the one error line).
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from ._cli_methods import (
     check_options,
     for_command_line,
     is_root,
+    mpi_first,
     retry_hint,
     run_method,
 )
@@ -90,12 +95,20 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--max-iter", type=int,
                    help="iteration budget (default: the method's; gradient, aperiodic, primal_dual: scaled "
                         "from the spectral rate)")
-    g.add_argument("--engine", choices=["inprocess", "mpi"],
-                   help="admm/gradient on the partitioned engine (mpi: under mpiexec, one partition per rank)")
-    g.add_argument("--n-parts", type=int, help="partitions of --engine inprocess (default 2)")
     g.add_argument("--tau", type=float, help="flow: seconds to 10%% of the initial error bound")
     g.add_argument("--gain", type=float, help="aperiodic: gain k_c (default 1)")
     g.add_argument("--intervals", type=float, nargs="+", metavar="D", help="aperiodic: intervals of one period")
+    g = s.add_argument_group("partitioned engine (admm, gradient)")
+    g.add_argument("--engine", choices=["inprocess", "mpi"],
+                   help="run on the partitioned engine (mpi: under mpiexec, one partition per rank)")
+    g.add_argument("--n-parts", type=int, help="partitions of --engine inprocess (default 2)")
+    g.add_argument("--checkpoint-dir", metavar="DIR", help="directory of the checkpoints (two files per rank)")
+    g.add_argument("--checkpoint-every", type=int, metavar="N", help="write a checkpoint every N rounds")
+    g.add_argument("--resume", action="store_true",
+                   help="start from the latest round every rank saved in --checkpoint-dir (none saved: round 0)")
+    g.add_argument("--out", metavar="FILE",
+                   help="also write the estimates to FILE (.npz: positions of every node in file order, labels, "
+                        "iterations, timings); only when every free node is located (exit 0)")
     c = sub.add_parser("check", help="is every free node localizable by the constraints?")
     c.add_argument("file", help="problem file (JSON, format optloc-problem)")
     c.add_argument("--json", action="store_true", help="print a JSON document instead of text")
@@ -137,7 +150,7 @@ def _solve(args) -> int:
     problem = load_problem(args.file)
     if _refining(args, problem):
         return _solve_refined(args, problem)
-    noisy = _noisy_verdict(args, problem) if is_root(args.engine) or args.engine is None else None
+    noisy = _noisy_verdict(args, problem)  # on every MPI rank (seeded): all of them must take the same exit
     if noisy is not None and not noisy[1].all_localizable:
         asm, verdict = noisy
         if args.partial and args.method == "closed_form":
@@ -147,11 +160,7 @@ def _solve(args) -> int:
                      f"(--partial locates the others)", nodes=verdict.unlocalizable_nodes)
     if args.partial and args.method == "closed_form":
         return _solve_partial(args, problem)
-    with contextlib.ExitStack() as quiet:
-        if not is_root(args.engine):  # MPI ranks other than 0 print nothing
-            quiet.enter_context(contextlib.redirect_stdout(io.StringIO()))
-            quiet.enter_context(contextlib.redirect_stderr(io.StringIO()))
-        return _run(args, problem, None if noisy is None else noisy[0])
+    return _run(args, problem, None if noisy is None else noisy[0])
 
 
 def _refining(args, problem) -> bool:
@@ -245,6 +254,9 @@ def _run(args, problem, assembly=None) -> int:
     extra = {"order": [list(t) for t in sol.info["order"]]} if "order" in sol.info else {}
     if np.isfinite(sol.error_bound):
         extra["error_bound"] = sol.error_bound
+    if args.engine is not None:
+        extra["resumed_from"] = sol.info["resumed_from"]
+        _write_out(args, problem, sol)
     _report(args, problem, system, sol, extra, "not reached by sequential localization"
             + (" (a limitation of the method: the network is localizable)" if limited else ""))
     if limited:
@@ -252,6 +264,26 @@ def _run(args, problem, assembly=None) -> int:
               f"(a limitation of the method; --method closed_form locates them)", file=sys.stderr)
         return 3
     return 1 if sol.unlocalizable else 0
+
+
+def _write_out(args, problem, sol) -> None:
+    """``--out``: every node's estimate as .npz, written by rank 0; every rank learns whether it could."""
+    if args.out is None:
+        return
+    error = None
+    if is_root(args.engine):
+        try:
+            with open(args.out, "wb") as fh:  # a file object: savez would otherwise append .npz to the name
+                np.savez(fh, positions=sol.positions, labels=np.array([str(x) for x in problem.network.labels]),
+                         free=sol.free, iterations=sol.iterations, rounds=sol.info["rounds"],
+                         resumed_from=-1 if sol.info["resumed_from"] is None else sol.info["resumed_from"],
+                         round_time=sol.info["round_time"], exchange_time=sol.info["exchange_time"])
+        except OSError as exc:
+            error = f"--out: cannot write {args.out} ({exc.strerror or exc})"
+    if args.engine == "mpi":
+        error = mpi_first(error)
+    if error is not None:
+        raise InputError(error)
 
 
 def _solve_partial(args, problem) -> int:
@@ -305,6 +337,8 @@ def _report(args, problem, system, sol, extra: dict, others: str) -> None:
               f"{worst['kind']} at {worst['at']!r} (normalized residual {worst['normalized_residual']:.3g})")
     if "order" in extra:
         print("order (round): " + ", ".join(f"{lab!r} ({r})" for lab, r, _ in extra["order"]))
+    if extra.get("resumed_from") is not None:
+        print(f"resumed from round {extra['resumed_from']}")
     if sol.unlocalizable:
         print(f"{others}: " + ", ".join(map(repr, sol.unlocalizable)))
 
@@ -369,15 +403,20 @@ def main(argv: list[str] | None = None) -> int:
     order (round): 'f1' (1), 'f2' (2), 'f3' (3)
     0
     """
-    with warnings.catch_warnings():
+    args = None
+    with warnings.catch_warnings(), contextlib.ExitStack() as quiet:
         warnings.showwarning = _show_warning  # one line per warning, restored on exit
         try:
             args = _parser().parse_args(argv)
             if args.command == "check":
                 return _check(args)
+            if not is_root(args.engine):  # MPI ranks other than 0 print nothing (they reach the same exit)
+                quiet.enter_context(contextlib.redirect_stdout(io.StringIO()))
+                quiet.enter_context(contextlib.redirect_stderr(io.StringIO()))
             return _solve(args)
         except (_UsageError, OptlocError) as exc:
-            print(f"optloc: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            if is_root(getattr(args, "engine", None)):  # one line per job under mpiexec, not one per rank
+                print(f"optloc: error: {' '.join(str(exc).split())}", file=sys.stderr)
             return 2
         except BrokenPipeError:  # e.g. `optloc check FILE | head -1`: stop quietly, as a SIGPIPE'd tool would
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at interpreter exit

@@ -95,9 +95,9 @@ def _layer(module: str) -> int:
     return best[0]
 
 
-#: The one known exception: the engine's own command line (``python -m optloc.distributed.engine``)
-#: reads a problem file; the input-hardening issue merges it into ``optloc solve --engine``.
-KNOWN_UPWARD = {"optloc.distributed.engine -> optloc.pipeline"}
+#: Upward imports allowed: none (the engine's former command line, which read problem files, is now
+#: ``optloc solve --engine``).
+KNOWN_UPWARD: set[str] = set()
 
 
 def test_no_module_imports_a_higher_layer():

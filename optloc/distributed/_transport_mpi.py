@@ -6,7 +6,8 @@ wheel gives a runtime without system packages.
 
 from __future__ import annotations
 
-import os
+import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -25,15 +26,28 @@ def comm_world():
 
 
 class MPITransport:
-    """Exchange of one partition's boundary values with its neighbour ranks."""
+    """Exchange of one partition's boundary values with its neighbour ranks (the engine's ``Transport``)."""
 
-    #: Test hook, set only by ``python -m optloc.distributed.engine --fail-at``:
-    #: ``(rank, round)`` at which that rank's process dies.
-    _fail_at: tuple[int, int] | None = None
+    name = "mpi"
 
     def __init__(self, comm: Any = None) -> None:
         self.comm = comm_world() if comm is None else comm
         self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
+
+    def partitions(self, n_parts: int | None) -> tuple[int, list[int]]:
+        """One partition per rank (``n_parts`` is ignored): this rank runs its own."""
+        return self.size, [self.rank]
+
+    def run_round(self, parts: Sequence[Any], outgoing: list) -> tuple[np.ndarray, list, float]:
+        """Exchange the halo, run this rank's round, sum the partials; also the seconds spent communicating."""
+        part = parts[0]
+        ta = time.perf_counter()
+        halo = self.exchange(part, outgoing[0])
+        tb = time.perf_counter()
+        local, out = part.round(halo)
+        tc = time.perf_counter()
+        total = self.allreduce(local)
+        return total, [out], (tb - ta) + (time.perf_counter() - tc)
 
     def exchange(self, part: Any, outgoing: dict) -> np.ndarray:
         """Send ``outgoing[q]`` to every rank ``q``, receive the halo in ``part.recv`` order."""
@@ -60,10 +74,5 @@ class MPITransport:
         return out
 
     def allgather(self, obj: Any) -> list:
+        """Every rank's ``obj``, in rank order."""
         return self.comm.allgather(obj)
-
-    def fail_if_due(self, rnd: int) -> None:
-        """Simulated rank failure at round ``rnd`` (test hook): the process dies without finalizing MPI."""
-        fail = self._fail_at
-        if fail is not None and rnd == fail[1] and fail[0] == self.rank:
-            os._exit(17)

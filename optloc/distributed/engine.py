@@ -22,19 +22,34 @@ multiplier update needs the neighbours' new values, so the run stops one
 round after the convergence it reports and returns that converged
 iterate.  Both methods stop on the error bound of every iterative method
 (:mod:`optloc.distributed.base`), evaluated at the values a round starts
-from and returned with them.  Each rank checkpoints its state every ``checkpoint_every`` rounds
-(two alternating files per rank, written atomically); ``resume=True``
-restarts all partitions from the latest round every rank has saved.
+from and returned with them.
+
+Each rank checkpoints its state every ``checkpoint_every`` rounds (two
+alternating files per rank, written atomically, stamped with fingerprints of
+the problem and the partition, and with the method and its settings);
+``resume=True`` restarts all partitions from the latest round every rank has
+saved.  Whether a checkpoint set can be resumed from is decided collectively
+before any rank waits on another: each rank reads and checks its own files,
+one ``allgather`` shares the verdicts, and every rank then raises the same
+:class:`~optloc.exceptions.CheckpointError` or resumes from the same round.
+A failed checkpoint write is shared the same way.
+
+The command line is ``[mpiexec -n P] optloc solve FILE --method admm|gradient
+--engine mpi|inprocess`` (:mod:`optloc.cli`); tests simulate rank failures
+with a transport of their own (the ``transport`` argument).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
+import warnings
+import zipfile
 from collections.abc import Mapping, Sequence
 from os import PathLike
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import networkx as nx
 import numpy as np
@@ -42,7 +57,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
 from .._utils.checks import choice
-from ..exceptions import InputError, RankFailure, SolverError
+from ..exceptions import CheckpointError, InputError, OptlocWarning, RankFailure, SolverError
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import MAX_ITERATIONS, OPTIMAL, Solution
 from ..system import AnchoredSystem
@@ -53,7 +68,7 @@ from .blocks import ConstraintBlock
 from .spectral import anchor_extent, checked_bounds, relative_error_bound
 
 __all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "mpi_rank",
-           "RankFailure"]
+           "mpi_allgather", "RankFailure"]
 
 
 def coupling_graph(anchored: AnchoredSystem) -> sp.csr_matrix:
@@ -251,57 +266,194 @@ def _sq(a: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------- checkpoints
-def _save(directory: Path, rank: int, every: int, st: dict) -> None:
+_STATE_KEYS = ("x", "x_prev", "z", "u", "round")
+_RUN_KEYS = ("problem", "partition", "n_parts", "method", "rho", "step")
+
+
+def _run_stamp(anchored: AnchoredSystem, labels: np.ndarray, n_parts: int, method: str, rho: float,
+               step: float) -> dict:
+    """What a checkpoint must match to be resumed: fingerprints of the problem and partition, and the settings."""
+    h = hashlib.sha256(np.int64(anchored.n).tobytes())
+    for b in anchored.system.batches:
+        for a in (b.nodes, b.weights if b.is_scalar else b.blocks):
+            a = np.ascontiguousarray(a, dtype=np.float64 if a.dtype.kind == "f" else np.int64)
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.tobytes())
+    h.update(np.ascontiguousarray(anchored.anchors, np.int64).tobytes())
+    h.update(np.ascontiguousarray(anchored.require_positions("solve_partitioned"), np.float64).tobytes())
+    partition = hashlib.sha256(np.ascontiguousarray(labels, np.int64).tobytes()).hexdigest()
+    return {"problem": h.hexdigest(), "partition": partition, "n_parts": int(n_parts), "method": method,
+            "rho": float(rho), "step": float(step)}
+
+
+def _checkpoint_path(directory: Path, rank: int, gen: int) -> Path:
+    return directory / f"rank{rank}_gen{gen}.npz"
+
+
+def _save(directory: Path, rank: int, every: int, st: dict, stamp: dict) -> None:
     gen = (int(st["round"]) // every) % 2
-    path = directory / f"rank{rank}_gen{gen}.npz"
     tmp = directory / f".rank{rank}_gen{gen}.tmp.npz"
-    np.savez(tmp, **st)
-    os.replace(tmp, path)  # atomic: a failure mid-write leaves the previous file intact
+    np.savez(tmp, **st, **stamp, rank=np.array(rank))
+    os.replace(tmp, _checkpoint_path(directory, rank, gen))  # atomic: a failed write leaves the previous file
 
 
-def _saved_rounds(directory: Path, rank: int) -> dict:
-    out = {}
+def _mismatch(path: Path, rank: int, data: Mapping[str, np.ndarray], stamp: dict, shapes: dict) -> str | None:
+    """Why the checkpoint ``data`` read from ``path`` cannot restart partition ``rank`` of this run (None: it can)."""
+    missing = [k for k in _STATE_KEYS + _RUN_KEYS + ("rank",) if k not in data]
+    if missing:
+        return f"{path}: not a checkpoint of this engine (no field {', '.join(missing)})"
+    if int(data["rank"]) != rank:
+        return f"{path}: holds the state of rank {int(data['rank'])}, not of rank {rank}"
+    if int(data["n_parts"]) != stamp["n_parts"]:
+        return (f"{path}: written by a run on {int(data['n_parts'])} partitions (ranks); this run has "
+                f"{stamp['n_parts']}")
+    if str(data["problem"]) != stamp["problem"]:
+        return f"{path}: written for another problem (its constraints, anchors or anchor positions differ)"
+    if str(data["partition"]) != stamp["partition"]:
+        return f"{path}: written for another partition of the nodes"
+    if str(data["method"]) != stamp["method"]:
+        return f"{path}: written by method {str(data['method'])!r}, not {stamp['method']!r}"
+    for key in ("rho", "step"):
+        if float(data[key]) != stamp[key]:
+            return f"{path}: written with {key} = {float(data[key]):.17g}; this run has {key} = {stamp[key]:.17g}"
+    for key, shape in shapes.items():
+        if data[key].shape != shape or data[key].dtype.kind != "f":
+            return f"{path}: field {key!r} is {data[key].dtype} {data[key].shape}, expected float {shape}"
+        if not np.isfinite(data[key]).all():
+            return f"{path}: field {key!r} holds non-finite values"
+    if data["round"].shape != () or data["round"].dtype.kind not in "iu" or int(data["round"]) < 0:
+        return f"{path}: field 'round' is not a round number"
+    return None
+
+
+def _read_checkpoints(directory: Path, part: Part, stamp: dict) -> tuple[list[str], dict[int, dict]]:
+    """This partition's checkpoints: the problems found (never raised) and the usable states by round."""
+    shapes = {"x": (part.n_own, 3), "x_prev": (part.n_own, 3), "z": (part.slots.size, 3), "u": (part.slots.size, 3)}
+    errors, states = [], {}
     for gen in (0, 1):
-        path = directory / f"rank{rank}_gen{gen}.npz"
-        if path.exists():
-            with np.load(path) as f:
-                out[int(f["round"])] = path
-    return out
+        path = _checkpoint_path(directory, part.rank, gen)
+        # Any failure is recorded, not raised: every rank must reach the collective decision, or the others
+        # would wait on it forever.
+        try:
+            if not path.exists():
+                continue
+            if not zipfile.is_zipfile(path):
+                errors.append(f"rank {part.rank}: {path}: not a checkpoint (.npz) file")
+                continue
+            with np.load(path, allow_pickle=False) as f:
+                data = {k: f[k] for k in f.files}
+            why = _mismatch(path, part.rank, data, stamp, shapes)
+        except Exception as exc:  # truncated or foreign file, permissions, malformed fields
+            why = f"{path}: unreadable checkpoint ({type(exc).__name__}: {' '.join(str(exc).split())})"
+        if why is None:
+            states[int(data["round"])] = data
+        else:
+            errors.append(f"rank {part.rank}: {why}")
+    return errors, states
 
 
-def _common_round(per_rank: list) -> int | None:
-    common = set.intersection(*[set(d) for d in per_rank]) if per_rank else set()
-    return max(common) if common else None
+def _stray_ranks(directory: Path, n_parts: int) -> list[str]:
+    """Checkpoints of partitions this run does not have (written by a run on more ranks)."""
+    try:
+        names = [p.name for p in directory.glob("rank*_gen*.npz")]
+    except OSError as exc:
+        return [f"{directory}: cannot list the checkpoints ({exc})"]
+    ranks = {int(r) for r in (n[4:n.index("_")] for n in names) if r.isdigit()}
+    return [f"{directory}: holds checkpoints of rank {r}, but this run has {n_parts} partitions (ranks)"
+            for r in sorted(ranks - set(range(n_parts)))[:1]]
 
 
-# ---------------------------------------------------------------- driver
+def _agree(transport: Transport, errors: list[str], what: str) -> None:
+    """Raise the same :class:`CheckpointError` on every rank if any rank met a problem (one ``allgather``)."""
+    every = [e for lst in transport.allgather(errors) for e in lst]
+    if every:
+        more = f" (and {len(every) - 1} more problem(s))" if len(every) > 1 else ""
+        raise CheckpointError(f"{what}: {every[0]}{more}")
+
+
+def _resume(parts: Sequence[Part], transport: Transport, directory: Path, stamp: dict) -> int | None:
+    """Load every partition's state from the latest round all ranks saved (None: nothing saved anywhere)."""
+    read = {p.rank: _read_checkpoints(directory, p, stamp) for p in parts}
+    errors = [e for errs, _ in read.values() for e in errs]
+    if 0 in read:
+        errors += _stray_ranks(directory, stamp["n_parts"])
+    _agree(transport, errors, "resume")
+    rounds = dict(r for lst in transport.allgather([(k, sorted(st)) for k, (_, st) in read.items()]) for r in lst)
+    empty = sorted(k for k, r in rounds.items() if not r)
+    if len(empty) == len(rounds):
+        warnings.warn(f"resume: no checkpoint in {directory}; starting from round 0", OptlocWarning, stacklevel=3)
+        return None
+    if empty:
+        raise CheckpointError(f"resume: {directory} has no checkpoint of rank(s) {', '.join(map(str, empty))} "
+                              f"(it has some of the other ranks)")
+    common = set.intersection(*(set(r) for r in rounds.values()))
+    if not common:
+        saved = "; ".join(f"rank {k}: {', '.join(map(str, r))}" for k, r in sorted(rounds.items()))
+        raise CheckpointError(f"resume: {directory}: no round saved by every rank ({saved})")
+    rnd = max(common)
+    for p in parts:
+        p.load(read[p.rank][1][rnd])
+    return rnd
+
+
+def _checkpoint(parts: Sequence[Part], transport: Transport, directory: Path, every: int, stamp: dict) -> None:
+    errors = []
+    for p in parts:
+        try:
+            _save(directory, p.rank, every, p.state(), stamp)
+        except OSError as exc:
+            errors.append(f"rank {p.rank}: cannot write a checkpoint in {directory} ({exc})")
+    _agree(transport, errors, "checkpoint")
+
+
+# ---------------------------------------------------------------- transports
+class Transport(Protocol):
+    """What the round loop of :func:`solve_partitioned` needs of a transport."""
+
+    #: ``"inprocess"`` or ``"mpi"``.
+    name: str
+
+    def partitions(self, n_parts: int | None) -> tuple[int, list[int]]:
+        """The number of partitions and those this process runs."""
+
+    def run_round(self, parts: Sequence[Part], outgoing: list) -> tuple[np.ndarray, list, float]:
+        """One round of ``parts``: the summed partials, their outgoing values, seconds spent exchanging."""
+
+    def allgather(self, obj: Any) -> list:
+        """Every process's ``obj`` in rank order (the collective decisions)."""
+
+
 class InProcessTransport:
-    """All partitions in this process; partials summed in partition order."""
+    """All partitions in this process; partials summed in partition order.
 
-    #: Test hook, never set by the library: ``(rank, round)`` at which that
-    #: partition fails with :class:`~optloc.exceptions.RankFailure`.
-    _fail_at: tuple[int, int] | None = None
+    Examples
+    --------
+    >>> InProcessTransport().partitions(3)
+    (3, [0, 1, 2])
+    """
 
-    def __init__(self, parts: Sequence[Part]) -> None:
-        self.parts = list(parts)
+    name = "inprocess"
 
-    def fail_if_due(self, rnd: int) -> None:
-        """Simulate the failure the test hook asks for at round ``rnd``."""
-        fail = self._fail_at
-        if fail is not None and rnd == fail[1] and fail[0] in [p.rank for p in self.parts]:
-            raise RankFailure(f"partition {fail[0]} failed at round {rnd}")
+    def partitions(self, n_parts: int | None) -> tuple[int, list[int]]:
+        """``n_parts`` (default 2) partitions, all run here."""
+        n = 2 if n_parts is None else int(n_parts)
+        return n, list(range(n))
 
-    def run_round(self, outgoing: list) -> tuple[np.ndarray, list]:
+    def run_round(self, parts: Sequence[Part], outgoing: list) -> tuple[np.ndarray, list, float]:
         """One round of every partition: route ``outgoing`` into the halos, sum the partials."""
         partials, new_out = [], []
-        for p in self.parts:
+        for p in parts:
             halo = np.empty((p.n_halo, 3))
             for q, idx in p.recv.items():
                 halo[idx] = outgoing[q][p.rank]
             loc, out = p.round(halo)
             partials.append(loc)
             new_out.append(out)
-        return np.sum(partials, axis=0), new_out
+        return np.sum(partials, axis=0), new_out, 0.0
+
+    def allgather(self, obj: Any) -> list:
+        """``[obj]``: this process is every rank."""
+        return [obj]
 
 
 def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine: str = "inprocess",
@@ -310,7 +462,8 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
                       labels: ArrayLike | None = None,
                       checkpoint_dir: str | PathLike | None = None, checkpoint_every: int = 0,
                       resume: bool = False, check: bool = False, initial: ArrayLike | None = None,
-                      comm: Any = None, seed: int | np.random.Generator | None = 0) -> Solution:
+                      comm: Any = None, seed: int | np.random.Generator | None = 0,
+                      transport: Transport | None = None) -> Solution:
     """Run ADMM or the gradient law partitioned, in-process or on MPI (one partition per rank).
 
     Parameters
@@ -342,9 +495,15 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     checkpoint_dir : path, optional
         Where each rank writes its state every ``checkpoint_every`` rounds.
     checkpoint_every : int
-        Rounds between checkpoints (0: none).
+        Rounds between checkpoints (0: none; needs ``checkpoint_dir``).
     resume : bool
-        Start from the latest round all ranks have checkpointed.
+        Start from the latest round all ranks have checkpointed in
+        ``checkpoint_dir`` (an empty or missing directory: from round 0,
+        with an :class:`~optloc.exceptions.OptlocWarning`).  An unreadable
+        file, an incomplete set, or one written for another problem,
+        partition, method, ``rho``/``step`` or number of partitions is a
+        :class:`~optloc.exceptions.CheckpointError` naming the rank and
+        file, raised on every rank.
     check : bool
         Refuse a non-localizable system first by the closed form's verdict
         (a centralized factorization, on every rank under MPI; off by
@@ -354,6 +513,10 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     comm : mpi4py communicator, optional
     seed : None, int or Generator
         Partitioner seed (networkx fallback).
+    transport : Transport, optional
+        The transport to run on instead of the one ``engine`` names (its
+        ``name`` must be ``engine``); tests pass one that simulates a rank
+        failure.
 
     Returns
     -------
@@ -376,15 +539,11 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     engine = choice(engine, "engine", ("inprocess", "mpi"))
     system, part = anchored.system, anchored.partition
     pa = anchored.require_positions("solve_partitioned")
+    ckdir, checkpoint_every = _checkpoint_settings(checkpoint_dir, checkpoint_every, resume)
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
-    transport = None
-    if engine == "mpi":
-        from ._transport_mpi import MPITransport
-
-        transport = MPITransport(comm)
-        n_parts = transport.size
-    n_parts = 2 if n_parts is None else int(n_parts)
+    transport = _transport(engine, transport, comm)
+    n_parts, ranks = transport.partitions(n_parts)
     lab = partition_nodes(anchored, n_parts, seed=seed) if labels is None else np.asarray(labels)
     mask = anchored.mask
     if lab.shape != (system.n,) or (lab[~mask] < 0).any() or (lab[~mask] >= n_parts).any():
@@ -400,36 +559,25 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     step = 1.0 / gersh if step is None else float(step)
     # the error bound's lambda_lower: one centralized spectral computation per rank (see the module docstring)
     lam_lower, extent = checked_bounds(anchored).lower, anchor_extent(anchored)
-    ranks = range(n_parts) if transport is None else [transport.rank]
     parts = [Part(anchored, lab, r, method, float(rho), step) for r in ranks]
     x0 = np.zeros((system.n, 3)) if initial is None else np.asarray(initial, float)
     for p in parts:
         p.init_state(x0[p.own])
-    resumed = _resume(parts, transport, checkpoint_dir) if resume else None
-    ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
-    if ckdir is not None:
-        ckdir.mkdir(parents=True, exist_ok=True)
+    stamp = {} if ckdir is None else _run_stamp(anchored, lab, n_parts, method, float(rho), step)
+    resumed = _resume(parts, transport, ckdir, stamp) if resume else None
+    if checkpoint_every:
+        _make_directory(ckdir, transport, ranks[0])
     status, reason, x_final_from_prev, bound = MAX_ITERATIONS, "", False, float("inf")
-    start_round = parts[0].round_index
+    rnd = start_round = parts[0].round_index  # a run resumed at its budget does no round
     t_round = t_ex = 0.0
-    outgoing = [p.outgoing() for p in parts] if transport is None else parts[0].outgoing()
-    local = InProcessTransport(parts) if transport is None else None
+    outgoing = [p.outgoing() for p in parts]
     for rnd in range(start_round + 1, max_iterations + 1):
-        (local if transport is None else transport).fail_if_due(rnd)
         ta = time.perf_counter()
-        if transport is None:
-            total, outgoing = local.run_round(outgoing)
-        else:
-            halo = transport.exchange(parts[0], outgoing)
-            tb = time.perf_counter()
-            loc, outgoing = parts[0].round(halo)
-            tc = time.perf_counter()
-            total = transport.allreduce(loc)
-            t_ex += (tb - ta) + (time.perf_counter() - tc)
+        total, outgoing, exchange = transport.run_round(parts, outgoing)
         t_round += time.perf_counter() - ta
-        if ckdir is not None and checkpoint_every and rnd % checkpoint_every == 0:
-            for p in parts:
-                _save(ckdir, p.rank, checkpoint_every, p.state())
+        t_ex += exchange
+        if checkpoint_every and rnd % checkpoint_every == 0:
+            _checkpoint(parts, transport, ckdir, checkpoint_every, stamp)
         bound = _bound(method, total, lam_lower, extent)
         if not np.isfinite(total).all():
             raise SolverError(f"partitioned {method}: non-finite residual at round {rnd} (step or rho too large?)")
@@ -454,30 +602,47 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
                     error_bound=bound)
 
 
+def _checkpoint_settings(checkpoint_dir: str | PathLike | None, every: int, resume: bool) -> tuple[Path | None, int]:
+    ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
+    every = int(every)
+    if every < 0:
+        raise InputError(f"checkpoint_every: expected 0 (none) or a positive number of rounds, got {every}")
+    if every and ckdir is None:
+        raise InputError("checkpoint_every: needs checkpoint_dir")
+    if resume and ckdir is None:
+        raise InputError("resume: needs checkpoint_dir")
+    return ckdir, every
+
+
+def _transport(engine: str, transport: Transport | None, comm: Any) -> Transport:
+    if transport is None:
+        if engine == "inprocess":
+            return InProcessTransport()
+        from ._transport_mpi import MPITransport
+
+        return MPITransport(comm)
+    if transport.name != engine:
+        raise InputError(f"transport: a {transport.name!r} transport, but engine={engine!r}")
+    return transport
+
+
+def _make_directory(directory: Path, transport: Transport, rank: int) -> None:
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        errors = []
+    except OSError as exc:
+        errors = [f"rank {rank}: cannot create {directory} ({exc})"]
+    _agree(transport, errors, "checkpoint")
+
+
 def _bound(method: str, total: np.ndarray, lam_lower: float, extent: float) -> float:
     """Relative error bound at the round's starting values (``||M_ff x + M_fa p_a||`` is the last partial)."""
     return relative_error_bound(float(np.sqrt(total[0 if method == "gradient" else 5])), lam_lower, extent)
 
 
-def _resume(parts, transport, checkpoint_dir) -> int | None:
-    if checkpoint_dir is None:
-        raise InputError("resume: needs checkpoint_dir")
-    d = Path(checkpoint_dir)
-    mine = [_saved_rounds(d, p.rank) for p in parts]
-    every = mine if transport is None else [r for lst in transport.allgather(mine) for r in lst]
-    rnd = _common_round(every)
-    if rnd is None:
-        return None
-    for p, saved in zip(parts, mine):
-        with np.load(saved[rnd]) as f:
-            p.load({k: f[k] for k in f.files})
-    return rnd
-
-
-def _collect(parts, transport, n: int, from_prev: bool) -> np.ndarray:
+def _collect(parts: Sequence[Part], transport: Transport, n: int, from_prev: bool) -> np.ndarray:
     pieces = [(p.own, p.x_prev if from_prev else p.x[:p.n_own]) for p in parts]
-    if transport is not None:
-        pieces = [piece for lst in transport.allgather(pieces) for piece in lst]
+    pieces = [piece for lst in transport.allgather(pieces) for piece in lst]
     out = np.full((n, 3), np.nan)
     for own, x in pieces:
         out[own] = x
@@ -491,46 +656,23 @@ def mpi_rank() -> int:
     return int(_transport_mpi.comm_world().Get_rank())
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``[mpiexec -n P] python -m optloc.distributed.engine FILE [options]``: solve a problem file."""
-    import argparse
+def mpi_allgather(obj: Any) -> list:
+    """Every rank's ``obj`` in rank order, on every rank of ``MPI.COMM_WORLD`` (a collective: all ranks call it).
 
-    from ..io import load_problem
-    from ..pipeline import build_system
+    Examples
+    --------
+    >>> mpi_allgather("ok")  # doctest: +SKIP
+    ['ok', 'ok']
+    """
+    from . import _transport_mpi
 
-    ap = argparse.ArgumentParser(prog="python -m optloc.distributed.engine")
-    ap.add_argument("file")
-    ap.add_argument("--method", default="admm", choices=["admm", "gradient"])
-    ap.add_argument("--engine", default="mpi", choices=["inprocess", "mpi"])
-    ap.add_argument("--n-parts", type=int, default=None)
-    ap.add_argument("--tolerance", type=float, default=1e-10)
-    ap.add_argument("--max-iterations", type=int, default=100_000)
-    ap.add_argument("--checkpoint-dir", default=None)
-    ap.add_argument("--checkpoint-every", type=int, default=0)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--fail-at", type=int, nargs=2, default=None, metavar=("RANK", "ROUND"),
-                    help="test hook: that rank fails at the start of that round")
-    ap.add_argument("--out", default=None, help="write positions and rounds (.npz) from rank 0")
-    args = ap.parse_args(argv)
-    if args.fail_at is not None:  # the test hook of the transport that runs
-        if args.engine == "mpi":
-            from ._transport_mpi import MPITransport as hooked
-        else:
-            hooked = InProcessTransport
-        hooked._fail_at = tuple(args.fail_at)
-    anchored = build_system(load_problem(args.file)).anchored
-    sol = solve_partitioned(anchored, method=args.method, engine=args.engine, n_parts=args.n_parts,
-                            tolerance=args.tolerance, max_iterations=args.max_iterations,
-                            checkpoint_dir=args.checkpoint_dir, checkpoint_every=args.checkpoint_every,
-                            resume=args.resume)
-    if args.engine != "mpi" or mpi_rank() == 0:
-        print(f"{sol.method}: {sol.status} after {sol.iterations} iterations ({sol.stop_reason}); "
-              f"residual {sol.residual_norm:.3g}; resumed from {sol.info['resumed_from']}")
-        if args.out:
-            np.savez(args.out, positions=sol.positions, iterations=sol.iterations,
-                     round_time=sol.info["round_time"], exchange_time=sol.info["exchange_time"])
-    return 0
+    return list(_transport_mpi.comm_world().allgather(obj))
 
 
-if __name__ == "__main__":  # pragma: no cover - exercised through mpiexec in tests
-    raise SystemExit(main())
+if __name__ == "__main__":  # pragma: no cover - the engine's former command line, merged into `optloc solve`
+    import sys
+
+    print("optloc: error: `python -m optloc.distributed.engine` is gone: run `[mpiexec -n P] optloc solve FILE "
+          "--method admm|gradient --engine mpi|inprocess` (with --checkpoint-dir, --checkpoint-every, --resume, "
+          "--out)", file=sys.stderr)
+    raise SystemExit(2)
