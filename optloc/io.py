@@ -22,7 +22,7 @@ from .measurements import NOISE_KINDS, Measurements
 from .network import SENSOR_KINDS, Network
 
 __all__ = ["Problem", "load_problem", "save_problem", "problem_from_dict", "problem_to_dict",
-           "to_networkx", "from_networkx", "FORMAT", "VERSION"]
+           "truth_to_dict", "truth_from_dict", "to_networkx", "from_networkx", "FORMAT", "VERSION", "TRUTH_FORMAT"]
 
 FORMAT = "optloc-problem"
 VERSION = 1
@@ -277,22 +277,46 @@ def load_problem(path: str | Path) -> Problem:
     return problem_from_dict(data, source=str(path.name))
 
 
-def problem_to_dict(problem: Problem, *, include_measurements: bool = True) -> dict:
-    """The JSON object of a problem (inverse of :func:`problem_from_dict`)."""
+def _node_dict(problem: Problem, k: int, hide_truth: bool) -> dict:
     net = problem.network
-    nodes = []
-    for k in range(net.n):
-        nd = {"id": net.labels[k], "anchor": bool(net.anchors[k])}
-        nd["position"] = None if np.isnan(net.positions[k]).any() else net.positions[k].tolist()
-        nd["sensor"] = net.sensors[k]
-        if net.knows_z[k]:
-            nd["knows_z"] = True
-        if net.knows_gravity[k]:
-            nd["knows_gravity"] = True
+    nd = {"id": net.labels[k], "anchor": bool(net.anchors[k])}
+    hidden = hide_truth and not net.anchors[k]
+    nd["position"] = None if hidden or np.isnan(net.positions[k]).any() else net.positions[k].tolist()
+    nd["sensor"] = net.sensors[k]
+    if net.knows_z[k]:
+        nd["knows_z"] = True
+    if net.knows_gravity[k]:
+        nd["knows_gravity"] = True
+    if not hide_truth:
         nd["frame"] = net.frames[k].tolist()
-        if problem.initial is not None and np.isfinite(problem.initial[k]).all():
-            nd["initial"] = problem.initial[k].tolist()
-        nodes.append(nd)
+    if problem.initial is not None and np.isfinite(problem.initial[k]).all():
+        nd["initial"] = problem.initial[k].tolist()
+    return nd
+
+
+def problem_to_dict(problem: Problem, *, include_measurements: bool = True, hide_truth: bool = False) -> dict:
+    """The JSON object of a problem (inverse of :func:`problem_from_dict`).
+
+    With ``hide_truth`` the file looks like real data: free-node positions
+    are null and no frames are written (nobody knows them), while anchors,
+    records and everything else stay; :func:`truth_to_dict` gives what was
+    left out.  Such a file needs measurement records (nothing can be
+    simulated from it), so ``include_measurements`` must hold.
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> from optloc.measurements import simulate
+    >>> net = random_network(10, seed=0, localizable=False)
+    >>> d = problem_to_dict(Problem(net, simulate(net, seed=1)), hide_truth=True)
+    >>> all((n["position"] is None) != n["anchor"] for n in d["nodes"]), "frame" in d["nodes"][0]
+    (True, False)
+    """
+    net = problem.network
+    if hide_truth and (not include_measurements or problem.measurements is None):
+        raise InputError("hide_truth: the file needs its measurement records (nothing can be simulated "
+                         "without the positions); simulate them first")
+    nodes = [_node_dict(problem, k, hide_truth) for k in range(net.n)]
     lab = net.labels
     out = {"format": FORMAT, "version": VERSION}
     if problem.name:
@@ -320,10 +344,51 @@ def problem_to_dict(problem: Problem, *, include_measurements: bool = True) -> d
     return out
 
 
-def save_problem(problem: Problem, path: str | Path, *, include_measurements: bool = True) -> None:
-    """Write a problem file (indented JSON)."""
-    Path(path).write_text(json.dumps(problem_to_dict(problem, include_measurements=include_measurements),
-                                     indent=1) + "\n")
+TRUTH_FORMAT = "optloc-truth"
+
+
+def truth_to_dict(network: Network) -> dict:
+    """The truth a real-data file leaves out (:func:`problem_to_dict` with ``hide_truth``): every node's
+    position and frame, keyed by its id as text (ids are unique as text).
+
+    Examples
+    --------
+    >>> from optloc.generators import random_network
+    >>> net = random_network(5, seed=0, localizable=False)
+    >>> t = truth_to_dict(net)
+    >>> t["format"], len(t["positions"]), np.allclose(truth_from_dict(t, net)[0], net.positions)
+    ('optloc-truth', 9, True)
+    """
+    lab = [str(v) for v in network.labels]
+    return {"format": TRUTH_FORMAT, "version": VERSION,
+            "positions": {k: network.positions[i].tolist() for i, k in enumerate(lab)},
+            "frames": {k: network.frames[i].tolist() for i, k in enumerate(lab)}}
+
+
+def truth_from_dict(data, network: Network, *, source: str = "truth") -> tuple[np.ndarray, np.ndarray]:
+    """``(positions, frames)`` of ``network``'s nodes from a truth object; nodes it omits get NaN."""
+    known_fields(data, ("format", "version", "positions", "frames"), source, required=("format", "positions"),
+                 error=ProblemFileError)
+    if data["format"] != TRUTH_FORMAT:
+        _fail(f"{source}.format", f"expected {TRUTH_FORMAT!r}, got {data['format']!r:.60}")
+    pos, frames = np.full((network.n, 3), np.nan), np.full((network.n, 3, 3), np.nan)
+    keys = {str(v): i for i, v in enumerate(network.labels)}
+    for field_, out, shape in (("positions", pos, (3,)), ("frames", frames, (3, 3))):
+        table = data.get(field_) or {}
+        if not isinstance(table, Mapping):
+            _fail(f"{source}.{field_}", f"expected an object {{id: value}}, got {table!r:.60}")
+        for key, value in table.items():
+            if key not in keys:
+                _fail(f"{source}.{field_}", f"unknown node id {key!r}")
+            out[keys[key]] = numbers(value, f"{source}.{field_}[{key!r}]", shape, error=ProblemFileError)
+    return pos, frames
+
+
+def save_problem(problem: Problem, path: str | Path, *, include_measurements: bool = True,
+                 hide_truth: bool = False) -> None:
+    """Write a problem file (indented JSON); ``hide_truth`` as in :func:`problem_to_dict`."""
+    Path(path).write_text(json.dumps(problem_to_dict(problem, include_measurements=include_measurements,
+                                                     hide_truth=hide_truth), indent=1) + "\n")
 
 
 def to_networkx(network: Network) -> nx.Graph:

@@ -23,7 +23,7 @@ from optloc import (
     save_problem,
     to_networkx,
 )
-from optloc.io import problem_from_dict, problem_to_dict
+from optloc.io import Problem, problem_from_dict, problem_to_dict
 
 
 def base_doc():
@@ -193,3 +193,25 @@ def test_anchor_positions_one_row_per_anchor(solver):
     fn = solve_closed_form if solver == "closed_form" else gradient_descent
     with pytest.raises(InputError, match=r"anchor_positions: expected 2 rows \(one per anchor\), got 1"):
         fn(system.anchored([0, 2], [[0.0, 0.0, 0.0]]))
+
+
+def test_hidden_truth_file_reads_as_real_data_and_the_truth_file_restores_it(tmp_path):
+    from optloc.generators import random_network
+    from optloc.io import truth_from_dict, truth_to_dict
+    from optloc.measurements import simulate
+
+    net = random_network(30, n_anchors=5, degree=10, sensors="mixed", seed=7, localizable=False)
+    prob = Problem(net, simulate(net, {"distance": 0.01, "bearing": 0.01}, seed=8))
+    save_problem(prob, tmp_path / "real.json", hide_truth=True)
+    real = load_problem(tmp_path / "real.json")
+    free = real.network.free
+    assert np.isnan(real.network.positions[free]).all()
+    assert np.array_equal(real.network.positions[net.anchors], net.positions[net.anchors])
+    assert real.measurements.to_records() == prob.measurements.to_records()
+    pos, frames = truth_from_dict(json.loads(json.dumps(truth_to_dict(net))), real.network)
+    np.testing.assert_array_equal(pos, net.positions)
+    np.testing.assert_array_equal(frames, net.frames)
+    with pytest.raises(InputError, match="measurement records"):
+        problem_to_dict(Problem(net), hide_truth=True)
+    with pytest.raises(ProblemFileError, match="unknown node id"):
+        truth_from_dict({"format": "optloc-truth", "positions": {"nope": [0, 0, 0]}}, real.network)
