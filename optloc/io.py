@@ -365,7 +365,7 @@ def truth_to_dict(network: Network) -> dict:
             "frames": {k: network.frames[i].tolist() for i, k in enumerate(lab)}}
 
 
-def truth_from_dict(data, network: Network, *, source: str = "truth") -> tuple[np.ndarray, np.ndarray]:
+def truth_from_dict(data: Mapping, network: Network, *, source: str = "truth") -> tuple[np.ndarray, np.ndarray]:
     """``(positions, frames)`` of ``network``'s nodes from a truth object; nodes it omits get NaN."""
     known_fields(data, ("format", "version", "positions", "frames"), source, required=("format", "positions"),
                  error=ProblemFileError)

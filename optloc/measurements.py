@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._utils.checks import as_float_array, as_seed_rng, check_finite
-from ._utils.fields import known_fields, node_id, number, numbers
+from ._utils.fields import MAX_MAGNITUDE, is_number, known_fields, node_id, numbers
 from .data_types import ArrayLike, Seed
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
@@ -466,7 +466,10 @@ def _read_record(network: Network, rec, where: str) -> tuple:
     shape = (3,) if kind in VECTOR_KINDS or kind == "gravity" else ()
     value = numbers(rec["value"], f"{where}.value", shape, error=MeasurementError)
     sigma = rec.get("sigma")  # None: not given, the consumers' documented default
-    sigma = np.nan if sigma is None else number(sigma, f"{where}.sigma", low=0.0, error=MeasurementError)
+    if sigma is None:
+        sigma = np.nan
+    elif not is_number(sigma) or not np.isfinite(sigma) or not 0 <= sigma <= MAX_MAGNITUDE:
+        raise MeasurementError(f"{where}.sigma: expected a finite number >= 0 (0: exact), got {sigma!r:.60}")
     return kind, at, to, value, sigma
 
 
@@ -488,9 +491,8 @@ def _validate_table(net: Network, t: MeasurementTable) -> None:
             who += f" between {lab[t.to[r, 0]]!r} and {lab[t.to[r, 1]]!r}"
         elif t.to.ndim == 1:
             who += f" to {lab[t.to[r]]!r}"
-        if t.source_index[r] >= 0:  # loaded from a file: its place there
-            who += f": measurements[{int(t.source_index[r])}]"
-        raise MeasurementError(f"{who}: {msg}")
+        where = f" (measurements[{int(t.source_index[r])}])" if t.source_index[r] >= 0 else ""  # its place in a file
+        raise MeasurementError(f"{who}: {msg}{where}")
 
     val = t.value.reshape(len(t), -1)
     bad = np.flatnonzero(~np.isfinite(val).all(axis=1))

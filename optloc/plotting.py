@@ -23,11 +23,18 @@ figure is made with the object-oriented API (no ``pyplot`` state, no GUI).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from os import PathLike
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .data_types import ArrayLike
 from .exceptions import InputError
+
+if TYPE_CHECKING:  # matplotlib is optional: names for the annotations only
+    from matplotlib.axes import Axes
+
+    from .network import Network
 
 __all__ = ["plot_network", "plot_convergence", "plot_error_histogram", "plot_error_vs_noise", "save",
            "KIND_COLOURS"]
@@ -37,7 +44,7 @@ KIND_COLOURS = {"relative_position": "tab:blue", "distance": "tab:orange", "bear
                 "angle": "tab:purple", "ratio": "tab:brown", None: "0.7"}
 
 
-def _figure(ax, projection: str | None = None):
+def _figure(ax: Any, projection: str | None = None) -> Any:
     """``ax`` or the axes of a new figure (object-oriented: works headless, leaves pyplot alone)."""
     if ax is not None:
         return ax
@@ -58,9 +65,9 @@ def _ellipsoid(ax, centre: np.ndarray, cov: np.ndarray, n_std: float, colour: st
     ax.plot_wireframe(pts[..., 0], pts[..., 1], pts[..., 2], color=colour, linewidth=0.4, alpha=0.5)
 
 
-def plot_network(network, estimates: ArrayLike | None = None, *, truth: ArrayLike | None = None,
+def plot_network(network: Network, estimates: ArrayLike | None = None, *, truth: ArrayLike | None = None,
                  unlocalizable: Sequence = (), covariances: ArrayLike | None = None, n_std: float = 3.0,
-                 show_edges: bool = True, title: str | None = None, ax=None):
+                 show_edges: bool = True, title: str | None = None, ax: Axes | None = None) -> Axes:
     """Draw a network in 3-D, with estimates beside the truth where known.
 
     Parameters
@@ -153,7 +160,7 @@ def _neighbour_mean(network, where: np.ndarray, i: int) -> np.ndarray:
 
 
 def plot_convergence(curves: Mapping[str, ArrayLike | tuple], *, x: str = "rounds", ylabel: str = "error",
-                     ax=None):
+                     ax: Axes | None = None) -> Axes:
     """Error against rounds or messages, one line per method, logarithmic error axis.
 
     Parameters
@@ -190,7 +197,7 @@ def plot_convergence(curves: Mapping[str, ArrayLike | tuple], *, x: str = "round
 
 
 def plot_error_histogram(errors: Mapping[str, ArrayLike] | ArrayLike, *, bins: int = 30, log: bool = True,
-                         ax=None):
+                         ax: Axes | None = None) -> Axes:
     """Histogram of per-node errors (NaN ignored), one per estimate; logarithmic bins by default.
 
     Examples
@@ -220,7 +227,7 @@ def plot_error_histogram(errors: Mapping[str, ArrayLike] | ArrayLike, *, bins: i
 
 
 def plot_error_vs_noise(sigmas: ArrayLike, curves: Mapping[str, ArrayLike], *, bound: ArrayLike | None = None,
-                        xlabel: str = "noise sigma", ax=None):
+                        xlabel: str = "noise sigma", ax: Axes | None = None) -> Axes:
     """RMSE against the noise level, one line per method, the Cramér-Rao bound dashed; log-log axes.
 
     Examples
@@ -246,6 +253,6 @@ def plot_error_vs_noise(sigmas: ArrayLike, curves: Mapping[str, ArrayLike], *, b
     return ax
 
 
-def save(ax, path, *, dpi: int = 120) -> None:
+def save(ax: Axes, path: str | PathLike, *, dpi: int = 120) -> None:
     """Save the figure of ``ax`` (PNG, SVG, PDF by the suffix of ``path``)."""
     ax.get_figure().savefig(path, dpi=dpi)

@@ -240,10 +240,10 @@ def test_bad_gravity_records_and_options():
     with pytest.raises(MeasurementError, match=r"gravity at \d+: zero gravity vector"):
         Measurements.from_records(net, bad)
     bad[k]["value"] = [0.0, float("nan"), 1.0]
-    with pytest.raises(MeasurementError, match=rf"measurements\[{k}\].value: NaN"):
+    with pytest.raises(MeasurementError, match=rf"measurements\[{k}\]\.value(\[\d\])?: NaN"):
         Measurements.from_records(net, bad)
     bad[k]["value"] = [0.0, 1.0]
-    with pytest.raises(MeasurementError, match=rf"measurements\[{k}\].value: expected shape \(3,\)"):
+    with pytest.raises(MeasurementError, match=rf"measurements\[{k}\].value: expected a list of 3 numbers"):
         Measurements.from_records(net, bad)
     with pytest.raises(MeasurementError, match="node 0 does not have knows_gravity"):
         Measurements.from_records(net, recs + [{"kind": "gravity", "at": 0, "value": [0, 0, -1]}])

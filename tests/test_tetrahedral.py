@@ -233,7 +233,7 @@ def test_nan_angles_and_missing_records():
     k = next(i for i, r in enumerate(recs) if r["kind"] == "z_angle")
     bad = [dict(r) for r in recs]
     bad[k]["value"] = float("nan")
-    with pytest.raises(MeasurementError, match=rf"measurements\[{k}\].value: NaN"):
+    with pytest.raises(MeasurementError, match=rf"measurements\[{k}\]\.value(\[\d\])?: NaN"):
         Measurements.from_records(net, bad)
     bad[k]["value"] = 4.0
     with pytest.raises(MeasurementError, match=r"z_angle at 6 to \d: expected an angle in \[0, pi\]"):
