@@ -19,10 +19,13 @@ import numpy as np
 import pytest
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
-NAMES = ("compare_methods.ipynb", "localizability.ipynb")
+NAMES = ("compare_methods.ipynb", "localizability.ipynb", "noise.ipynb")
 #: Replaces the ``parameters`` cell in the in-process run: 1200 rounds instead of 8000 on the 100-node
 #: network (ADMM and Chebyshev then stop at the budget; the direct methods and the ODE are unaffected).
-CHEAP = {"compare_methods.ipynb": "ROUND_BUDGET = 1200\nAGREE = 1e-6\nLEVEL = 1e-3"}
+CHEAP = {"compare_methods.ipynb": "ROUND_BUDGET = 1200\nAGREE = 1e-6\nLEVEL = 1e-3",
+         # one draw of a 30-node network per setting (about 20 s): enough to see the gap and the bound
+         "noise.ipynb": "N = 30\nFACTORS = [0.1, 1.0, 10.0]\nKINDS = ['relative_position', 'distance', 'bearing', "
+                        "'angle', 'ratio', 'mixed']\nDRAWS = 1"}
 AGREE = 1e-6
 
 
@@ -144,6 +147,26 @@ def _check_localizability_results(r: dict) -> None:
     assert (a5["nullity"], a5["rank"], a5["expected_rank"]) == (8, 16, 17) and a5["error"] < 1e-9
 
 
+def _check_noise_results(summary: dict) -> None:
+    ratio, gap = summary["ratio_refined_crb"], summary["linear_over_refined"]
+    assert set(ratio) == {"relative_position", "distance", "bearing", "angle", "ratio", "mixed"}
+    assert all(0.5 < r < 2.0 for r in ratio.values()), ratio  # one draw scatters about the bound
+    assert all(g > 1.0 for g in gap.values()), gap  # the refinement beats the linear estimate everywhere
+    assert min(gap[k] for k in ("distance", "bearing", "angle", "ratio")) > 3  # by a lot for Case 2.2
+    assert summary["c0_holds"] and summary["c0_checks"] == 3
+
+
+def test_noise_in_process(monkeypatch, capsys):
+    ns = _exec_cells("noise.ipynb", monkeypatch)
+    out = capsys.readouterr().out
+    _check_noise_results(ns["SUMMARY"])
+    rows = ns["rows"]
+    for kind in ns["KINDS"]:  # every estimate scales with the noise (first order): x100 over the range
+        for m in ("refined", "crb"):
+            assert 50 < rows[kind, 10.0][m] / rows[kind, 0.1][m] < 200, (kind, m)
+    assert "SUMMARY " in out
+
+
 # ------------------------------------------------------------------ kernel execution
 @pytest.fixture(scope="module")
 def executed():
@@ -182,6 +205,13 @@ def test_compare_methods_in_kernel(executed):
     assert "refused -- the sampling schedule diverges" in text
     assert "random_mixed_100: agree with the closed form to 1e-06: closed form, CVXPY (clarabel), ADMM, Chebyshev" \
         in text
+
+
+@pytest.mark.slow
+def test_noise_in_kernel(executed):
+    summary, _ = executed["noise.ipynb"]
+    _check_noise_results(summary)
+    assert summary["draws"] == 2
 
 
 def test_localizability_in_kernel(executed):
