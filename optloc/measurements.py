@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._utils.checks import as_float_array, as_seed_rng, check_finite
-from ._utils.fields import MAX_MAGNITUDE, is_number, known_fields, node_id, numbers
+from ._utils.fields import known_fields, node_id, number, numbers
 from .data_types import ArrayLike, Seed
 from .exceptions import InputError, MeasurementError
 from .network import SENSOR_KINDS, Network
@@ -468,8 +468,12 @@ def _read_record(network: Network, rec, where: str) -> tuple:
     sigma = rec.get("sigma")  # None: not given, the consumers' documented default
     if sigma is None:
         sigma = np.nan
-    elif not is_number(sigma) or not np.isfinite(sigma) or not 0 <= sigma <= MAX_MAGNITUDE:
-        raise MeasurementError(f"{where}.sigma: expected a finite number >= 0 (0: exact), got {sigma!r:.60}")
+    else:
+        try:
+            sigma = number(sigma, f"{where}.sigma", low=0.0)
+        except InputError:  # one message for every way of being wrong
+            raise MeasurementError(f"{where}.sigma: expected a finite number >= 0 (0: exact), "
+                                   f"got {sigma!r:.60}") from None
     return kind, at, to, value, sigma
 
 
