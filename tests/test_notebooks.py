@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
-NAMES = ("compare_methods.ipynb", "localizability.ipynb", "noise.ipynb")
+NAMES = ("compare_methods.ipynb", "localizability.ipynb", "noise.ipynb", "localizability_of_your_graph.ipynb")
 #: Replaces the ``parameters`` cell in the in-process run: 1200 rounds instead of 8000 on the 100-node
 #: network (ADMM and Chebyshev then stop at the budget; the direct methods and the ODE are unaffected).
 CHEAP = {"compare_methods.ipynb": "ROUND_BUDGET = 1200\nAGREE = 1e-6\nLEVEL = 1e-3",
@@ -167,6 +167,19 @@ def test_noise_in_process(monkeypatch, capsys):
     assert "SUMMARY " in out
 
 
+def _check_your_graph(summary: dict) -> None:
+    assert summary["unlocalizable"] == ["n1", "n2"] and summary["anchors_placed"]
+    assert summary["free_by_measurements"] == []  # the records determine what the constraints cannot
+    assert set(summary["working_fixes"]) == {"edge n1-n12 added", "edge n1-n3 added"}
+    assert summary["fixes"]["n2 made an anchor"] == ["n1"]  # an anchor at n2 fixes n2 only
+
+
+def test_localizability_of_your_graph_in_process(monkeypatch, capsys):
+    ns = _exec_cells("localizability_of_your_graph.ipynb", monkeypatch)
+    _check_your_graph(ns["SUMMARY"])
+    assert "SUMMARY " in capsys.readouterr().out
+
+
 # ------------------------------------------------------------------ kernel execution
 @pytest.fixture(scope="module")
 def executed():
@@ -212,6 +225,10 @@ def test_noise_in_kernel(executed):
     summary, _ = executed["noise.ipynb"]
     _check_noise_results(summary)
     assert summary["draws"] == 2
+
+
+def test_localizability_of_your_graph_in_kernel(executed):
+    _check_your_graph(executed["localizability_of_your_graph.ipynb"][0])
 
 
 def test_localizability_in_kernel(executed):
