@@ -103,6 +103,12 @@ def test_compare_methods_in_process(monkeypatch, capsys):
     for name in ("aperiodic (37), T = 0.1", "aperiodic (43), k_c = 17, T = 0.01"):
         info = res[name].info
         assert not info["lemma5"]["holds"] and info["rho_cycle"] < 1  # converges although Lemma 5 fails
+    # beside chen2022 Table I: 6 link uses per step for (37) and (43), 3 on average for (44)'s two patterns
+    t1 = ns["table1"]
+    for name, per_step in (("aperiodic (37), T = 0.1", 6), ("aperiodic (43), k_c = 17, T = 0.01", 6),
+                           ("partial (44), T = 0.1", 3)):
+        assert t1[name]["link_uses"] / t1[name]["steps"] == pytest.approx(per_step, rel=0.01), name
+        assert t1[name]["steps"] == steps[name]
     # the continuous law reaches 1e-3 of its initial error near t = 360 s (paper: "within 300 s")
     assert 300 < float(ns["to_level"](res["continuous (33), k = 1"]).split()[2]) < 420
     assert [how[:2] for how in res["sequential (Algorithm 4)"].info["order"]] == [(3, 1), (4, 1), (6, 1), (5, 2)]
