@@ -42,6 +42,7 @@ import scipy.sparse.csgraph as csgraph
 from .._utils.checks import matrix_norm1
 from ..data_types import ArrayLike
 from ..exceptions import SolverError
+from ..linalg.factor import metis_nested_dissection
 from ..linalg.nullspace import NullSpace, psd_null, qr_pins
 from ..linalg.tolerances import NODE_TOL, RANK_RTOL
 from ..measurements import Measurements
@@ -147,10 +148,10 @@ def _nested_dissection(g: sp.csr_matrix, weights: np.ndarray) -> np.ndarray:
     if g.shape[0] < 3:
         return np.arange(g.shape[0])
     try:
-        import pymetis
-    except ImportError:  # pragma: no cover - pymetis is a dependency
+        import pymetis  # noqa: F401 - a dependency; the fallback keeps the bound without it
+    except ImportError:  # pragma: no cover
         return np.asarray(csgraph.reverse_cuthill_mckee(g, symmetric_mode=True), np.int64)
-    return np.asarray(pymetis.nested_dissection(xadj=g.indptr, adjncy=g.indices, vweights=weights)[0], np.int64)
+    return metis_nested_dissection(g, weights)
 
 
 def _column_structure(low: sp.csc_matrix) -> tuple[list, np.ndarray]:

@@ -25,7 +25,7 @@ import scipy.sparse.linalg as spla
 from .._utils.checks import matrix_norm1
 from .tolerances import BACKWARD_TOL, ND_MIN
 
-__all__ = ["unanchored", "factor_spd", "splu_spd", "Factorization", "lambda_min"]
+__all__ = ["unanchored", "factor_spd", "splu_spd", "Factorization", "lambda_min", "metis_nested_dissection"]
 
 #: Ordering of the sparse factorization (see benchmarks/RESULTS.md): METIS
 #: nested dissection above :data:`ND_MIN` unknowns, SuperLU's minimum degree
@@ -89,10 +89,26 @@ def splu_spd(a: sp.spmatrix):
             g.setdiag(0)
             g.eliminate_zeros()
             g = (abs(g) + abs(g.T)).tocsr()
-            perm = np.asarray(pymetis.nested_dissection(xadj=g.indptr, adjncy=g.indices)[0])
+            perm = metis_nested_dissection(g)
             lu = spla.splu(a[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options=opts)
             return _Permuted(lu, perm)
     return spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=opts)
+
+
+def metis_nested_dissection(g: sp.csr_matrix, vweights: np.ndarray | None = None) -> np.ndarray:
+    """METIS nested-dissection order of the graph ``g`` (symmetric pattern, no diagonal), through pymetis.
+
+    Newer pymetis takes a ``CSRAdjacency`` (``xadj``/``adjncy`` are deprecated,
+    to go in 2027); older ones only the two arrays.
+    """
+    import pymetis
+
+    kw = {} if vweights is None else {"vweights": vweights}
+    if hasattr(pymetis, "CSRAdjacency"):
+        order = pymetis.nested_dissection(pymetis.CSRAdjacency(g.indptr, g.indices), **kw)[0]
+    else:  # pragma: no cover - pymetis before 2025
+        order = pymetis.nested_dissection(xadj=g.indptr, adjncy=g.indices, **kw)[0]
+    return np.asarray(order, np.int64)
 
 
 def unanchored(a: sp.spmatrix, fa: sp.spmatrix) -> np.ndarray:
