@@ -26,6 +26,7 @@ from .methods import ALIASES, COMMAND_LINE_METHODS, COMMAND_LINE_OPTIONS, METHOD
 from .solvers.result import NOT_CONVERGED
 
 if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--help``
+    from ._cli_progress import Progress
     from .io import Problem
     from .pipeline import Assembly
     from .solvers.result import Solution
@@ -132,10 +133,14 @@ def builder_options(args) -> dict:
     return {"displacement": {"mode": args.mode, **common}, "tetrahedral": dict(common), "gravity": dict(common)}
 
 
-def run_method(args, problem: Problem, *, assembly: Assembly | None = None) -> tuple[Solution, ConstraintSystem]:
+def run_method(args, problem: Problem, *, assembly: Assembly | None = None,
+               progress: Progress | None = None) -> tuple[Solution, ConstraintSystem]:
     """Build the system (unless ``assembly`` is the one already built) and run ``args.method``.
 
-    Returns the solution and the system.
+    Returns the solution and the system.  ``progress`` is told each stage,
+    and its bar follows the iterations of the methods that call back
+    (:class:`~optloc.distributed.base.IterativeMethod`; not the
+    partitioned engine, which has no such hook).
 
     Raises what the method raises (``NotLocalizableError``,
     ``ConvergenceError``, ``SolverError``, ``InputError``).  Neighbour-only
@@ -143,26 +148,42 @@ def run_method(args, problem: Problem, *, assembly: Assembly | None = None) -> t
     free nodes unlocated, ``info["not_localizable"]`` lists those the verdict
     also rejects (empty on a localizable network).
     """
+    from ._cli_progress import Progress
     from .pipeline import build_system
     from .solvers.closed_form import solve_closed_form
 
+    progress = Progress("solve", enabled=False) if progress is None else progress
     method = get_method(args.method)
+    if assembly is None:
+        progress.stage("build")
     asm = build_system(problem, **builder_options(args)) if assembly is None else assembly
     anchored = asm.anchored
     verdict = None
     if method.neighbour_only:  # the verdict: raises NotLocalizableError naming the nodes
+        progress.stage("verdict")
         verdict = solve_closed_form(anchored, partial=bool(args.partial and method.partial))
     options = {lib: getattr(args, dest) for dest, lib in CLI_OPTIONS.items() if getattr(args, dest) is not None}
     initial = None if problem.initial is None else np.where(np.isfinite(problem.initial), problem.initial, 0.0)
+    progress.stage(method.name if args.engine is None else f"{method.name} on the partitioned engine")
     if args.engine is not None:
         return _partitioned(args, anchored, initial, options), asm.system
     if "initial" in method.accepts:
         options.update(initial=initial, edges=problem.network.edges)
+    callback = progress.iterations(options.get("tolerance", _default_tolerance())) if method.iterative else None
+    if callback is not None:
+        options["callback"] = callback
     sol = method.run(anchored, **options)
     if verdict is not None and sol.unlocalizable:
         # nodes the verdict locates but the method did not: its limitation (exit 3), not the network's
         sol.info["not_localizable"] = list(verdict.unlocalizable)
     return sol, asm.system
+
+
+def _default_tolerance() -> float:
+    """The iterative methods' default ``tolerance`` (where the progress bar ends)."""
+    from .distributed.base import DEFAULT_TOLERANCE
+
+    return DEFAULT_TOLERANCE
 
 
 def _partitioned(args, anchored: AnchoredSystem, initial: np.ndarray | None, options: dict) -> Solution:

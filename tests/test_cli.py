@@ -118,8 +118,15 @@ def test_table_output(capsys):
     code, out, err = run(capsys, "solve", PROBLEMS / "fang2020_fig4.json", "--method", "cvxpy")
     lines = out.splitlines()
     assert code == 0 and err == ""
-    assert lines[0].startswith("fang2020 Fig. 4: 7 nodes (4 anchors), 3 constraints, cvxpy:clarabel in ")
-    assert [ln.split()[0] for ln in lines[2:5]] == ["f1", "f2", "f3"] and lines[-1].startswith("RMSE ")
+    # the summary first: located, RMSE (the truth is in the file), method and time, then the sizes
+    assert lines[0].startswith("fang2020 Fig. 4: located 3 of 3 free nodes, RMSE ") and "cvxpy:clarabel in " in lines[0]
+    assert lines[0].endswith(" s; 7 nodes (4 anchors), 3 constraints")
+    assert lines[1].split() == ["node", "x", "y", "z", "error"]
+    assert [ln.split()[0] for ln in lines[2:]] == ["f1", "f2", "f3"]
+    for ln in lines[2:]:  # fixed point: no exponent, no signed zero (f1's z is 0 up to rounding)
+        numbers = ln.split()[1:]
+        assert all("e" not in v and v != "-0" and not v.startswith("-0.0") for v in numbers), ln
+        assert len({len(v.split(".")[1]) for v in numbers}) == 1, ln  # one number of decimals per table
 
 
 # ------------------------------------------------------------------ did not converge: exit 3
@@ -198,7 +205,7 @@ def test_partial_locates_the_others(capsys, fig4_isolated, fig5_coplanar):
     assert "x" not in doc["estimates"] and doc["rank"] == doc["expected_rank"] - 3
     code, out, _ = run(capsys, "solve", fig5_coplanar, "--partial")
     assert code == 1 and out.splitlines()[-1].startswith("not localizable by these constraints: 4, 6, 7")
-    assert [ln.split()[0] for ln in out.splitlines()[2:-2]] == ["5"]  # the one in the anchors' plane
+    assert [ln.split()[0] for ln in out.splitlines()[2:-1]] == ["5"]  # the one in the anchors' plane
     code, doc, _ = run_json(capsys, "solve", PROBLEMS / "fang2020_fig4.json", "--partial")
     assert code == 0 and doc["unlocalizable_nodes"] == [] and len(doc["estimates"]) == 3
 
