@@ -112,6 +112,8 @@ METHODS: dict[str, Method] = {
                iterative=True, neighbour_only=True, options=("rho",)),
         Method("chebyshev", f"{_DIST}.accelerated:solve_chebyshev",
                "Chebyshev semi-iteration on the gradient law", iterative=True, neighbour_only=True),
+        Method("cg", f"{_DIST}.cg:solve_cg", "conjugate gradients, block-Jacobi preconditioned (two reductions a step)",
+               iterative=True, neighbour_only=True, options=("preconditioner",)),
         Method("gradient", f"{_DIST}.laws:gradient_descent", "sampled gradient law (best fixed step)",
                iterative=True, neighbour_only=True, options=("step", "gain")),
         Method("flow", f"{_DIST}.laws:gradient_flow", "continuous gradient law, integrated (fang2020 (44))",

@@ -6,7 +6,8 @@ shared base (:mod:`optloc.distributed.base`) counts messages and rounds and
 owns the stopping rules; see its docstring for the interface.
 
 Methods: consensus ADMM (:func:`solve_admm`), Chebyshev semi-iteration
-(:func:`solve_chebyshev`), the gradient laws of fang2020 / chen2022
+(:func:`solve_chebyshev`), block-Jacobi preconditioned conjugate gradients
+(:func:`solve_cg`, two counted reductions a step), the gradient laws of fang2020 / chen2022
 (:func:`gradient_flow`, :func:`gradient_descent`, :func:`aperiodic_sampling`,
 :func:`partial_communication`), wu's primal-dual iteration
 (:func:`primal_dual`), sequential localization (:func:`sequential_localization`,
@@ -28,6 +29,7 @@ from .accelerated import Chebyshev, SpectralEstimate, neighbour_spectral_bounds,
 from .admm import ADMM, solve_admm
 from .base import Cost, IterativeMethod, NeighbourStructure
 from .blocks import ConstraintBlock
+from .cg import ConjugateGradient, solve_cg
 from .engine import partition_nodes, solve_partitioned
 from .laws import aperiodic_sampling, gradient_descent, gradient_flow, partial_communication
 from .primal_dual import primal_dual
@@ -39,6 +41,8 @@ __all__ = [
     "solve_admm",
     "Chebyshev",
     "solve_chebyshev",
+    "solve_cg",
+    "ConjugateGradient",
     "SpectralEstimate",
     "neighbour_spectral_bounds",
     "SpectralBounds",
