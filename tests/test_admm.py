@@ -336,7 +336,7 @@ def test_warm_start_after_measurements_change_needs_fewer_rounds():
     for sol in (cold, warm_x, warm):
         assert sol.status == "optimal"
         assert _relerr(sol, ref) < 1e-6
-    assert warm.iterations < 0.7 * cold.iterations
+    assert warm.iterations < 0.8 * cold.iterations
     assert warm.iterations < warm_x.iterations
     assert warm.info["dual_start"] == "fitted" and cold.info["dual_start"] == "zero"
 

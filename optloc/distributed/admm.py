@@ -84,8 +84,9 @@ __all__ = ["ADMM", "solve_admm", "default_rho", "RHO_SCALE", "SCALED_RHO", "PENA
 #: the weights; the factor 0.3 was best or near best on the bundled problems
 #: (iterations to tolerance 1e-9 at 0.1, 0.3, 1, 3, 10 times the scale).
 RHO_SCALE = 0.3
-#: Default factor of ``penalty="scaled"``: ``rho_c = SCALED_RHO * n_c`` (benchmarks/ADMM.md).
-SCALED_RHO = 1.0
+#: Default factor of ``penalty="scaled"``: ``rho_c = SCALED_RHO * n_c``; best of 0.003-0.05 on the 10^3
+#: relative-position network (benchmarks/ADMM.md), near the uniform default 0.3 |w|^2 / k for k about 15-30.
+SCALED_RHO = 0.01
 #: The penalty choices of :func:`solve_admm`.
 PENALTIES = ("uniform", "scaled")
 
