@@ -240,6 +240,7 @@ def run_generate(args) -> int:
     sensors = parse_sensors(args.sensors)
     check_writable(args.output, "-o")
     seed = _fresh_seed() if args.seed is None else args.seed
+    args.progress.stage("network")
     options = {"n_anchors": args.anchors, "degree": 10.0 if args.degree is None else args.degree,
                "min_degree": args.min_degree, "sensors": sensors, "seed": seed, "size": args.box,
                "localizable": args.localizable, "radius": args.radius, "gravity": args.gravity}
@@ -253,7 +254,9 @@ def run_generate(args) -> int:
     call = ", ".join([str(args.nodes)] + [f"{k}={v!r}" for k, v in options.items()])
     problem = Problem(net, seed=seed, name=f"random network ({args.nodes} free nodes, seed {seed})",
                       description=f"optloc generate: random_network({call})")
-    write_json(args.output, problem_to_dict(problem, include_measurements=False), "-o")
+    document = problem_to_dict(problem, include_measurements=False)
+    args.progress.close()  # before the file and the summary reach the terminal
+    write_json(args.output, document, "-o")
     _print_summary(args, *_network_summary(args.output, net, seed))
     return 0
 
@@ -311,14 +314,17 @@ def run_simulate(args) -> int:
 
     noise = _check_simulate(args)
     source = source_name(args.file)
+    args.progress.stage("read")
     problem = read_problem(args.file)
     _require_truth(problem, source)
     seed = _fresh_seed() if args.seed is None else args.seed
+    args.progress.stage("simulate")
     meas = simulate(problem.network, noise, seed=seed)
     _warn_about(problem, meas, noise, source)
     out = Problem(problem.network, meas, problem.constraints, noise, seed, problem.initial, problem.name,
                   problem.description)
     document = problem_to_dict(out, hide_truth=args.hide_truth)
+    args.progress.close()
     if args.truth_out is not None:
         write_json(args.truth_out, truth_to_dict(problem.network), "--truth-out")
     write_json(args.output, document, "-o")

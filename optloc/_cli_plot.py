@@ -208,10 +208,13 @@ def run_plot(args) -> int:
     if args.file == STDIO and args.solution == STDIO:
         raise InputError("--solution: standard input already carries the problem (FILE is -)")
     require_matplotlib(args.output, "-o")
+    args.progress.stage("read")
     problem = read_problem(args.file)
     estimates, unloc = (None, []) if args.solution is None else read_solution(args.solution, problem)
     truth = truth_positions(problem, read_truth(args.truth, problem))
+    args.progress.stage("draw")
     _render(problem, args.output, "-o", estimates=estimates, truth=truth, unlocalizable=unloc, title=args.title)
+    args.progress.close()
     if args.output != STDIO and (args.json or not args.quiet):
         print(json.dumps(_summary(args, problem, estimates, unloc)) if args.json else _line(args, problem,
                                                                                              estimates, unloc))

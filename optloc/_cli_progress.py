@@ -27,7 +27,7 @@ from typing import Any, TextIO
 __all__ = ["Progress", "bar_enabled", "print_above"]
 
 _STAGE_FORMAT = "{desc} [{elapsed}]"
-_ITERATION_FORMAT = "{desc} {percentage:3.0f}%|{bar}| {postfix} [{elapsed}]"
+_ITERATION_FORMAT = "{desc} {percentage:3.0f}%|{bar}| [{elapsed}{postfix}]"  # tqdm puts ", " before a postfix
 #: Seconds between redraws (the iterations call back far more often: most calls return at once).
 _INTERVAL = 0.2
 
