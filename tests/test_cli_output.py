@@ -185,3 +185,20 @@ def test_an_error_under_the_bar_is_still_one_line(capsys, tty, tmp_path):
     lines = [ln for ln in re.split(r"[\r\n]", shown) if "optloc: " in ln]
     assert code == 2 and out == "" and lines == [f"optloc: error: {bad}: not valid JSON (line 1, column 2: "
                                                  f"Expecting property name enclosed in double quotes)"]
+
+
+def test_every_iterative_method_of_the_command_line_calls_the_bar_back():
+    """``run_method`` hands the bar's callback to every ``iterative`` method: each must take it."""
+    from optloc._cli_methods import CLI_METHODS
+    from optloc.io import load_problem
+    from optloc.methods import METHODS
+    from optloc.pipeline import build_system
+
+    anchored = build_system(load_problem(FIG4)).anchored
+    for name in CLI_METHODS:
+        if not METHODS[name].iterative:
+            continue
+        calls = []
+        extra = {"intervals": [0.2, 0.1]} if "intervals" in METHODS[name].required else {}
+        METHODS[name].run(anchored, tolerance=1e-4, callback=lambda it, x, m, seen=calls: seen.append(m), **extra)
+        assert calls, name
