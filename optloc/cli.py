@@ -94,6 +94,7 @@ CHECK_EXAMPLES = """\
 examples:
   optloc check problems/fang2020_fig4.json
   optloc check net.json --json --plot unlocalizable.png
+  optloc check graph.edgelist --generic --anchors a1,a2,a3,a4 --sensors relative_position
 """
 
 
@@ -218,12 +219,29 @@ def _add_check(sub, parents: list) -> None:
                    help="null-space norm above which a node is unlocalizable (default 1e-6)")
     c.add_argument("--plot", metavar="OUT.png",
                    help="also draw the network with the unlocalizable nodes marked (needs matplotlib)")
+    c.add_argument("--generic", action="store_true",
+                   help="judge the graph alone (no positions needed): the exact rank test at random placements; "
+                        "FILE may also be GraphML (node attributes sensor, anchor, knows_z) or an edge list "
+                        "(.edgelist, .edges, .txt)")
+    c.add_argument("--anchors", metavar="ID,ID,...", help="--generic on an edge list or GraphML: the anchors")
+    c.add_argument("--sensors", metavar="KIND",
+                   help="--generic on an edge list or GraphML: the sensor kind of nodes without one")
+    c.add_argument("--realizations", type=int, default=5,
+                   help="--generic: random placements to test (default 5)")
 
 
 def _check(args) -> int:
     from .linalg.tolerances import NODE_TOL, RANK_RTOL
     from .pipeline import build_system, check_problem
 
+    if args.generic:
+        if args.plot:
+            raise InputError("--plot: not with --generic (a bare graph has no positions to draw)")
+        from ._cli_generic import run_generic
+
+        return run_generic(args)
+    if args.anchors is not None or args.sensors is not None:
+        raise InputError("--anchors and --sensors: only with --generic")
     require_matplotlib(args.plot, "--plot")
     problem = _read(args)
     args.progress.stage("build")
