@@ -26,7 +26,7 @@ from .exceptions import InputError, ProblemFileError
 if TYPE_CHECKING:  # the library is imported when a command runs, not for ``--help``
     from .io import Problem
 
-__all__ = ["STDIO", "STDIN_NAME", "source_name", "read_bytes", "parse_json", "read_json", "read_problem",
+__all__ = ["STDIO", "STDIN_NAME", "source_name", "read_bytes", "read_json", "read_problem",
            "check_writable", "write_text", "write_bytes", "write_json"]
 
 #: The file name of the standard streams (``-`` in, ``-o -`` out).
@@ -73,34 +73,10 @@ def read_bytes(path: str) -> bytes:
     return raw
 
 
-def parse_json(raw: bytes, where: str) -> Any:
-    """Decode and parse JSON with the messages of :func:`optloc.io.load_problem` (``where`` names the source).
-
-    Examples
-    --------
-    >>> parse_json(b'{"a": [1, 2]}', "x.json")
-    {'a': [1, 2]}
-    >>> parse_json(b'{"a": ', "<stdin>")
-    Traceback (most recent call last):
-    ...
-    optloc.exceptions.ProblemFileError: <stdin>: not valid JSON (line 1, column 7: Expecting value)
-    """
-    # kept word for word with optloc.io.load_problem (tests/test_cli_io.py compares the two)
-    try:
-        text = raw.decode("utf-8-sig")  # a byte-order mark, which some Windows editors write, is dropped
-    except UnicodeDecodeError as exc:  # JSON files are UTF-8 (RFC 8259)
-        raise ProblemFileError(f"{where}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
-                               f"save the file as UTF-8") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ProblemFileError(f"{where}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    except RecursionError:
-        raise ProblemFileError(f"{where}: JSON nested too deeply to read") from None
-
-
 def read_json(path: str) -> Any:
     """The parsed JSON document of ``path`` (``-``: standard input)."""
+    from .io import parse_json
+
     where = STDIN_NAME if path == STDIO else str(Path(path))
     return parse_json(read_bytes(path), where)
 

@@ -22,7 +22,8 @@ from .measurements import NOISE_KINDS, Measurements
 from .network import SENSOR_KINDS, Network
 
 __all__ = ["Problem", "load_problem", "save_problem", "problem_from_dict", "problem_to_dict",
-           "truth_to_dict", "truth_from_dict", "to_networkx", "from_networkx", "FORMAT", "VERSION", "TRUTH_FORMAT"]
+           "truth_to_dict", "truth_from_dict", "parse_json", "to_networkx", "from_networkx", "FORMAT", "VERSION",
+           "TRUTH_FORMAT"]
 
 FORMAT = "optloc-problem"
 VERSION = 1
@@ -248,6 +249,33 @@ def problem_from_dict(data: Mapping, *, source: str = "problem") -> Problem:
     return Problem(net, meas, cons, noise, seed, initial, name, description)
 
 
+def parse_json(raw: bytes, where: str) -> object:
+    """Decode (UTF-8, an optional byte-order mark) and parse JSON; ``where`` names the source in messages.
+
+    Shared by :func:`load_problem` and the command line's standard input, so both fail alike.
+
+    Examples
+    --------
+    >>> parse_json(b'{"a": [1, 2]}', "x.json")
+    {'a': [1, 2]}
+    >>> parse_json(b'{"a": ', "<stdin>")
+    Traceback (most recent call last):
+    ...
+    optloc.exceptions.ProblemFileError: <stdin>: not valid JSON (line 1, column 7: Expecting value)
+    """
+    try:
+        text = raw.decode("utf-8-sig")  # a byte-order mark, which some Windows editors write, is dropped
+    except UnicodeDecodeError as exc:  # JSON files are UTF-8 (RFC 8259)
+        raise ProblemFileError(f"{where}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
+                               f"save the file as UTF-8") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ProblemFileError(f"{where}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except RecursionError:
+        raise ProblemFileError(f"{where}: JSON nested too deeply to read") from None
+
+
 def load_problem(path: str | Path) -> Problem:
     """Read a problem file.
 
@@ -263,17 +291,7 @@ def load_problem(path: str | Path) -> Problem:
         raw = path.read_bytes()
     except OSError as exc:
         raise ProblemFileError(f"{path}: cannot read file ({exc.strerror})") from None
-    try:
-        text = raw.decode("utf-8-sig")  # a byte-order mark, which some Windows editors write, is dropped
-    except UnicodeDecodeError as exc:  # JSON files are UTF-8 (RFC 8259)
-        raise ProblemFileError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
-                               f"save the file as UTF-8") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ProblemFileError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    except RecursionError:
-        raise ProblemFileError(f"{path}: JSON nested too deeply to read") from None
+    data = parse_json(raw, str(path))
     return problem_from_dict(data, source=str(path.name))
 
 
