@@ -98,6 +98,10 @@ examples:
 """
 
 
+#: The refinement's default step tolerance (the progress bar fills towards it).
+REFINE_TOLERANCE = 1e-8
+
+
 class _UsageError(Exception):
     """argparse rejected the command line (reported in one line, exit 2)."""
 
@@ -338,7 +342,7 @@ def _solve_refined(args, problem) -> int:
             args.progress.stage("refinement start")
             first, first_name = refinement_start(asm.measurements, start.positions)
             args.progress.stage("refine")
-            sol = refine(asm.measurements, first)
+            sol = refine(asm.measurements, first, callback=args.progress.iterations(REFINE_TOLERANCE))
     except (SolverError, DegenerateNeighbourhoodError) as exc:  # the start, not the file: a limit of the method
         return _fail(args, "refine", 3, f"refinement failed from the linear start ({exc}); --no-refine gives the "
                      f"linear estimate", status="failed")

@@ -271,3 +271,14 @@ def test_bad_options_and_budget():
     assert sol.status == "max_iterations" and sol.iterations == 1
     for key in ("chi2", "outliers", "std", "covariance", "normalized_residuals", "cost", "timings"):
         assert key in sol.info
+
+
+def test_callback_sees_every_accepted_step_of_the_joint_fit():
+    net = random_network(30, sensors="mixed", seed=6)
+    meas = simulate(net, NOISE, seed=7)
+    seen = []
+    sol = refine(meas, _perturbed(net, 0.5, 8), callback=lambda it, p, step: seen.append((it, p.shape, step)))
+    assert sol.status == "optimal" and seen
+    assert [s[1] for s in seen] == [(net.n, 3)] * len(seen)
+    assert len(seen) <= sol.iterations and seen[-1][2] < 1e-4 < seen[0][2]  # from large steps to the converged one
+    assert all(a[0] < b[0] for a, b in zip(seen, seen[1:]))  # increasing iteration numbers

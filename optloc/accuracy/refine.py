@@ -105,7 +105,7 @@ estimate (:func:`~optloc.accuracy.crb.crb`; keys in :func:`refine`).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 
 import numpy as np
@@ -411,7 +411,7 @@ class _StepSolver:
 
 
 def _lm(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame_nodes: np.ndarray, length: float,
-        max_iterations: int, tolerance: float) -> tuple[np.ndarray, np.ndarray, dict]:
+        max_iterations: int, tolerance: float, callback: Callable | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Levenberg-Marquardt with IRLS weights (module docstring)."""
     p, q = p.copy(), q.copy()
     z = fit.z(_model(fit.meas, p, q))
@@ -465,6 +465,8 @@ def _lm(fit: _Fit, p: np.ndarray, q: np.ndarray, pos_nodes: np.ndarray, frame_no
                 drop = cost - cost_new
                 prev = (p, q, z, cost)
                 p, q, z, cost = p_new, q_new, z_new, cost_new
+                if callback is not None:
+                    callback(it, p, last_step)
                 if last_step <= tolerance:
                     converged, reason = True, f"step below tolerance ({last_step:.2e})"
                 elif drop <= tolerance**2 * max(cost, 1e-300):
@@ -961,7 +963,7 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
            sigma: Mapping[str, float] | None = None, loss: str = "huber", f_scale: float | None = None,
            engine: str = "lm", max_iterations: int = 300, tolerance: float = 1e-8,
            locate_undetermined: bool = True, outlier_alpha: float = OUTLIER_ALPHA, compute_std: bool = True,
-           seed: Seed = 0) -> Solution:
+           seed: Seed = 0, callback: Callable[[int, np.ndarray, float], None] | None = None) -> Solution:
     """Maximum-likelihood refinement of positions on the raw measurements (module docstring).
 
     Parameters
@@ -994,6 +996,10 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
         Per-node standard deviations from the Cramér-Rao bound at the estimate.
     seed : None, int or numpy.random.Generator
         Placement of the unlocated nodes for their verdict.
+    callback : callable, optional
+        ``callback(iteration, positions, step)`` after each accepted step of
+        the joint fit (``step``: the largest move relative to the median edge
+        length, which ``tolerance`` bounds); e.g. a progress bar.
 
     Returns
     -------
@@ -1107,7 +1113,8 @@ def refine(measurements: Measurements, initial_positions: ArrayLike, *, frames: 
     t1 = time.perf_counter()
     fit = _Fit(sub, pfull, q, sigma_fill, loss, f_scale)
     if engine == "lm":
-        pfull, q, run = _lm(fit, pfull, q, pos_nodes, frame_nodes, length, int(max_iterations), tolerance)
+        pfull, q, run = _lm(fit, pfull, q, pos_nodes, frame_nodes, length, int(max_iterations), tolerance,
+                            callback)
     else:
         pfull, q, run = _scipy(fit, pfull, q, pos_nodes, frame_nodes, length, int(max_iterations), tolerance,
                                f_scale)
