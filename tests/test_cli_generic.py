@@ -2,51 +2,35 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 
 import networkx as nx
 import pytest
+from cli_helpers import assert_bad_input, run
 from known_answers import PROBLEMS
 
-from optloc.cli import main
 
-
-def run(*argv) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(list(argv))
-    return rc, out.getvalue(), err.getvalue()
-
-
-def _one_error(rc, out, err, match):
-    assert rc == 2 and out == ""
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("optloc: error: ") and match in lines[0], err
-
-
-def test_a_problem_file_with_null_free_positions(tmp_path):
+def test_a_problem_file_with_null_free_positions(tmp_path, capsys):
     doc = json.loads((PROBLEMS / "fang2020_fig5.json").read_text())
     for nd in doc["nodes"]:
         if not nd.get("anchor"):
             nd["position"] = None
     (tmp_path / "bare.json").write_text(json.dumps(doc))
-    rc, out, _ = run("check", str(tmp_path / "bare.json"), "--generic", "--json")
+    rc, out, _ = run(capsys, "check", str(tmp_path / "bare.json"), "--generic", "--json")
     rep = json.loads(out)
     assert rc == 0 and rep["localizable"] and rep["unlocalizable_nodes"] == [] and not rep["anchors_placed"]
     # without an edge the Fig. 5 graph loses node 17 (tests/test_notebooks.py, localizability notebook)
     doc["edges"] = [e for e in doc["edges"] if sorted(map(str, e)) != ["17", "8"]]
     (tmp_path / "cut.json").write_text(json.dumps(doc))
-    rc, out, _ = run("check", str(tmp_path / "cut.json"), "--generic")
+    rc, out, _ = run(capsys, "check", str(tmp_path / "cut.json"), "--generic")
     assert rc == 1 and "unlocalizable: [17]" in out
 
 
-def test_an_edge_list_and_graphml_with_anchors_placed_at_random(tmp_path):
+def test_an_edge_list_and_graphml_with_anchors_placed_at_random(tmp_path, capsys):
     g = nx.complete_graph(7)
     g = nx.relabel_nodes(g, {i: f"n{i}" for i in g})
     nx.write_edgelist(g, tmp_path / "g.edgelist", data=False)
-    rc, out, _ = run("check", str(tmp_path / "g.edgelist"), "--generic", "--anchors", "n0,n1,n2,n3",
+    rc, out, _ = run(capsys, "check", str(tmp_path / "g.edgelist"), "--generic", "--anchors", "n0,n1,n2,n3",
                      "--sensors", "relative_position", "--json")
     rep = json.loads(out)
     assert rc == 0 and rep["localizable"] and rep["anchors_placed"]
@@ -56,7 +40,7 @@ def test_an_edge_list_and_graphml_with_anchors_placed_at_random(tmp_path):
         leaf.nodes[v]["sensor"] = {"n6": "bearing", "n7": "distance"}.get(v, "relative_position")
         leaf.nodes[v]["anchor"] = v in ("n0", "n1", "n2", "n3")
     nx.write_graphml(leaf, tmp_path / "leaf.graphml")
-    rc, out, _ = run("check", str(tmp_path / "leaf.graphml"), "--generic", "--json")
+    rc, out, _ = run(capsys, "check", str(tmp_path / "leaf.graphml"), "--generic", "--json")
     assert rc == 1 and json.loads(out)["unlocalizable_nodes"] == ["n7"]
 
 
@@ -66,15 +50,15 @@ def test_an_edge_list_and_graphml_with_anchors_placed_at_random(tmp_path):
     (["--anchors", "n0", "--sensors", "sonar"], "n0 n1\n", "--sensors"),
     (["--anchors", "n0", "--realizations", "0"], "n0 n1\n", "--realizations"),
 ])
-def test_bad_graph_input_is_one_clean_line(tmp_path, extra, content, match):
+def test_bad_graph_input_is_one_clean_line(tmp_path, capsys, extra, content, match):
     (tmp_path / "g.edgelist").write_text(content)
-    _one_error(*run("check", str(tmp_path / "g.edgelist"), "--generic", *extra), match)
+    assert_bad_input(*run(capsys, "check", str(tmp_path / "g.edgelist"), "--generic", *extra), match)
 
 
-def test_graph_options_without_generic_and_plot_with_it(tmp_path):
+def test_graph_options_without_generic_and_plot_with_it(tmp_path, capsys):
     fig4 = str(PROBLEMS / "fang2020_fig4.json")
-    _one_error(*run("check", fig4, "--anchors", "a1"), "only with --generic")
-    _one_error(*run("check", fig4, "--generic", "--sensors", "distance"), "apply to graph files")
-    _one_error(*run("check", fig4, "--generic", "--plot", str(tmp_path / "x.png")), "not with --generic")
+    assert_bad_input(*run(capsys, "check", fig4, "--anchors", "a1"), "only with --generic")
+    assert_bad_input(*run(capsys, "check", fig4, "--generic", "--sensors", "distance"), "apply to graph files")
+    assert_bad_input(*run(capsys, "check", fig4, "--generic", "--plot", str(tmp_path / "x.png")), "not with --generic")
     (tmp_path / "bad.graphml").write_text("<graphml><node")
-    _one_error(*run("check", str(tmp_path / "bad.graphml"), "--generic"), "not a readable GraphML")
+    assert_bad_input(*run(capsys, "check", str(tmp_path / "bad.graphml"), "--generic"), "not a readable GraphML")

@@ -7,30 +7,15 @@ import json
 import sys
 
 import pytest
+from cli_helpers import assert_bad_input, run
 from known_answers import PROBLEMS
 
-from optloc.cli import main
-
 FIG4 = PROBLEMS / "fang2020_fig4.json"
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def feed(monkeypatch, data: bytes) -> None:
     """Standard input holding ``data`` (as a shell pipe gives it: bytes under a text layer)."""
     monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(data), encoding="utf-8"))
-
-
-def assert_bad_input(code, out, err, *fragments):
-    lines = err.strip().splitlines()
-    assert code == 2 and out == "", (code, out, err)
-    assert len(lines) == 1 and lines[0].startswith("optloc: error: ") and "Traceback" not in err, err
-    for f in fragments:
-        assert f in lines[0], lines[0]
 
 
 @pytest.mark.parametrize("command", ["solve", "check"])

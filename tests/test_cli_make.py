@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from cli_helpers import assert_bad_input, run
 from known_answers import PROBLEMS
 
 import optloc.generators
@@ -15,21 +16,6 @@ from optloc.cli import main
 from optloc.generators import random_network
 from optloc.io import load_problem, truth_from_dict
 from optloc.measurements import NOISE_KINDS
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_bad_input(code, out, err, *fragments):
-    """Exit 2, nothing on stdout, exactly one ``optloc: error:`` line on stderr and no traceback."""
-    lines = err.strip().splitlines()
-    assert code == 2 and out == "", (code, out, err)
-    assert len(lines) == 1 and lines[0].startswith("optloc: error: ") and "Traceback" not in err, err
-    for f in fragments:
-        assert f in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import re
 import sys
 
 import pytest
+from cli_helpers import run
 from known_answers import PROBLEMS
 
 import optloc
@@ -20,12 +21,6 @@ from optloc.cli import main
 FIG4 = PROBLEMS / "fang2020_fig4.json"
 FIG2 = PROBLEMS / "chen2022_fig2.json"
 COMMANDS = ("solve", "check", "generate", "simulate", "plot")
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def _numbers(line: str) -> list[str]:

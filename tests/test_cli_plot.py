@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from cli_helpers import assert_bad_input, run
 from known_answers import PROBLEMS
 
 import optloc.plotting
@@ -17,20 +18,6 @@ pytest.importorskip("matplotlib")
 
 FIG4 = PROBLEMS / "fang2020_fig4.json"
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_bad_input(code, out, err, *fragments):
-    lines = err.strip().splitlines()
-    assert code == 2 and out == "", (code, out, err)
-    assert len(lines) == 1 and lines[0].startswith("optloc: error: ") and "Traceback" not in err, err
-    for f in fragments:
-        assert f in lines[0], lines[0]
 
 
 def assert_picture(path, suffix=PNG):
