@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike
 
 from .._utils.checks import as_float_array, check_finite, positive
 from ..exceptions import DivergenceWarning, IllConditionedWarning, InputError
+from ..linalg.products import matmul_columns
 from ..system import AnchoredSystem
 from .spectral import SpectralBounds
 
@@ -76,13 +77,13 @@ class LocalGradient:
 
     def residuals(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Residuals ``R p`` of the scalar ``(m_s, 3)`` and block ``(m_b,)`` rows at ``x``."""
-        rs = self.cf @ x + self.c_anchor
+        rs = matmul_columns(self.cf, x) + self.c_anchor
         rb = self.gf @ x.reshape(-1) + self.g_anchor if self.has_blocks else np.zeros(0)
         return rs, rb
 
     def adjoint(self, rs: np.ndarray, rb: np.ndarray) -> np.ndarray:
         """``R_f^T r``: each free node sums ``W_ci^T r_c`` over its constraints."""
-        out = self.cf_t @ rs
+        out = matmul_columns(self.cf_t, rs)
         if self.has_blocks:
             out = out + (self.gf_t @ rb).reshape(-1, 3)
         return out

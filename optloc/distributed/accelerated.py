@@ -43,6 +43,7 @@ from numpy.typing import ArrayLike
 
 from .._utils.checks import as_seed_rng
 from ..exceptions import InputError
+from ..linalg.products import matmul_columns
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
@@ -69,7 +70,7 @@ def _operator(anchored: AnchoredSystem) -> tuple[Callable[[np.ndarray], np.ndarr
     if anchored.system.is_scalar:
         k = part.K_ff.tocsr()
         gersh = float(abs(k).sum(axis=1).max()) if k.shape[0] else 0.0
-        return (lambda x: k @ x), gersh
+        return (lambda x: matmul_columns(k, x)), gersh
     m = part.M_ff.tocsr()
     gersh = float(abs(m).sum(axis=1).max()) if m.shape[0] else 0.0
     return (lambda x: (m @ x.reshape(-1)).reshape(-1, 3)), gersh

@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike
 
 from .._utils.checks import choice
 from ..exceptions import InputError
+from ..linalg.products import matmul_columns
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
@@ -88,7 +89,7 @@ class ConjugateGradient(IterativeMethod):
         part = self.part
         if anchored.system.is_scalar:
             k = part.K_ff.tocsr()
-            self.op = lambda x: k @ x
+            self.op = lambda x: matmul_columns(k, x)
             self.c = -(part.K_fa @ self.pa)
         else:
             m = part.M_ff.tocsr()
