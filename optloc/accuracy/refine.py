@@ -316,7 +316,7 @@ def _block_inverse(a: sp.csr_matrix, lam: float, floor: float) -> sp.csr_matrix:
     np.add.at(blocks, (coo.row // 3, coo.row % 3, coo.col % 3), coo.data)
     d = np.maximum(np.einsum("nii->ni", blocks), floor)
     blocks[:, np.arange(3), np.arange(3)] += lam * d
-    inv = np.linalg.inv(blocks)
+    inv = np.linalg.inv(blocks)  # a batch of 3 x 3 frame blocks, one per frame
     ii = 3 * np.arange(nw)[:, None, None] + np.arange(3)[None, :, None]
     jj = 3 * np.arange(nw)[:, None, None] + np.arange(3)[None, None, :]
     return sp.csr_matrix((inv.ravel(), (np.broadcast_to(ii, inv.shape).ravel(),

@@ -182,6 +182,7 @@ class ADMM(IterativeMethod):
         invs, off = [], 0
         for a in self.aat_b:
             m, r = a.shape[0], a.shape[1]
+            # m blocks of r x r (r <= 6 rows per block constraint)
             invs.append(np.linalg.inv(a + 0.5 * self.rho_b[off:off + m, None, None] * np.eye(r)))
             off += m
         self.Sinv_b = block_diagonal(invs)

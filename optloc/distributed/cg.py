@@ -68,7 +68,7 @@ def block_jacobi(anchored: AnchoredSystem) -> np.ndarray:
     blocks = np.zeros((n, 3, 3))
     np.add.at(blocks, (coo.row[same] // 3, coo.row[same] % 3, coo.col[same] % 3), coo.data[same])
     try:
-        return np.linalg.inv(blocks)
+        return np.linalg.inv(blocks)  # a batch of 3 x 3 blocks, one per free node
     except np.linalg.LinAlgError:
         raise InputError("block_jacobi: a free node's diagonal block of M_ff is singular") from None
 
