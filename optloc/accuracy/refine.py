@@ -323,6 +323,12 @@ def _block_inverse(a: sp.csr_matrix, lam: float, floor: float) -> sp.csr_matrix:
                                         np.broadcast_to(jj, inv.shape).ravel())), shape=a.shape)
 
 
+def _schur(app: sp.csr_matrix, apw, binv) -> sp.csr_matrix:
+    """``S = A_pp - A_pw B^{-1} A_pw^T`` (``A_pp`` without frames), symmetrized against round-off."""
+    m = app if apw is None else app - apw @ binv @ apw.T
+    return 0.5 * (m + m.T)
+
+
 class _StepSolver:
     """Damped Gauss-Newton steps ``(A + lam D) dx = g``, frame blocks eliminated first (module docstring).
 
@@ -373,8 +379,7 @@ class _StepSolver:
 
     def _positions(self, app: sp.csr_matrix, apw, binv, b: np.ndarray) -> np.ndarray:
         if not self.iterative:
-            m = app if apw is None else app - apw @ binv @ apw.T
-            return self._factor(0.5 * (m + m.T)).solve(b)
+            return self._factor(_schur(app, apw, binv)).solve(b)
         if self.factor is not None:
             x = self._cg(app, apw, binv, b)
             if x is not None:
@@ -383,8 +388,7 @@ class _StepSolver:
         x = self._cg(app, apw, binv, b)
         if x is not None:
             return x
-        m = app if apw is None else app - apw @ binv @ apw.T  # CG failed even so: factor S itself
-        return self._factor(0.5 * (m + m.T)).solve(b)
+        return self._factor(_schur(app, apw, binv)).solve(b)  # CG failed even so: factor S itself
 
     def step(self, a: sp.csr_matrix, g: np.ndarray, lam: float) -> np.ndarray:
         """The damped step; ``RuntimeError`` on an exactly singular pivot, as SuperLU.
