@@ -30,6 +30,18 @@ Used interval: ``a = (1 - margin_low) theta_min``,
 ``b = min(b_G, (1 + margin_high) theta_max)``.  Above ``b`` the Chebyshev
 polynomial grows: an eigenvalue beyond ``b + a`` diverges, which the base
 class detects and reports (``ConvergenceError``); below ``a`` it only slows.
+
+Block-Jacobi preconditioning (``preconditioner="block_jacobi"``).  Node ``i``
+knows its own 3 x 3 diagonal block ``D_i`` of ``M_ff`` (``K_ff[i, i]``
+scalar); the iteration runs on ``D^{-1} M_ff`` (Saad 2003, Algorithm 12.1
+with the preconditioned residual ``z = D^{-1} r``), whose spectrum is that of
+the symmetric ``S = D^{-1/2} M_ff D^{-1/2}`` (:func:`jacobi_scaling`).  The
+moments are those of ``S`` (``D^{-1/2}`` applied node by node around the
+same product), ``b_G`` is the Gershgorin bound of the rows of
+``D^{-1} M_ff`` (each node its rows, one max-reduction).  A step costs what
+an unpreconditioned one does; the rate follows ``kappa(S)``, invariant to a
+per-node rescaling of the unknowns or constraints.  (The module has no
+heavy-ball class: Chebyshev has the same rate and needs no momentum tuning.)
 """
 
 from __future__ import annotations
@@ -39,21 +51,28 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg as la
+import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
-from .._utils.checks import as_seed_rng
+from .._utils.checks import as_seed_rng, choice
 from ..exceptions import InputError
 from ..linalg.products import matmul_columns
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
 from .base import DEFAULT_TOLERANCE, Cost, IterativeMethod, NeighbourStructure
+from .cg import block_jacobi
 
-__all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev"]
+__all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev",
+           "JacobiScaling", "jacobi_scaling", "PRECONDITIONERS"]
+
+#: Preconditioners of :func:`solve_chebyshev`, :func:`neighbour_spectral_bounds` and
+#: :func:`~optloc.distributed.laws.gradient_descent` (``"none"``: the papers' law).
+PRECONDITIONERS = ("none", "block_jacobi")
 
 
 class SpectralEstimate(NamedTuple):
-    """Spectral interval of ``M_ff`` from :func:`neighbour_spectral_bounds`."""
+    """Spectral interval of ``M_ff`` (or of ``S``, preconditioned) from :func:`neighbour_spectral_bounds`."""
 
     lower: float        #: ``a`` used by the iterations
     upper: float        #: ``b`` used by the iterations
@@ -74,6 +93,88 @@ def _operator(anchored: AnchoredSystem) -> tuple[Callable[[np.ndarray], np.ndarr
     m = part.M_ff.tocsr()
     gersh = float(abs(m).sum(axis=1).max()) if m.shape[0] else 0.0
     return (lambda x: (m @ x.reshape(-1)).reshape(-1, 3)), gersh
+
+
+class JacobiScaling(NamedTuple):
+    """Block-Jacobi scaling of ``A = M_ff`` (``K_ff`` for scalar systems) from :func:`jacobi_scaling`."""
+
+    inverse: np.ndarray      #: ``D^{-1}``: ``(n_f,)`` scalar or ``(n_f, 3, 3)`` blocks
+    half: np.ndarray         #: ``D^{-1/2}``, same shapes (symmetric square roots)
+    scaled: sp.csr_matrix    #: ``S = D^{-1/2} A D^{-1/2}``
+    gershgorin: float        #: the smaller Gershgorin bound of ``D^{-1} A`` and ``S``: ``>= lambda_max(S)``
+
+    def apply(self, r: np.ndarray) -> np.ndarray:
+        """``D^{-1} r`` for an ``(n_f, 3)`` array: node by node, no exchange."""
+        if self.inverse.ndim == 1:
+            return self.inverse[:, None] * r
+        return np.einsum("nij,nj->ni", self.inverse, r)
+
+    def operator(self) -> Callable[[np.ndarray], np.ndarray]:
+        """``y -> S y`` on ``(n_f, 3)`` arrays."""
+        s = self.scaled
+        if self.inverse.ndim == 1:
+            return lambda y: matmul_columns(s, y)
+        return lambda y: (s @ y.reshape(-1)).reshape(-1, 3)
+
+
+def jacobi_scaling(anchored: AnchoredSystem) -> JacobiScaling:
+    """The block-Jacobi preconditioner ``D`` of ``M_ff`` and the symmetric scaled matrix ``S``.
+
+    ``D`` is the block diagonal of ``M_ff`` (node ``i``'s own 3 x 3 block,
+    :func:`~optloc.distributed.cg.block_jacobi`; ``K_ff[i, i]`` for scalar
+    systems).  ``D^{-1} M_ff`` is similar to ``S = D^{-1/2} M_ff D^{-1/2}``,
+    so both have the same real, positive spectrum; a product with ``S`` is
+    neighbour-only at the cost of ``M_ff``'s (node ``j`` scales its value by
+    its own ``D_j^{-1/2}`` before sending, node ``i`` the sum after).  The
+    upper bound is the smaller of two Gershgorin bounds, both valid for the
+    common spectrum: the rows of ``D^{-1} M_ff`` (node ``i`` forms its own
+    from its rows) and the rows of ``S`` (usually tighter; node ``i`` needs
+    its neighbours' ``D_j^{-1/2}``: one exchange, priced by
+    :func:`neighbour_spectral_bounds` as one product), then one max-reduction
+    carrying both.
+
+    Parameters
+    ----------
+    anchored : AnchoredSystem
+        The constraints and anchors (positions are not read).
+
+    Returns
+    -------
+    JacobiScaling
+
+    Raises
+    ------
+    InputError
+        A free node in no constraint (a singular diagonal block; ``M_ff`` is then singular too).
+
+    Examples
+    --------
+    >>> from optloc.constraints import ConstraintBatch
+    >>> from optloc.system import ConstraintSystem
+    >>> b = ConstraintBatch([[0, 1, 2], [1, 2, 3]], weights=[[1., -2, 1], [1, -2, 1]])
+    >>> js = jacobi_scaling(ConstraintSystem([b], 4).anchored([0, 3]))  # K_ff = [[5, -4], [-4, 5]]
+    >>> js.scaled.toarray().round(12).tolist(), round(js.gershgorin, 12)
+    ([[1.0, -0.8], [-0.8, 1.0]], 1.8)
+    """
+    part = anchored.partition
+    inv = block_jacobi(anchored)
+    if inv.ndim == 1:
+        half = np.sqrt(inv)
+        a = part.K_ff.tocsr()
+        scale, row_scale = sp.diags(half), sp.diags(inv)
+    else:
+        w, v = np.linalg.eigh(inv)  # batched 3 x 3: D_i^{-1} = V diag(w) V^T, w > 0
+        half = np.einsum("nij,nj,nkj->nik", v, np.sqrt(w), v)
+        a = part.M_ff.tocsr()
+        n = inv.shape[0]
+        idx, ptr = np.arange(n), np.arange(n + 1)
+        scale = sp.bsr_matrix((half, idx, ptr), shape=a.shape)
+        row_scale = sp.bsr_matrix((inv, idx, ptr), shape=a.shape)
+    s = (scale @ a @ scale).tocsr()
+    s = ((s + s.T) * 0.5).tocsr()  # symmetric up to rounding: make it exactly so for Lanczos / eigvalsh
+    # D^{-1} A is similar to S: the row sums of either bound the (real) spectrum of both
+    gersh = min(float(abs(row_scale @ a).sum(axis=1).max()), float(abs(s).sum(axis=1).max())) if a.shape[0] else 0.0
+    return JacobiScaling(inv, half, s, gersh)
 
 
 def modified_chebyshev(mu: np.ndarray, *, rtol: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
@@ -118,9 +219,9 @@ def modified_chebyshev(mu: np.ndarray, *, rtol: float = 1e-13) -> tuple[np.ndarr
 
 def neighbour_spectral_bounds(anchored: AnchoredSystem, *, min_steps: int = 8, max_steps: int = 8,
                               stable: float = 0.05, margin_low: float = 0.0, margin_high: float = 0.0,
-                              seed: int | np.random.Generator | None = 0,
-                              edges: ArrayLike | None = None) -> SpectralEstimate:
-    """Neighbour-only spectral interval of ``M_ff`` (see module docstring).
+                              seed: int | np.random.Generator | None = 0, edges: ArrayLike | None = None,
+                              preconditioner: str = "none") -> SpectralEstimate:
+    """Neighbour-only spectral interval of ``M_ff``, or of the block-Jacobi ``S`` (see module docstring).
 
     Parameters
     ----------
@@ -136,6 +237,11 @@ def neighbour_spectral_bounds(anchored: AnchoredSystem, *, min_steps: int = 8, m
         Start vector.
     edges : array_like, optional
         Extra neighbour pairs (message counting).
+    preconditioner : {"none", "block_jacobi"}
+        ``"block_jacobi"``: the interval of ``D^{-1} M_ff``, i.e. of the
+        symmetric ``S = D^{-1/2} M_ff D^{-1/2}`` (:func:`jacobi_scaling`):
+        the moments of ``S`` (same products and messages) and the Gershgorin
+        bound of the rows of ``D^{-1} M_ff``.
 
     Returns
     -------
@@ -149,10 +255,33 @@ def neighbour_spectral_bounds(anchored: AnchoredSystem, *, min_steps: int = 8, m
     >>> est = neighbour_spectral_bounds(ConstraintSystem([b], 4).anchored([0, 3]), min_steps=4)
     >>> round(est.theta_min, 6), round(est.theta_max, 6)   # K_ff = [[5, -4], [-4, 5]]
     (1.0, 9.0)
+    >>> est = neighbour_spectral_bounds(ConstraintSystem([b], 4).anchored([0, 3]), min_steps=4,
+    ...                                 preconditioner="block_jacobi")
+    >>> round(est.theta_min, 6), round(est.theta_max, 6), round(est.gershgorin, 6)  # S = [[1, -.8], [-.8, 1]]
+    (0.2, 1.8, 1.8)
     """
+    pre = choice(preconditioner, "preconditioner", PRECONDITIONERS)
+    if pre == "none":
+        op, gersh = _operator(anchored)
+        return _moment_bounds(anchored, op, gersh, min_steps=min_steps, max_steps=max_steps, stable=stable,
+                              margin_low=margin_low, margin_high=margin_high, seed=seed, edges=edges)
+    return _jacobi_bounds(anchored, jacobi_scaling(anchored), min_steps=min_steps, max_steps=max_steps,
+                          stable=stable, margin_low=margin_low, margin_high=margin_high, seed=seed, edges=edges)
+
+
+def _jacobi_bounds(anchored: AnchoredSystem, js: JacobiScaling, **options: Any) -> SpectralEstimate:
+    """The moment estimate on ``S``, plus the exchange of ``D_j^{-1/2}`` behind its Gershgorin rows."""
+    est = _moment_bounds(anchored, js.operator(), js.gershgorin, **options)
+    per = NeighbourStructure(anchored, edges=options.get("edges")).product_cost()
+    return est._replace(cost=Cost(est.cost.messages + per.messages, est.cost.rounds + per.rounds))
+
+
+def _moment_bounds(anchored: AnchoredSystem, op: Callable[[np.ndarray], np.ndarray], gersh: float, *,
+                   min_steps: int, max_steps: int, stable: float, margin_low: float, margin_high: float,
+                   seed: int | np.random.Generator | None, edges: ArrayLike | None) -> SpectralEstimate:
+    """:func:`neighbour_spectral_bounds` for the symmetric operator ``op`` with spectrum in ``[0, gersh]``."""
     part = anchored.partition
     structure = NeighbourStructure(anchored, edges=edges)
-    op, gersh = _operator(anchored)
     if not part.free.size or gersh <= 0:
         raise InputError("neighbour_spectral_bounds: M_ff is empty or zero; nothing to estimate")
     per, red = structure.product_cost(), structure.reduction_cost()
@@ -192,8 +321,9 @@ def neighbour_spectral_bounds(anchored: AnchoredSystem, *, min_steps: int = 8, m
 class Chebyshev(IterativeMethod):
     """Chebyshev semi-iteration on ``M_ff x = -M_fa p_a``; use :func:`solve_chebyshev`.
 
-    ``bounds``, ``adaptive``, ``seed`` as there, ``cycle_min`` the shortest
-    cycle; the rest are :class:`~optloc.distributed.base.IterativeMethod`'s.
+    ``bounds``, ``adaptive``, ``seed``, ``preconditioner`` as there,
+    ``cycle_min`` the shortest cycle; the rest are
+    :class:`~optloc.distributed.base.IterativeMethod`'s.
     ``step`` returns the error bound of the recursively updated residual; when
     it passes, the base checks the true residual, and a failed check restarts
     the cycle from it (residual replacement).
@@ -203,14 +333,26 @@ class Chebyshev(IterativeMethod):
 
     def __init__(self, anchored: AnchoredSystem, *, bounds: tuple[float, float] | None = None,
                  adaptive: bool = True, seed: int | np.random.Generator | None = 0, cycle_min: int = 50,
-                 **options: Any) -> None:
+                 preconditioner: str = "none", **options: Any) -> None:
+        self.preconditioner = choice(preconditioner, "preconditioner", PRECONDITIONERS)
         super().__init__(anchored, **options)
         self.op, gersh = _operator(anchored)
+        #: ``r -> D^{-1} r`` (node-local), or None for the papers' unpreconditioned iteration
+        self.apply: Callable[[np.ndarray], np.ndarray] | None = None
+        if self.preconditioner == "block_jacobi":
+            js = jacobi_scaling(anchored)
+            self.apply, gersh = js.apply, js.gershgorin
         part = self.part
         scalar = anchored.system.is_scalar
         self.c = -(part.K_fa @ self.pa if scalar else (part.M_fa @ self.pa.reshape(-1)).reshape(-1, 3))
         if bounds is None:
-            est = neighbour_spectral_bounds(anchored, seed=seed)
+            if self.apply is None:
+                est = neighbour_spectral_bounds(anchored, seed=seed)
+            else:  # the spectrum of D^{-1} M_ff is that of S: its moments, same messages.  Up to 16
+                # steps (8 more products): the smallest Ritz value of 8 is often 10x above lambda_min(S),
+                # which the adaptive cycles then pay for; beyond 16 the moments lose accuracy
+                est = _jacobi_bounds(anchored, js, min_steps=8, max_steps=16, stable=0.05, margin_low=0.0,
+                                     margin_high=0.0, seed=seed, edges=None)
             self.estimate_cost = est.cost
             # a Ritz value outside (0, b_G) means the moments lost accuracy: take the
             # resolution of an s-step polynomial instead; adaptation corrects either
@@ -228,24 +370,39 @@ class Chebyshev(IterativeMethod):
         self.count(self.estimate_cost)
         self.x = x0
         self.norm0 = max(float(np.linalg.norm(self.c)), np.finfo(float).tiny)
-        self.info.update(bounds_initial=(self.a, self.b), bound_updates=0, cycles=0)
+        self.info.update(bounds_initial=(self.a, self.b), bound_updates=0, cycles=0,
+                         preconditioner=self.preconditioner)
         self._restart()
+
+    def _precondition(self) -> None:
+        """``z = D^{-1} r`` (node-local; ``z`` is ``r`` itself without a preconditioner)."""
+        self.z = self.r if self.apply is None else self.apply(self.r)
+
+    def _decay_norm(self) -> float:
+        """Norm in which ``r_k = p_k(M_ff D^{-1}) r_0`` is bounded by ``max |p_k|``: ``||r||_{D^{-1}}``."""
+        if self.apply is None:
+            return float(np.linalg.norm(self.r))
+        # M_ff D^{-1} is self-adjoint in the D^{-1} inner product, not in the Euclidean one
+        return float(np.sqrt(max(float(np.vdot(self.r, self.z)), 0.0)))
 
     def _restart(self) -> None:
         """New cycle from the current estimate (one product for the true residual)."""
         self.r = self.c - self.op(self.x)
+        self._precondition()
         theta, delta = (self.b + self.a) / 2, (self.b - self.a) / 2
         self.sigma, self.delta = theta / delta, delta
         self.rho = 1.0 / self.sigma
-        self.d = self.r / theta
-        self.k, self.r0 = 0, float(np.linalg.norm(self.r))
+        self.d = self.z / theta
+        self.k, self.r0 = 0, self._decay_norm()
         self.cycle = max(self.cycle_min, int(np.ceil(np.sqrt(self.b / self.a))))
 
     def step(self) -> float:
+        # Saad (2003) Algorithm 12.1 with the preconditioned residual z = D^{-1} r in the update
         self.x = self.x + self.d
         self.r = self.r - self.op(self.d)
+        self._precondition()
         rho = 1.0 / (2.0 * self.sigma - self.rho)
-        self.d = rho * self.rho * self.d + (2.0 * rho / self.delta) * self.r
+        self.d = rho * self.rho * self.d + (2.0 * rho / self.delta) * self.z
         self.rho, self.k = rho, self.k + 1
         rel = self.relative_bound(float(np.linalg.norm(self.r)))
         if self.adaptive and self.k == self.cycle:
@@ -264,7 +421,7 @@ class Chebyshev(IterativeMethod):
         """End of a cycle: one reduction of ``||r||``; lower ``a`` if the decay shows modes below it."""
         self.count(self.reduction)
         self.info["cycles"] += 1
-        q = float(np.linalg.norm(self.r)) / max(self.r0, np.finfo(float).tiny)
+        q = self._decay_norm() / max(self.r0, np.finfo(float).tiny)
         x0 = (self.b + self.a) / (self.b - self.a)
         t0 = np.cosh(self.k * np.arccosh(x0))  # 1 / T_k(x0): bound for modes in [a, b]
         if 0 < q and q * t0 > 2.0:
@@ -283,7 +440,8 @@ class Chebyshev(IterativeMethod):
 def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | None = None,
                     adaptive: bool = True, tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = 1_000_000,
                     check: bool = False, initial: ArrayLike | None = None,
-                    seed: int | np.random.Generator | None = 0, **options: Any) -> Solution:
+                    seed: int | np.random.Generator | None = 0, preconditioner: str = "none",
+                    **options: Any) -> Solution:
     """Locate the free nodes by neighbour-only Chebyshev semi-iteration.
 
     Parameters
@@ -314,6 +472,14 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
         ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     seed : None, int or Generator
         Start vector of the spectral estimate.
+    preconditioner : {"none", "block_jacobi"}
+        ``"none"`` (default): the papers' gradient law, accelerated.
+        ``"block_jacobi"``: iterate on ``D^{-1} M_ff`` (``D`` each node's own
+        3 x 3 block of ``M_ff``, :func:`jacobi_scaling`; node-local, so a step
+        costs the same messages and rounds); ``bounds`` are then of its
+        spectrum, that of ``S = D^{-1/2} M_ff D^{-1/2}``.  The rate follows
+        ``kappa(S)``, which no longer depends on how each node's constraints
+        are scaled or how many it has.
     **options
         :class:`~optloc.distributed.base.IterativeMethod` options.
 
@@ -321,9 +487,11 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
     -------
     Solution
         ``error_bound``: the relative distance bound at the estimate (status
-        ``"optimal"`` when at most ``tolerance``).  ``info``: messages,
-        rounds (estimate, restarts and reductions included), ``bounds`` used
-        last, ``cycles``, ``bound_updates``, ``lambda_lower``.
+        ``"optimal"`` when at most ``tolerance``; the same bound on
+        ``||M_ff x + M_fa p_a||`` whatever the preconditioner).  ``info``:
+        messages, rounds (estimate, restarts and reductions included),
+        ``bounds`` used last, ``cycles``, ``bound_updates``,
+        ``lambda_lower``, ``preconditioner``.
 
     Raises
     ------
@@ -346,11 +514,16 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
     >>> sol = solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 3], [[0, 0, 0], [3, 6, 9]]))
     >>> sol.status, bool(sol.error_bound <= 1e-8), np.round(sol.positions[1:3], 6).tolist()
     ('optimal', True, [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
+    >>> sol = solve_chebyshev(ConstraintSystem([b], 4).anchored([0, 3], [[0, 0, 0], [3, 6, 9]]),
+    ...                       preconditioner="block_jacobi")
+    >>> sol.status, np.round(sol.positions[1:3], 6).tolist()
+    ('optimal', [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
     """
+    choice(preconditioner, "preconditioner", PRECONDITIONERS)  # before the closed form of check=True
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
     method = Chebyshev(anchored, bounds=bounds, adaptive=adaptive, seed=seed, tolerance=tolerance,
-                       max_iterations=max_iterations, check=check, **options)
+                       max_iterations=max_iterations, check=check, preconditioner=preconditioner, **options)
     sol = method.solve(initial)
     sol.info["bounds"] = (method.a, method.b)
     return sol
