@@ -33,6 +33,7 @@ counts and rates ``lambda_min / lambda_max``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -52,9 +53,10 @@ from ._schedules import (
     intervals_array,
     lemma5_conditions,
 )
+from .accelerated import PRECONDITIONERS, jacobi_scaling
 from .base import DEFAULT_TOLERANCE, IterativeMethod, NeighbourStructure, rate_budget
 from .partial import partial_communication
-from .spectral import SpectralBounds, anchor_extent, checked_bounds, relative_error_bound
+from .spectral import SpectralBounds, anchor_extent, checked_bounds, relative_error_bound, spectral_bounds
 
 __all__ = ["gradient_flow", "gradient_descent", "aperiodic_sampling", "partial_communication", "SampledLaw"]
 
@@ -66,9 +68,12 @@ STIFF_CONDITION = 1e3
 
 
 class SampledLaw(IterativeMethod):
-    """``x <- x - h_t (M_ff x + M_fa p_a)`` with the steps ``h_t`` repeated cyclically.
+    """``x <- x - h_t P (M_ff x + M_fa p_a)`` with the steps ``h_t`` repeated cyclically.
 
     ``method`` is ``"gradient"``, or ``"aperiodic"`` for :func:`aperiodic_sampling`.
+    ``precondition`` is the node-local ``P`` (e.g. ``D^{-1}`` of block
+    Jacobi, :class:`~optloc.distributed.accelerated.JacobiScaling`), None
+    for the papers' law ``P = I``.
     The default budget is :func:`~optloc.distributed.base.rate_budget` of
     ``info["rate"]`` (the contraction per step the spectral check found).
     """
@@ -77,18 +82,20 @@ class SampledLaw(IterativeMethod):
     exact_measure = True  # step() evaluates the gradient at the new estimate
 
     def __init__(self, anchored: AnchoredSystem, *, steps: ArrayLike, method: str = "gradient",
-                 **options: Any) -> None:
+                 precondition: Callable[[np.ndarray], np.ndarray] | None = None, **options: Any) -> None:
         self.method = method
         super().__init__(anchored, **options)
         self.steps = np.asarray(steps, float).ravel()
         self.grad = LocalGradient(anchored)
+        self.precondition = precondition
 
     def start(self, x0: np.ndarray) -> None:
         self.x, self.t = x0, 0
         self.g = self.grad(x0)
 
     def step(self) -> float:
-        self.x = self.x - self.steps[self.t % self.steps.size] * self.g
+        g = self.g if self.precondition is None else self.precondition(self.g)
+        self.x = self.x - self.steps[self.t % self.steps.size] * g
         self.t += 1
         self.g = self.grad(self.x)
         return self.relative_bound(float(np.linalg.norm(self.g)))
@@ -102,8 +109,8 @@ class SampledLaw(IterativeMethod):
 
 def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal", gain: float = 1.0,
                      force: bool = False, bounds: SpectralBounds | None = None, check: bool = False,
-                     initial: ArrayLike | None = None, **options: Any) -> Solution:
-    """Sampled gradient law ``p_f <- p_f - k h (M_ff p_f + M_fa p_a)``.
+                     initial: ArrayLike | None = None, preconditioner: str = "none", **options: Any) -> Solution:
+    """Sampled gradient law ``p_f <- p_f - k h (M_ff p_f + M_fa p_a)``, optionally block-Jacobi preconditioned.
 
     Parameters
     ----------
@@ -128,6 +135,14 @@ def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal",
         singular and names only the free nodes in no constraint.
     initial : array_like, optional
         ``(n, 3)`` or ``(n_f, 3)`` initial estimates (default zeros).
+    preconditioner : {"none", "block_jacobi"}
+        ``"none"`` (default): the papers' law.  ``"block_jacobi"``:
+        ``p_f <- p_f - k h D^{-1} (M_ff p_f + M_fa p_a)``, ``D`` each node's
+        own 3 x 3 block of ``M_ff`` (``K_ff[i, i]`` scalar; node-local, so a
+        step costs the same messages).  The step bound, ``"optimal"`` and the
+        rate then use the spectrum of ``S = D^{-1/2} M_ff D^{-1/2}``
+        (:func:`~optloc.distributed.accelerated.jacobi_scaling`; computed
+        centrally, like ``bounds``); the stopping bound is unchanged.
     **options
         Passed to :class:`~optloc.distributed.base.IterativeMethod`:
         ``max_iterations`` (default: :func:`~optloc.distributed.base.rate_budget`,
@@ -141,14 +156,17 @@ def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal",
     Solution
         ``error_bound`` bounds ``||p_f - p_f*||_F`` relative to the anchors'
         extent; status ``"optimal"`` when it is at most ``tolerance``.
-        ``info`` adds ``step``, ``lambda_min``, ``lambda_max``, ``rate``
-        (contraction per step) besides the base's counts and errors.
+        ``info`` adds ``step``, ``lambda_min``, ``lambda_max`` (of ``M_ff``),
+        ``rate`` (contraction per step), ``preconditioner`` and, block
+        Jacobi, ``scaled_lambda_min`` / ``scaled_lambda_max`` (of ``S``)
+        besides the base's counts and errors.
 
     Raises
     ------
     InputError
-        Step at or above ``2 / (k lambda_max)`` without ``force`` (the
-        command line has no such override: choose a smaller ``--gain``).
+        Step at or above ``2 / (k lambda_max)`` (of ``S`` when
+        preconditioned) without ``force`` (the command line has no such
+        override: choose a smaller ``--gain``); an unknown ``preconditioner``.
     NotLocalizableError
         ``M_ff`` singular (see ``check``).
 
@@ -166,16 +184,29 @@ def gradient_descent(anchored: AnchoredSystem, *, step: float | str = "optimal",
     >>> sol = gradient_descent(s.anchored([0, 3], [[0, 0, 0], [3, 3, 3]]), tolerance=1e-12)
     >>> sol.positions[1].round(8).tolist(), sol.status
     ([1.0, 1.0, 1.0], 'optimal')
+    >>> sol = gradient_descent(s.anchored([0, 3], [[0, 0, 0], [3, 3, 3]]), tolerance=1e-12,
+    ...                        preconditioner="block_jacobi")    # S = [[1, -0.8], [-0.8, 1]]
+    >>> sol.positions[1].round(8).tolist(), round(sol.info["step"], 12)
+    ([1.0, 1.0, 1.0], 1.0)
     """
+    pre = choice(preconditioner, "preconditioner", PRECONDITIONERS)
     anchored.require_positions("gradient_descent")
     gain = positive(gain, "gain")
-    b = checked_bounds(anchored, bounds=bounds, check=check)
-    h = 2.0 / (gain * (b.lam_min + b.lam_max)) if isinstance(step, str) and choice(step, "step", ("optimal",)) \
+    b = checked_bounds(anchored, bounds=bounds, check=check)  # M_ff's: the stopping bound, singularity
+    law, apply = b, None
+    if pre == "block_jacobi":
+        js = jacobi_scaling(anchored)
+        # D^{-1} M_ff is similar to S: the error map I - k h D^{-1} M_ff has the spectrum of I - k h S
+        law, apply = spectral_bounds(js.scaled), js.apply
+    h = 2.0 / (gain * (law.lam_min + law.lam_max)) if isinstance(step, str) and choice(step, "step", ("optimal",)) \
         else positive(step, "step")
-    check_step(gain * h, b, force, what=f"step {h:.6g} (gain {gain:g})")
-    method = SampledLaw(anchored, steps=[gain * h], spectral=b, **options)
+    what = f"step {h:.6g} (gain {gain:g})" + ("" if apply is None else ", preconditioned: lambda_max of S")
+    check_step(gain * h, law, force, what=what)
+    method = SampledLaw(anchored, steps=[gain * h], spectral=b, precondition=apply, **options)
     method.info.update(step=h, gain=gain, lambda_min=b.lam_min, lambda_max=b.lam_max,
-                       rate=cycle_contraction(np.array([gain * h]), b))
+                       rate=cycle_contraction(np.array([gain * h]), law), preconditioner=pre)
+    if apply is not None:
+        method.info.update(scaled_lambda_min=law.lam_min, scaled_lambda_max=law.lam_max)
     return method.solve(initial)
 
 
