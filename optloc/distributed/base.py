@@ -215,6 +215,7 @@ class NeighbourStructure:
         #: Symmetric boolean ``(n, n)`` neighbour graph.
         self.adjacency = (adj > 0).astype(np.int8).tocsr()
         self.local = self._local_constraints(system)
+        self._reduction: Cost | None = None
 
     @property
     def n_constraints(self) -> int:
@@ -277,14 +278,49 @@ class NeighbourStructure:
         return Cost(int(pairs.nnz), 1 if pairs.nnz else 0)
 
     def reduction_cost(self) -> Cost:
-        """One global sum/max by convergecast and broadcast over BFS spanning trees."""
+        """One global sum/max by convergecast and broadcast over BFS spanning trees.
+
+        Each tree is rooted near the centre of its component (the middle of a
+        double-sweep path, then steepest descent of the eccentricity through
+        neighbours), so its depth is close to the radius, about half the
+        diameter, rather than a corner node's eccentricity (up to the
+        diameter).  Finding the root (a few dozen BFS floods) is not counted:
+        it is done once per network, not per solve.
+        """
+        if self._reduction is None:
+            self._reduction = self._reduction_cost()
+        return self._reduction
+
+    def _reduction_cost(self) -> Cost:
         ncomp, label = csgraph.connected_components(self.adjacency, directed=False)
         depth = 0
         for comp in range(ncomp):
-            root = int(np.flatnonzero(label == comp)[0])
-            dist = csgraph.shortest_path(self.adjacency, unweighted=True, indices=root)
-            depth = max(depth, int(dist[np.isfinite(dist)].max()))
+            start = int(np.flatnonzero(label == comp)[0])
+            depth = max(depth, self._centre_depth(start))
         return Cost(2 * (self.n - ncomp), 2 * depth)
+
+    def _centre_depth(self, start: int) -> int:
+        """Depth of a BFS tree rooted near the centre: the middle of a double-sweep path, then descent."""
+        def bfs(i: int) -> np.ndarray:
+            return csgraph.shortest_path(self.adjacency, unweighted=True, indices=i)
+
+        d0 = bfs(start)
+        reach = np.isfinite(d0)
+        u = int(np.argmax(np.where(reach, d0, -1)))
+        du = bfs(u)
+        v = int(np.argmax(np.where(reach, du, -1)))
+        dv = bfs(v)
+        length = du[v]
+        middle = np.flatnonzero(reach & (du + dv == length) & (du == length // 2))
+        root = int(middle[0]) if middle.size else start
+        depth = int(bfs(root)[reach].max())
+        for _ in range(32):  # descend the eccentricity through neighbours (a few BFS floods each)
+            ecc = {int(j): int(bfs(int(j))[reach].max()) for j in self.neighbours(root)}
+            best = min(ecc, key=ecc.get, default=root)
+            if not ecc or ecc[best] >= depth:
+                break
+            root, depth = best, ecc[best]
+        return min(depth, int(d0[reach].max()))
 
 
 class IterativeMethod(ABC):

@@ -34,11 +34,12 @@ from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
 from .base import DEFAULT_TOLERANCE, IterativeMethod
+from .coarse import DEFAULT_PART_SIZE, DEFAULT_THRESHOLD, CoarseSpace, coarse_space
 
-__all__ = ["ConjugateGradient", "solve_cg", "PRECONDITIONERS", "block_jacobi"]
+__all__ = ["ConjugateGradient", "TwoLevelCG", "solve_cg", "PRECONDITIONERS", "block_jacobi"]
 
 #: Preconditioners of :func:`solve_cg`.
-PRECONDITIONERS = ("block_jacobi", "none")
+PRECONDITIONERS = ("block_jacobi", "none", "two_level")
 
 
 def block_jacobi(anchored: AnchoredSystem) -> np.ndarray:
@@ -146,6 +147,119 @@ class ConjugateGradient(IterativeMethod):
         return self.x
 
 
+class TwoLevelCG(IterativeMethod):
+    """CG with the two-level A-DEF2 preconditioner, one product and one reduction a step; use :func:`solve_cg`.
+
+    Preconditioner (Tang et al. 2009): ``B r = y + Z E^{-1} Z^T (r - M y)``,
+    ``y = D^{-1} r`` (block Jacobi), ``Z`` the coarse space
+    (:mod:`optloc.distributed.coarse`), ``E = Z^T M Z``; started at
+    ``x0 + Z E^{-1} Z^T r0`` as A-DEF2 requires.  The CG recurrences are
+    Chronopoulos & Gear's (1989): with ``u = B r`` and ``w = M u``, a step
+    needs ``(r, u)`` and ``(w, u)`` only.  Since ``M Z`` is known locally
+    (setup), ``w = M y + (M Z) c``, and ``(r, u)``, ``(w, u)`` follow from
+    ``Z^T r``, ``Z^T M y``, ``r^T y`` and ``y^T M y``: every global quantity
+    of a step is in **one** reduction, after the one product ``M y``.  The
+    root of the reduction tree solves with ``E`` (factored at setup) and
+    broadcasts ``c`` down the tree, so the coarse solve costs no extra rounds.
+
+    Setup, counted once: the part leaders gather their parts' internal
+    constraints and the root gathers ``E`` (two reductions) and each node
+    learns its neighbours' rows of ``Z`` for ``M Z`` (one product).
+    """
+
+    method = "cg"
+
+    def __init__(self, anchored: AnchoredSystem, *, coarse: CoarseSpace | None = None,
+                 part_size: int = DEFAULT_PART_SIZE, threshold: float = DEFAULT_THRESHOLD, **options: Any) -> None:
+        super().__init__(anchored, **options)
+        part = self.part
+        self.scalar = anchored.system.is_scalar
+        self.a = (part.K_ff if self.scalar else part.M_ff).tocsr()
+        rhs = -(part.K_fa @ self.pa) if self.scalar else -(part.M_fa @ self.pa.reshape(-1))
+        self.rhs = self._form(rhs)
+        self.cs = coarse if coarse is not None else coarse_space(anchored, part_size=part_size, threshold=threshold)
+        inv = block_jacobi(anchored)
+        self.smooth = (lambda r: inv[:, None] * r) if inv.ndim == 1 else \
+            (lambda r: np.einsum("nij,nj->ni", inv, r.reshape(-1, 3)).reshape(-1, 1))
+        self.reduction = self.structure.reduction_cost()
+
+    def _form(self, x: np.ndarray) -> np.ndarray:
+        """``(n_f, 3)`` estimate -> ``(unknowns, columns)`` of ``K_ff`` (3 columns) or ``M_ff`` (1)."""
+        return np.asarray(x, float).reshape(-1, 3) if self.scalar else np.asarray(x, float).reshape(-1, 1)
+
+    def _reduce(self) -> None:
+        self.count(self.reduction)
+        self.info["reductions"] += 1
+
+    def start(self, x0: np.ndarray) -> None:
+        cs = self.cs
+        self.info.update(reductions=0, restarts=0, preconditioner="two_level", coarse_dim=cs.dim,
+                         parts=cs.n_parts)
+        self.count(self.structure.product_cost())  # each node learns its neighbours' rows of Z
+        for _ in range(2):  # part leaders gather their constraints; the root gathers E
+            self._reduce()
+        self.x = self._form(x0)
+        self._restart()
+
+    def _restart(self) -> None:
+        self.count(self.structure.product_cost())
+        r = self.rhs - matmul_columns(self.a, self.x)
+        self._reduce()
+        c = self.cs.solve(self.cs.basis.T @ r)
+        self.x = self.x + self.cs.basis @ c
+        self.r = r - self.cs.product @ c
+        self.first = True
+        self._precondition()
+
+    def _precondition(self) -> None:
+        """``u = B r``, ``w = M u`` and the two CG inner products: one product and one reduction (counted)."""
+        cs, r = self.cs, self.r
+        y = self.smooth(r)
+        my = matmul_columns(self.a, y)
+        self.count(self.structure.product_cost())
+        self._reduce()  # Z^T r, Z^T M y, r^T y, y^T M y summed together
+        ztr, ztmy = cs.basis.T @ r, cs.basis.T @ my
+        g = ztr - ztmy
+        c = cs.solve(g)
+        self.u = y + cs.basis @ c
+        self.w = my + cs.product @ c
+        self.gamma = float(np.vdot(r, y) + np.vdot(ztr, c))
+        self.delta = float(np.vdot(my, y) + 2.0 * np.vdot(c, ztmy) + np.vdot(c, g))
+
+    def step_cost(self):
+        return type(self.reduction)(0, 0)  # counted inside the step
+
+    def step(self) -> float:
+        if self.first:
+            if not self.delta > 0:
+                return self.relative_bound(float(np.linalg.norm(self.r))) if not np.any(self.u) else float("nan")
+            self.p, self.s, self.alpha = self.u, self.w, self.gamma / self.delta
+            self.first = False
+        else:
+            beta = self.gamma / self.gamma_old
+            denom = self.delta - beta * self.gamma / self.alpha
+            if not denom > 0:  # exactly converged or not positive definite
+                return self.relative_bound(float(np.linalg.norm(self.r))) if not np.any(self.u) else float("nan")
+            self.p = self.u + beta * self.p
+            self.s = self.w + beta * self.s
+            self.alpha = self.gamma / denom
+        self.x = self.x + self.alpha * self.p
+        self.r = self.r - self.alpha * self.s
+        self.gamma_old = self.gamma
+        self._precondition()
+        return self.relative_bound(float(np.linalg.norm(self.r)))
+
+    def verification_failed(self) -> None:
+        self.info["restarts"] += 1
+        self._restart()
+
+    def default_budget(self, bound0: float) -> int:
+        return 100_000
+
+    def estimate(self) -> np.ndarray:
+        return self.x.reshape(-1, 3)
+
+
 def solve_cg(anchored: AnchoredSystem, *, preconditioner: str = "block_jacobi", tolerance: float = DEFAULT_TOLERANCE,
              max_iterations: int = 1_000_000, check: bool = False, initial: ArrayLike | None = None,
              **options: Any) -> Solution:
@@ -155,8 +269,10 @@ def solve_cg(anchored: AnchoredSystem, *, preconditioner: str = "block_jacobi", 
     ----------
     anchored : AnchoredSystem
         The constraints, anchors and anchor positions.
-    preconditioner : {"block_jacobi", "none"}
-        Each node's own 3 x 3 block of ``M_ff`` inverted (known locally), or none.
+    preconditioner : {"block_jacobi", "none", "two_level"}
+        Each node's own 3 x 3 block of ``M_ff`` inverted (known locally), none,
+        or block Jacobi plus a spectral coarse space per METIS part
+        (:class:`TwoLevelCG`: one product and one reduction a step).
     tolerance : float
         On the relative error bound (:mod:`optloc.distributed.base`),
         verified with the true residual before stopping.
@@ -167,13 +283,16 @@ def solve_cg(anchored: AnchoredSystem, *, preconditioner: str = "block_jacobi", 
     initial : array_like, optional
         ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     **options
-        :class:`~optloc.distributed.base.IterativeMethod` options.
+        :class:`~optloc.distributed.base.IterativeMethod` options; with ``two_level``
+        also ``part_size``, ``threshold`` or a prebuilt ``coarse``
+        (:func:`~optloc.distributed.coarse.coarse_space`).
 
     Returns
     -------
     Solution
         ``info``: ``messages``, ``rounds`` (reductions included),
-        ``reductions`` (global sums: two per step), ``restarts``.
+        ``reductions`` (global sums: two per step, one with ``two_level``), ``restarts``;
+        with ``two_level`` also ``coarse_dim`` and ``parts``.
 
     Examples
     --------
@@ -186,7 +305,12 @@ def solve_cg(anchored: AnchoredSystem, *, preconditioner: str = "block_jacobi", 
     """
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
-    method = ConjugateGradient(anchored, preconditioner=preconditioner, tolerance=tolerance,
-                               max_iterations=max_iterations, check=check, **options)
+    preconditioner = choice(preconditioner, "preconditioner", PRECONDITIONERS)
+    if preconditioner == "two_level":
+        method: IterativeMethod = TwoLevelCG(anchored, tolerance=tolerance, max_iterations=max_iterations,
+                                             check=check, **options)
+    else:
+        method = ConjugateGradient(anchored, preconditioner=preconditioner, tolerance=tolerance,
+                                   max_iterations=max_iterations, check=check, **options)
     return method.solve(initial)
 
