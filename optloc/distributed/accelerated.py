@@ -37,11 +37,13 @@ scalar); the iteration runs on ``D^{-1} M_ff`` (Saad 2003, Algorithm 12.1
 with the preconditioned residual ``z = D^{-1} r``), whose spectrum is that of
 the symmetric ``S = D^{-1/2} M_ff D^{-1/2}`` (:func:`jacobi_scaling`).  The
 moments are those of ``S`` (``D^{-1/2}`` applied node by node around the
-same product), ``b_G`` is the Gershgorin bound of the rows of
-``D^{-1} M_ff`` (each node its rows, one max-reduction).  A step costs what
-an unpreconditioned one does; the rate follows ``kappa(S)``, invariant to a
-per-node rescaling of the unknowns or constraints.  (The module has no
-heavy-ball class: Chebyshev has the same rate and needs no momentum tuning.)
+same product), ``b_G`` is the Gershgorin bound of ``S`` (each node its
+rows, after one exchange of the ``D_j^{-1/2}``; one max-reduction).  A step
+costs what an unpreconditioned one does; the rate follows ``kappa(S)``,
+which is invariant to a per-node rescaling of the unknowns and far less
+sensitive than ``kappa(M_ff)`` to the spread of node degrees and constraint
+weights.  (The module has no heavy-ball class: Chebyshev has the same rate
+and needs no momentum tuning.)
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ class JacobiScaling(NamedTuple):
     inverse: np.ndarray      #: ``D^{-1}``: ``(n_f,)`` scalar or ``(n_f, 3, 3)`` blocks
     half: np.ndarray         #: ``D^{-1/2}``, same shapes (symmetric square roots)
     scaled: sp.csr_matrix    #: ``S = D^{-1/2} A D^{-1/2}``
-    gershgorin: float        #: the smaller Gershgorin bound of ``D^{-1} A`` and ``S``: ``>= lambda_max(S)``
+    gershgorin: float        #: ``max_k sum_l |S_kl|``: an upper bound on ``lambda_max(S)``
 
     def apply(self, r: np.ndarray) -> np.ndarray:
         """``D^{-1} r`` for an ``(n_f, 3)`` array: node by node, no exchange."""
@@ -126,12 +128,12 @@ def jacobi_scaling(anchored: AnchoredSystem) -> JacobiScaling:
     so both have the same real, positive spectrum; a product with ``S`` is
     neighbour-only at the cost of ``M_ff``'s (node ``j`` scales its value by
     its own ``D_j^{-1/2}`` before sending, node ``i`` the sum after).  The
-    upper bound is the smaller of two Gershgorin bounds, both valid for the
-    common spectrum: the rows of ``D^{-1} M_ff`` (node ``i`` forms its own
-    from its rows) and the rows of ``S`` (usually tighter; node ``i`` needs
-    its neighbours' ``D_j^{-1/2}``: one exchange, priced by
-    :func:`neighbour_spectral_bounds` as one product), then one max-reduction
-    carrying both.
+    upper bound is the Gershgorin bound of ``S``: node ``i`` forms its rows
+    from its own rows of ``M_ff`` and its neighbours' ``D_j^{-1/2}`` (one
+    exchange, priced by :func:`neighbour_spectral_bounds` as one product),
+    then one max-reduction.  The rows of ``D^{-1} M_ff`` would need no
+    exchange but are looser (about 1.5-2x on random networks) and, unlike
+    ``S``, change under a per-node rescaling of the unknowns.
 
     Parameters
     ----------
@@ -161,7 +163,7 @@ def jacobi_scaling(anchored: AnchoredSystem) -> JacobiScaling:
     if inv.ndim == 1:
         half = np.sqrt(inv)
         a = part.K_ff.tocsr()
-        scale, row_scale = sp.diags(half), sp.diags(inv)
+        scale = sp.diags(half)
     else:
         w, v = np.linalg.eigh(inv)  # batched 3 x 3: D_i^{-1} = V diag(w) V^T, w > 0
         half = np.einsum("nij,nj,nkj->nik", v, np.sqrt(w), v)
@@ -169,11 +171,9 @@ def jacobi_scaling(anchored: AnchoredSystem) -> JacobiScaling:
         n = inv.shape[0]
         idx, ptr = np.arange(n), np.arange(n + 1)
         scale = sp.bsr_matrix((half, idx, ptr), shape=a.shape)
-        row_scale = sp.bsr_matrix((inv, idx, ptr), shape=a.shape)
     s = (scale @ a @ scale).tocsr()
     s = ((s + s.T) * 0.5).tocsr()  # symmetric up to rounding: make it exactly so for Lanczos / eigvalsh
-    # D^{-1} A is similar to S: the row sums of either bound the (real) spectrum of both
-    gersh = min(float(abs(row_scale @ a).sum(axis=1).max()), float(abs(s).sum(axis=1).max())) if a.shape[0] else 0.0
+    gersh = float(abs(s).sum(axis=1).max()) if a.shape[0] else 0.0
     return JacobiScaling(inv, half, s, gersh)
 
 
@@ -240,8 +240,8 @@ def neighbour_spectral_bounds(anchored: AnchoredSystem, *, min_steps: int = 8, m
     preconditioner : {"none", "block_jacobi"}
         ``"block_jacobi"``: the interval of ``D^{-1} M_ff``, i.e. of the
         symmetric ``S = D^{-1/2} M_ff D^{-1/2}`` (:func:`jacobi_scaling`):
-        the moments of ``S`` (same products and messages) and the Gershgorin
-        bound of the rows of ``D^{-1} M_ff``.
+        the moments of ``S`` (same products and messages) and its Gershgorin
+        bound (one more product's exchange, for the neighbours' ``D_j^{-1/2}``).
 
     Returns
     -------
@@ -478,8 +478,8 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
         3 x 3 block of ``M_ff``, :func:`jacobi_scaling`; node-local, so a step
         costs the same messages and rounds); ``bounds`` are then of its
         spectrum, that of ``S = D^{-1/2} M_ff D^{-1/2}``.  The rate follows
-        ``kappa(S)``, which no longer depends on how each node's constraints
-        are scaled or how many it has.
+        ``kappa(S)``: invariant to a per-node rescaling of the unknowns, far
+        less sensitive to the spread of degrees and constraint weights.
     **options
         :class:`~optloc.distributed.base.IterativeMethod` options.
 
