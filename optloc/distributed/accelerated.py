@@ -71,6 +71,8 @@ __all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev"
 #: Preconditioners of :func:`solve_chebyshev`, :func:`neighbour_spectral_bounds` and
 #: :func:`~optloc.distributed.laws.gradient_descent` (``"none"``: the papers' law).
 PRECONDITIONERS = ("none", "block_jacobi")
+#: When adaptive Chebyshev restarts its recurrence (``restart=`` of :func:`solve_chebyshev`).
+RESTARTS = ("cycle", "update")
 
 
 class SpectralEstimate(NamedTuple):
@@ -333,8 +335,11 @@ class Chebyshev(IterativeMethod):
 
     def __init__(self, anchored: AnchoredSystem, *, bounds: tuple[float, float] | None = None,
                  adaptive: bool = True, seed: int | np.random.Generator | None = 0, cycle_min: int = 50,
-                 preconditioner: str = "none", **options: Any) -> None:
+                 preconditioner: str = "none", restart: str | None = None, **options: Any) -> None:
         self.preconditioner = choice(preconditioner, "preconditioner", PRECONDITIONERS)
+        if restart is None:  # "cycle" keeps the unpreconditioned iterates as they were
+            restart = "cycle" if self.preconditioner == "none" else "update"
+        self.restart = choice(restart, "restart", RESTARTS)
         super().__init__(anchored, **options)
         self.op, gersh = _operator(anchored)
         #: ``r -> D^{-1} r`` (node-local), or None for the papers' unpreconditioned iteration
@@ -395,6 +400,7 @@ class Chebyshev(IterativeMethod):
         self.d = self.z / theta
         self.k, self.r0 = 0, self._decay_norm()
         self.cycle = max(self.cycle_min, int(np.ceil(np.sqrt(self.b / self.a))))
+        self.next_check = self.cycle
 
     def step(self) -> float:
         # Saad (2003) Algorithm 12.1 with the preconditioned residual z = D^{-1} r in the update
@@ -405,7 +411,7 @@ class Chebyshev(IterativeMethod):
         self.d = rho * self.rho * self.d + (2.0 * rho / self.delta) * self.z
         self.rho, self.k = rho, self.k + 1
         rel = self.relative_bound(float(np.linalg.norm(self.r)))
-        if self.adaptive and self.k == self.cycle:
+        if self.adaptive and self.k == self.next_check:
             self._adapt()
         return rel
 
@@ -418,20 +424,30 @@ class Chebyshev(IterativeMethod):
         return 1_000_000
 
     def _adapt(self) -> None:
-        """End of a cycle: one reduction of ``||r||``; lower ``a`` if the decay shows modes below it."""
+        """End of a cycle: one reduction of ``||r||``; lower ``a`` if the decay shows modes below it.
+
+        ``k`` counts the steps since the last restart, so with ``restart="update"`` (no restart while
+        ``a`` holds) the check compares the whole polynomial since then with ``1 / T_k``.
+        """
         self.count(self.reduction)
         self.info["cycles"] += 1
         q = self._decay_norm() / max(self.r0, np.finfo(float).tiny)
         x0 = (self.b + self.a) / (self.b - self.a)
         t0 = np.cosh(self.k * np.arccosh(x0))  # 1 / T_k(x0): bound for modes in [a, b]
-        if 0 < q and q * t0 > 2.0:
+        updated = bool(0 < q and q * t0 > 2.0)
+        if updated:
             # the slowest mode obeys T_k(x(lam)) / T_k(x0) = q: solve for lam below a
             xs = np.cosh(np.arccosh(min(q * t0, t0)) / self.k)
             lam = ((self.b + self.a) - xs * (self.b - self.a)) / 2
             self.a = max(0.8 * lam, self.a * 1e-3, np.finfo(float).eps * self.b)
             self.info["bound_updates"] += 1
-        self.count(self.structure.product_cost())  # the restart's true residual
-        self._restart()
+        # a restart discards the polynomial built so far (about 40 % more steps with cycles of
+        # sqrt(b / a) on an exact interval); keep it while a holds, unless T_k nears overflow
+        if self.restart == "cycle" or updated or (self.k + self.cycle) * np.arccosh(x0) > 300.0:
+            self.count(self.structure.product_cost())  # the restart's true residual
+            self._restart()
+        else:
+            self.next_check += self.cycle
 
     def estimate(self) -> np.ndarray:
         return self.x
@@ -441,7 +457,7 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
                     adaptive: bool = True, tolerance: float = DEFAULT_TOLERANCE, max_iterations: int = 1_000_000,
                     check: bool = False, initial: ArrayLike | None = None,
                     seed: int | np.random.Generator | None = 0, preconditioner: str = "none",
-                    **options: Any) -> Solution:
+                    restart: str | None = None, **options: Any) -> Solution:
     """Locate the free nodes by neighbour-only Chebyshev semi-iteration.
 
     Parameters
@@ -472,6 +488,13 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
         ``(n, 3)`` or ``(n_f, 3)`` start (default zeros).
     seed : None, int or Generator
         Start vector of the spectral estimate.
+    restart : {"cycle", "update"}, optional
+        With ``adaptive``: restart the recurrence (one product for the true
+        residual) at the end of every cycle (``"cycle"``), or only when the
+        check lowers ``a`` (``"update"``; the check then covers every step
+        since the last restart).  Default: ``"cycle"`` without a
+        preconditioner (the iterates as they always were), ``"update"`` with
+        block Jacobi.
     preconditioner : {"none", "block_jacobi"}
         ``"none"`` (default): the papers' gradient law, accelerated.
         ``"block_jacobi"``: iterate on ``D^{-1} M_ff`` (``D`` each node's own
@@ -520,10 +543,13 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
     ('optimal', [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
     """
     choice(preconditioner, "preconditioner", PRECONDITIONERS)  # before the closed form of check=True
+    if restart is not None:
+        choice(restart, "restart", RESTARTS)
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
     method = Chebyshev(anchored, bounds=bounds, adaptive=adaptive, seed=seed, tolerance=tolerance,
-                       max_iterations=max_iterations, check=check, preconditioner=preconditioner, **options)
+                       max_iterations=max_iterations, check=check, preconditioner=preconditioner, restart=restart,
+                       **options)
     sol = method.solve(initial)
     sol.info["bounds"] = (method.a, method.b)
     return sol
