@@ -314,3 +314,69 @@ def test_mpiexec_two_ranks_match_in_process_and_resume(tmp_path):
     resumed = np.load(tmp_path / "resumed.npz")
     assert int(resumed["resumed_from"]) == 120 and int(resumed["iterations"]) == int(local["iterations"])
     np.testing.assert_allclose(resumed["positions"], got["positions"], rtol=0, atol=1e-12 * scale)
+
+
+# ------------------------------------------------------------------ setup memory (benchmarks/ENGINE_SCALE.md)
+@pytest.mark.parametrize("name", ["fang2020_fig5.json", "chen2022_fig2.json", "wu_gravity_20.json"])
+def test_setup_forms_no_m_ff_and_given_bounds_change_nothing(name):
+    """The default step is exactly ``1 / ||K_ff||_inf`` of the partition; with ``bounds`` given nothing forms it."""
+    from optloc.distributed.spectral import checked_bounds
+
+    system, net = load_system(name)
+    ref = solve_partitioned(system.anchored(net.anchors, net.positions), n_parts=2, max_iterations=40)
+    part = system.partition(net.anchors)
+    mff = part.K_ff if system.is_scalar else part.M_ff
+    assert ref.info["step"] == 1.0 / float(abs(mff).sum(axis=1).max())
+    fresh, _ = load_system(name)
+    anchored = fresh.anchored(net.anchors, net.positions)
+    bounds = checked_bounds(fresh.anchored(net.anchors, net.positions))
+    if fresh.is_scalar:
+        fresh._cache.pop(("part", anchored.mask.tobytes()), None)  # checked_bounds formed it: forget it
+    sol = solve_partitioned(anchored, n_parts=2, max_iterations=40, bounds=bounds)
+    assert fresh.is_scalar == (("part", anchored.mask.tobytes()) not in fresh._cache)
+    assert sol.info["step"] == ref.info["step"] and sol.info["lambda_lower"] == ref.info["lambda_lower"]
+    np.testing.assert_array_equal(sol.positions, ref.positions)
+    assert sol.error_bound == ref.error_bound and set(sol.info["setup_time"]) == {"labels", "rho_step", "bounds",
+                                                                                    "parts"}
+
+
+class _Comm:
+    """A two-rank communicator stand-in: ``bcast`` pickles what rank 0 sends (as MPI does) for rank 1."""
+
+    sent: list = []
+
+    def __init__(self, rank):
+        self.rank = rank
+
+    def Get_rank(self):  # noqa: N802 - mpi4py's name
+        return self.rank
+
+    def Get_size(self):  # noqa: N802
+        return 2
+
+    def bcast(self, obj, root=0):
+        import pickle
+
+        if self.rank == root:
+            _Comm.sent = [pickle.dumps(obj)]
+            return obj
+        return pickle.loads(_Comm.sent[0])
+
+
+def test_bounds_computed_on_rank_0_only_and_its_error_raised_on_every_rank():
+    from optloc.exceptions import NotLocalizableError
+
+    calls = []
+
+    def fails():
+        calls.append(1)
+        raise NotLocalizableError("M_ff is singular", nodes=["x"], nullity=3)
+
+    errors = []
+    for rank in (0, 1):
+        with pytest.raises(NotLocalizableError) as err:
+            transport_mpi.MPITransport(_Comm(rank)).computed_once(fails)
+        errors.append(err.value)
+    assert len(calls) == 1 and [(str(e), e.nodes, e.nullity) for e in errors] == [("M_ff is singular", ["x"], 3)] * 2
+    assert [transport_mpi.MPITransport(_Comm(r)).computed_once(lambda: len(calls) * 7) for r in (0, 1)] == [7, 7]
+    assert InProcessTransport().computed_once(lambda: "here") == "here"

@@ -7,7 +7,7 @@ wheel gives a runtime without system packages.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -76,3 +76,21 @@ class MPITransport:
     def allgather(self, obj: Any) -> list:
         """Every rank's ``obj``, in rank order."""
         return self.comm.allgather(obj)
+
+    def computed_once(self, fn: Callable[[], Any]) -> Any:
+        """``fn()`` on rank 0 only, broadcast: every rank returns its value or raises the exception it raised.
+
+        The other ranks wait in the broadcast, holding none of ``fn``'s memory (the engine's centralized
+        spectral bounds: a sparse factorization of ``M_ff``).
+        """
+        if self.rank == 0:
+            try:
+                out = (True, fn())
+            except Exception as exc:  # shared, then raised on every rank: no rank is left waiting
+                out = (False, exc)
+        else:
+            out = None
+        ok, value = self.comm.bcast(out, root=0)
+        if not ok:
+            raise value
+        return value

@@ -46,7 +46,7 @@ import os
 import time
 import warnings
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from os import PathLike
 from pathlib import Path
 from typing import Any, Protocol
@@ -65,7 +65,7 @@ from ._schedules import LocalGradient
 from .admm import default_rho
 from .base import DEFAULT_TOLERANCE
 from .blocks import ConstraintBlock
-from .spectral import anchor_extent, checked_bounds, relative_error_bound
+from .spectral import SpectralBounds, anchor_extent, checked_bounds, relative_error_bound
 
 __all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "mpi_rank",
            "mpi_allgather", "RankFailure"]
@@ -422,6 +422,9 @@ class Transport(Protocol):
     def allgather(self, obj: Any) -> list:
         """Every process's ``obj`` in rank order (the collective decisions)."""
 
+    def computed_once(self, fn: Callable[[], Any]) -> Any:
+        """``fn()`` evaluated by one process only; every process returns its value or raises its exception."""
+
 
 class InProcessTransport:
     """All partitions in this process; partials summed in partition order.
@@ -455,6 +458,10 @@ class InProcessTransport:
         """``[obj]``: this process is every rank."""
         return [obj]
 
+    def computed_once(self, fn: Callable[[], Any]) -> Any:
+        """``fn()``: this process is every rank."""
+        return fn()
+
 
 def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine: str = "inprocess",
                       n_parts: int | None = None, rho: float | None = None, step: float | None = None,
@@ -463,7 +470,7 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
                       checkpoint_dir: str | PathLike | None = None, checkpoint_every: int = 0,
                       resume: bool = False, check: bool = False, initial: ArrayLike | None = None,
                       comm: Any = None, seed: int | np.random.Generator | None = 0,
-                      transport: Transport | None = None) -> Solution:
+                      transport: Transport | None = None, bounds: SpectralBounds | None = None) -> Solution:
     """Run ADMM or the gradient law partitioned, in-process or on MPI (one partition per rank).
 
     Parameters
@@ -485,9 +492,10 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         On the relative error bound ``||M_ff x + M_fa p_a|| / (lambda_lower
         extent)`` of every iterative method (:mod:`optloc.distributed.base`):
         each partition adds the squared residual of its nodes to the round's
-        sum-reduction; ``lambda_lower`` is computed once, centrally, on every
-        rank (:func:`~optloc.distributed.spectral.checked_bounds`), which
-        also refuses a singular ``M_ff``.
+        sum-reduction; ``lambda_lower`` is computed once, centrally, by the
+        first rank and broadcast to the others
+        (:func:`~optloc.distributed.spectral.checked_bounds`, which also
+        refuses a singular ``M_ff``; see ``bounds``).
     max_iterations : int
         Round budget.
     labels : array_like, optional
@@ -517,13 +525,22 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         The transport to run on instead of the one ``engine`` names (its
         ``name`` must be ``engine``); tests pass one that simulates a rank
         failure.
+    bounds : SpectralBounds, optional
+        Spectral bounds of ``M_ff`` from an earlier
+        :func:`~optloc.distributed.spectral.checked_bounds` (or given by
+        hand): the error bound then uses ``bounds.lower`` and nothing
+        spectral is computed.  Without them, the first rank computes them: a
+        sparse factorization of ``M_ff`` whose time and memory grow faster
+        than the partitions' (2.8 GiB and 2 minutes at 10^5 free nodes of
+        ``benchmarks/bench_engine.py``; ``benchmarks/ENGINE_SCALE.md``).
 
     Returns
     -------
     Solution
         ``method`` is ``"admm:inprocess"``, ``"gradient:mpi"``...;
         ``info``: rounds, ``n_parts``, ``cut_halo`` (halo sizes), ``resumed_from``,
-        ``round_time`` and ``exchange_time`` (seconds, this rank).
+        ``round_time`` and ``exchange_time`` (seconds, this rank), ``setup_time``
+        (seconds by stage: ``labels``, ``rho_step``, ``bounds``, ``parts``).
 
     Examples
     --------
@@ -537,29 +554,37 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     t0 = time.perf_counter()
     method = choice(method, "method", ("admm", "gradient"))
     engine = choice(engine, "engine", ("inprocess", "mpi"))
-    system, part = anchored.system, anchored.partition
+    system, free, anchors = anchored.system, anchored.free, anchored.anchors  # not anchored.partition: M_ff
     pa = anchored.require_positions("solve_partitioned")
     ckdir, checkpoint_every = _checkpoint_settings(checkpoint_dir, checkpoint_every, resume)
     if check:
         solve_closed_form(anchored)  # raises NotLocalizableError, naming the nodes
     transport = _transport(engine, transport, comm)
     n_parts, ranks = transport.partitions(n_parts)
+    setup = {}
+    ts = time.perf_counter()
     lab = partition_nodes(anchored, n_parts, seed=seed) if labels is None else np.asarray(labels)
     mask = anchored.mask
     if lab.shape != (system.n,) or (lab[~mask] < 0).any() or (lab[~mask] >= n_parts).any():
         raise InputError(f"labels: expected one partition 0..{n_parts - 1} per free node")
-    fidx = np.full(system.n, -1)
-    fidx[part.free] = np.arange(part.free.size)
+    setup["labels"], ts = time.perf_counter() - ts, time.perf_counter()
     if rho is None:
+        fidx = np.full(system.n, -1)
+        fidx[free] = np.arange(free.size)
         pa_full = np.zeros((system.n, 3))
-        pa_full[part.anchors] = pa
+        pa_full[anchors] = pa
         rho = default_rho([ConstraintBlock(b, fidx, pa_full) for b in system.batches])
-    mff = part.K_ff if system.is_scalar else part.M_ff
-    gersh = float(abs(mff).sum(axis=1).max()) if part.free.size else 1.0
-    step = 1.0 / gersh if step is None else float(step)
-    # the error bound's lambda_lower: one centralized spectral computation per rank (see the module docstring)
-    lam_lower, extent = checked_bounds(anchored).lower, anchor_extent(anchored)
+    step = 1.0 / _gershgorin(anchored) if step is None else float(step)
+    setup["rho_step"], ts = time.perf_counter() - ts, time.perf_counter()
+    # the error bound's lambda_lower: one centralized spectral computation, by one rank (module docstring)
+    if bounds is None:
+        lam_lower = transport.computed_once(lambda: checked_bounds(anchored)).lower
+    else:
+        lam_lower = checked_bounds(anchored, bounds=bounds).lower
+    extent = anchor_extent(anchored)
+    setup["bounds"], ts = time.perf_counter() - ts, time.perf_counter()
     parts = [Part(anchored, lab, r, method, float(rho), step) for r in ranks]
+    setup["parts"] = time.perf_counter() - ts
     x0 = np.zeros((system.n, 3)) if initial is None else np.asarray(initial, float)
     for p in parts:
         p.init_state(x0[p.own])
@@ -586,20 +611,37 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
             reason = f"error bound {bound:.3g} <= tolerance {tolerance:g} at iteration {rnd - 1}"
             break
     positions = _collect(parts, transport, system.n, x_final_from_prev)
-    positions[part.anchors] = pa
+    positions[anchors] = pa
     if status != OPTIMAL:  # the bound at the estimate returned (the last round's values)
-        bound = relative_error_bound(float(np.linalg.norm(LocalGradient(anchored)(positions[part.free]))),
+        bound = relative_error_bound(float(np.linalg.norm(LocalGradient(anchored)(positions[free]))),
                                      lam_lower, extent)
         status = OPTIMAL if bound <= tolerance else MAX_ITERATIONS
         reason = f"reached max_iterations={max_iterations} with error bound {bound:.3g} vs tolerance {tolerance:g}"
     res = float(np.linalg.norm(system.residuals(positions)))
     info = {"rounds": rnd, "n_parts": n_parts, "engine": engine, "rho": float(rho), "step": step,
             "cut_halo": [p.n_halo for p in parts], "resumed_from": resumed,
-            "round_time": t_round, "exchange_time": t_ex, "lambda_lower": lam_lower, "extent": extent}
-    return Solution(positions=positions, free=part.free, labels=system.labels, method=f"{method}:{engine}",
+            "round_time": t_round, "exchange_time": t_ex, "lambda_lower": lam_lower, "extent": extent,
+            "setup_time": setup}
+    return Solution(positions=positions, free=free, labels=system.labels, method=f"{method}:{engine}",
                     status=status, residual_norm=res, solve_time=time.perf_counter() - t0,
                     iterations=rnd - (1 if x_final_from_prev else 0), stop_reason=reason, info=info,
                     error_bound=bound)
+
+
+def _gershgorin(anchored: AnchoredSystem) -> float:
+    """``||M_ff||_inf`` (the default step's Gershgorin bound; 1 with no free node).
+
+    For a scalar system from ``K_ff``, sliced from ``K`` as
+    :meth:`~optloc.system.ConstraintSystem.partition` does (the same values),
+    without ``anchored.partition``: that also forms ``M = K (x) I_3`` and
+    ``M_ff``, nine times the nonzeros of ``K`` (4 GiB at 10^6 free nodes).
+    """
+    free = anchored.free
+    if not free.size:
+        return 1.0
+    system = anchored.system
+    mff = system.K.tocsc()[free][:, free].tocsc() if system.is_scalar else anchored.partition.M_ff
+    return float(abs(mff).sum(axis=1).max())
 
 
 def _checkpoint_settings(checkpoint_dir: str | PathLike | None, every: int, resume: bool) -> tuple[Path | None, int]:
