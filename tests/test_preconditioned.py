@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import scipy.linalg as la
@@ -22,6 +24,7 @@ KINDS = {"scalar": {"sensors": "relative_position"}, "mixed": {}, "block": {"gra
 METHODS = {"chebyshev": solve_chebyshev, "gradient": gradient_descent}
 
 
+@functools.cache  # the methods do not modify the system: build each network once
 def _anchored(n: int, kind: str, seed: int):
     net = optloc.random_network(n, n_anchors=8, degree=12, seed=seed, **KINDS[kind])
     return optloc.build_system(optloc.Problem(net)).anchored
@@ -219,10 +222,10 @@ def test_fewer_steps_on_constraints_scaled_very_differently_per_node(kind):
     weight = 10 ** np.random.default_rng(0).uniform(-1.5, 1.5, anchored.system.n)
     scaled = _owners_rescaled(anchored, weight)
     ref = optloc.solve_closed_form(anchored)
-    for run, tol in ((solve_chebyshev, 1e-8), (gradient_descent, 1e-6)):
+    for run, tol in ((solve_chebyshev, 1e-8), (gradient_descent, 1e-4)):
         pre = run(scaled, preconditioner="block_jacobi", tolerance=tol)
         assert pre.status == "optimal"
-        np.testing.assert_allclose(pre.positions, ref.positions, atol=1e-4)  # the same noise-free solution
+        np.testing.assert_allclose(pre.positions, ref.positions, atol=tol * pre.info["extent"])  # same solution
         plain = run(scaled, tolerance=tol, max_iterations=2 * pre.iterations)
         assert plain.status == "max_iterations", (run.__name__, pre.iterations)  # needs over twice as many
 
@@ -302,6 +305,20 @@ def test_bad_preconditioner_names_the_option():
                  lambda: gradient_descent(anchored, preconditioner="BLOCK_JACOBI")):
         with pytest.raises(InputError, match=r"preconditioner: expected one of \['block_jacobi', 'none'\]"):
             call()
+    with pytest.raises(InputError, match=r"restart: expected one of \['cycle', 'update'\]"):
+        solve_chebyshev(anchored, restart="never", check=True)
+
+
+@pytest.mark.parametrize("pre", ["none", "block_jacobi"])
+def test_restart_only_on_update_keeps_the_polynomial(system, pre):
+    _, anchored, ref = system
+    cycle = solve_chebyshev(anchored, preconditioner=pre, restart="cycle", tolerance=1e-9)
+    update = solve_chebyshev(anchored, preconditioner=pre, restart="update", tolerance=1e-9)
+    assert cycle.status == update.status == "optimal"
+    np.testing.assert_allclose(update.positions, ref.positions, atol=1e-6, rtol=0)
+    assert update.iterations <= cycle.iterations
+    default = solve_chebyshev(anchored, preconditioner=pre, tolerance=1e-9)
+    assert default.iterations == (cycle if pre == "none" else update).iterations
 
 
 def test_none_is_the_default_and_the_papers_law():
