@@ -98,7 +98,8 @@ def one(args) -> dict:
             "rounds": sol.info["rounds"], "rounds_run": done, "status": sol.status,
             "error_bound": sol.error_bound, "lambda_lower": sol.info["lambda_lower"],
             "build_s": build, "setup_s": sol.info["setup_time"], "total_s": sol.solve_time,
-            "round_s": sol.info["round_time"] / max(done, 1), "exchange_s": sol.info["exchange_time"] / max(done, 1),
+            "round_s": sol.info["round_time"] / max(done, 1), "round_cpu_s": sol.info["round_cpu_time"] / max(done, 1),
+            "exchange_s": sol.info["exchange_time"] / max(done, 1),
             "halo": [h for lst in halo for h in lst], "rss_gib": rss}
 
 
@@ -160,14 +161,14 @@ def main() -> None:
                         break
                 if ckdir:
                     shutil.rmtree(ckdir, ignore_errors=True)
-    print("| n_free | ranks/parts | engine | ms per round | exchange+allreduce ms | compute ms | network build s | "
+    print("| n_free | ranks/parts | engine | ms per round (CPU ms) | exchange+allreduce ms | compute ms | network build s | "
           "setup s: labels / rho+step / bounds / parts | total s (rounds) | halo nodes per part | "
           "peak RSS GiB per rank | error bound |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         comp = (r["round_s"] - r["exchange_s"]) * 1e3
         st = r["setup_s"]
-        print(f"| {r['n']} | {r['parts']} | {r['engine']} | {r['round_s'] * 1e3:.1f} | {r['exchange_s'] * 1e3:.1f} | "
+        print(f"| {r['n']} | {r['parts']} | {r['engine']} | {r['round_s'] * 1e3:.1f} ({r['round_cpu_s'] * 1e3:.0f}) | {r['exchange_s'] * 1e3:.1f} | "
               f"{comp:.1f} | {r['build_s']:.1f} | {st['labels']:.1f} / {st['rho_step']:.1f} / {st['bounds']:.1f} / "
               f"{st['parts']:.1f} | {r['total_s']:.1f} ({r['rounds']}) | {', '.join(map(str, r['halo']))} | "
               f"{', '.join(f'{x:.2f}' for x in r['rss_gib'])} | {r['error_bound']:.3g} |")

@@ -336,6 +336,7 @@ def test_setup_forms_no_m_ff_and_given_bounds_change_nothing(name):
     assert fresh.is_scalar == (("part", anchored.mask.tobytes()) not in fresh._cache)
     assert sol.info["step"] == ref.info["step"] and sol.info["lambda_lower"] == ref.info["lambda_lower"]
     np.testing.assert_array_equal(sol.positions, ref.positions)
+    assert sol.residual_norm == float(np.linalg.norm(system.residuals(ref.positions)))  # R is not formed
     assert sol.error_bound == ref.error_bound and set(sol.info["setup_time"]) == {"labels", "rho_step", "bounds",
                                                                                     "parts"}
 

@@ -539,7 +539,8 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     Solution
         ``method`` is ``"admm:inprocess"``, ``"gradient:mpi"``...;
         ``info``: rounds, ``n_parts``, ``cut_halo`` (halo sizes), ``resumed_from``,
-        ``round_time`` and ``exchange_time`` (seconds, this rank), ``setup_time``
+        ``round_time`` and ``exchange_time`` (seconds, this rank), ``round_cpu_time``
+        (this process's CPU seconds in the rounds, which a shared machine does not inflate), ``setup_time``
         (seconds by stage: ``labels``, ``rho_step``, ``bounds``, ``parts``).
 
     Examples
@@ -594,12 +595,13 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         _make_directory(ckdir, transport, ranks[0])
     status, reason, x_final_from_prev, bound = MAX_ITERATIONS, "", False, float("inf")
     rnd = start_round = parts[0].round_index  # a run resumed at its budget does no round
-    t_round = t_ex = 0.0
+    t_round = t_ex = t_cpu = 0.0
     outgoing = [p.outgoing() for p in parts]
     for rnd in range(start_round + 1, max_iterations + 1):
-        ta = time.perf_counter()
+        ta, ca = time.perf_counter(), time.process_time()
         total, outgoing, exchange = transport.run_round(parts, outgoing)
         t_round += time.perf_counter() - ta
+        t_cpu += time.process_time() - ca
         t_ex += exchange
         if checkpoint_every and rnd % checkpoint_every == 0:
             _checkpoint(parts, transport, ckdir, checkpoint_every, stamp)
@@ -612,15 +614,17 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
             break
     positions = _collect(parts, transport, system.n, x_final_from_prev)
     positions[anchors] = pa
+    halos = [p.n_halo for p in parts]
+    parts.clear()  # their state (about 1 GiB per 10^6 slots) is not held through the final evaluations
     if status != OPTIMAL:  # the bound at the estimate returned (the last round's values)
         bound = relative_error_bound(float(np.linalg.norm(LocalGradient(anchored)(positions[free]))),
                                      lam_lower, extent)
         status = OPTIMAL if bound <= tolerance else MAX_ITERATIONS
         reason = f"reached max_iterations={max_iterations} with error bound {bound:.3g} vs tolerance {tolerance:g}"
-    res = float(np.linalg.norm(system.residuals(positions)))
+    res = _residual_norm(system, positions)
     info = {"rounds": rnd, "n_parts": n_parts, "engine": engine, "rho": float(rho), "step": step,
-            "cut_halo": [p.n_halo for p in parts], "resumed_from": resumed,
-            "round_time": t_round, "exchange_time": t_ex, "lambda_lower": lam_lower, "extent": extent,
+            "cut_halo": halos, "resumed_from": resumed, "round_time": t_round, "round_cpu_time": t_cpu,
+            "exchange_time": t_ex, "lambda_lower": lam_lower, "extent": extent,
             "setup_time": setup}
     return Solution(positions=positions, free=free, labels=system.labels, method=f"{method}:{engine}",
                     status=status, residual_norm=res, solve_time=time.perf_counter() - t0,
@@ -631,7 +635,7 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
 def _gershgorin(anchored: AnchoredSystem) -> float:
     """``||M_ff||_inf`` (the default step's Gershgorin bound; 1 with no free node).
 
-    For a scalar system from ``K_ff``, sliced from ``K`` as
+    For a scalar system from ``K_ff``, formed as
     :meth:`~optloc.system.ConstraintSystem.partition` does (the same values),
     without ``anchored.partition``: that also forms ``M = K (x) I_3`` and
     ``M_ff``, nine times the nonzeros of ``K`` (4 GiB at 10^6 free nodes).
@@ -640,8 +644,23 @@ def _gershgorin(anchored: AnchoredSystem) -> float:
     if not free.size:
         return 1.0
     system = anchored.system
-    mff = system.K.tocsc()[free][:, free].tocsc() if system.is_scalar else anchored.partition.M_ff
-    return float(abs(mff).sum(axis=1).max())
+    if not system.is_scalar:
+        return float(abs(anchored.partition.M_ff).sum(axis=1).max())
+    c = system.C
+    k = (c.T @ c).tocsr()  # as ConstraintSystem.K, not cached: 0.4 GiB at 10^6 free nodes, unused afterwards
+    return float(abs(k.tocsc()[free][:, free].tocsc()).sum(axis=1).max())
+
+
+def _residual_norm(system: Any, positions: np.ndarray) -> float:
+    """``||R p||`` (:meth:`~optloc.system.ConstraintSystem.residuals`); for a scalar system from ``C`` alone.
+
+    ``R = C (x) I_3`` holds three times the nonzeros of ``C``; row ``3 c + d``
+    of ``R p`` is row ``c``, coordinate ``d`` of ``C P`` with the same terms
+    in the same order, so the values are the same.
+    """
+    if not system.is_scalar:
+        return float(np.linalg.norm(system.residuals(positions)))
+    return float(np.linalg.norm((system.C @ positions).ravel()))
 
 
 def _checkpoint_settings(checkpoint_dir: str | PathLike | None, every: int, resume: bool) -> tuple[Path | None, int]:
