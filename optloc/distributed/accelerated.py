@@ -66,7 +66,7 @@ from .base import DEFAULT_TOLERANCE, Cost, IterativeMethod, NeighbourStructure
 from .cg import block_jacobi
 
 __all__ = ["SpectralEstimate", "neighbour_spectral_bounds", "modified_chebyshev", "solve_chebyshev", "Chebyshev",
-           "JacobiScaling", "jacobi_scaling", "PRECONDITIONERS"]
+           "JacobiScaling", "jacobi_scaling", "PRECONDITIONERS", "RESTARTS"]
 
 #: Preconditioners of :func:`solve_chebyshev`, :func:`neighbour_spectral_bounds` and
 #: :func:`~optloc.distributed.laws.gradient_descent` (``"none"``: the papers' law).
@@ -323,7 +323,7 @@ def _moment_bounds(anchored: AnchoredSystem, op: Callable[[np.ndarray], np.ndarr
 class Chebyshev(IterativeMethod):
     """Chebyshev semi-iteration on ``M_ff x = -M_fa p_a``; use :func:`solve_chebyshev`.
 
-    ``bounds``, ``adaptive``, ``seed``, ``preconditioner`` as there,
+    ``bounds``, ``adaptive``, ``seed``, ``preconditioner``, ``restart`` as there,
     ``cycle_min`` the shortest cycle; the rest are
     :class:`~optloc.distributed.base.IterativeMethod`'s.
     ``step`` returns the error bound of the recursively updated residual; when
