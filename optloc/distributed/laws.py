@@ -28,6 +28,12 @@ blocks: the rows of ``[B C D]`` are an orthonormal basis of ``Null(S)``;
 displacement constraints: unit-norm weight vectors), so gains and step
 sizes are not comparable with the papers' figures in seconds; compare step
 counts and rates ``lambda_min / lambda_max``.
+
+Preconditioning.  ``gradient_descent(preconditioner="block_jacobi")`` moves
+along ``-D^{-1} (M_ff p_f + M_fa p_a)``, ``D`` each node's own 3 x 3 block of
+``M_ff``: node-local, the same messages, and a rate set by
+``kappa(D^{-1/2} M_ff D^{-1/2})`` instead of ``kappa(M_ff)``
+(benchmarks/PRECONDITIONING.md).
 """
 
 from __future__ import annotations
