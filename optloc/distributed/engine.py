@@ -22,7 +22,10 @@ multiplier update needs the neighbours' new values, so the run stops one
 round after the convergence it reports and returns that converged
 iterate.  Both methods stop on the error bound of every iterative method
 (:mod:`optloc.distributed.base`), evaluated at the values a round starts
-from and returned with them.
+from and returned with them; its ``lambda_lower`` is computed centrally, once,
+by rank 0 and broadcast (``Transport.computed_once``), unless it is given
+(``bounds``: the computation does not scale to 10^6 nodes,
+``benchmarks/ENGINE_SCALE.md``).
 
 Each rank checkpoints its state every ``checkpoint_every`` rounds (two
 alternating files per rank, written atomically, stamped with fingerprints of
@@ -531,7 +534,7 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         hand): the error bound then uses ``bounds.lower`` and nothing
         spectral is computed.  Without them, the first rank computes them: a
         sparse factorization of ``M_ff`` whose time and memory grow faster
-        than the partitions' (2.8 GiB and 2 minutes at 10^5 free nodes of
+        than the partitions' (2.8 GiB and 2-3.5 minutes at 10^5 free nodes of
         ``benchmarks/bench_engine.py``; ``benchmarks/ENGINE_SCALE.md``).
 
     Returns
@@ -637,8 +640,9 @@ def _gershgorin(anchored: AnchoredSystem) -> float:
 
     For a scalar system from ``K_ff``, formed as
     :meth:`~optloc.system.ConstraintSystem.partition` does (the same values),
-    without ``anchored.partition``: that also forms ``M = K (x) I_3`` and
-    ``M_ff``, nine times the nonzeros of ``K`` (4 GiB at 10^6 free nodes).
+    without ``anchored.partition``: that also forms ``K_fa``, ``M = K (x) I_3``,
+    ``M_ff`` and ``M_fa`` (three times the nonzeros of ``K`` each; 2 GiB kept,
+    3 GiB at its peak, at 10^6 free nodes of ``benchmarks/bench_engine.py``).
     """
     free = anchored.free
     if not free.size:
