@@ -38,7 +38,7 @@ __all__ = ["CLI_METHODS", "builder_options", "METHOD_CHOICES", "NOT_CONVERGED", 
 CLI_OPTIONS = COMMAND_LINE_OPTIONS
 CLI_METHODS = COMMAND_LINE_METHODS
 #: Methods the partitioned engine runs (``--engine``).
-ENGINE_METHODS = ("admm", "gradient")
+ENGINE_METHODS = ("admm", "gradient", "cg")
 #: Options of the partitioned engine only (``args`` attribute -> option).
 ENGINE_OPTIONS = {"checkpoint_dir": "--checkpoint-dir", "checkpoint_every": "--checkpoint-every",
                   "resume": "--resume", "out": "--out"}
@@ -104,6 +104,10 @@ def check_options(args) -> None:
             raise InputError(f"--{dest.replace('_', '-')}: required with --method {method.name}")
     if args.huber_threshold is not None and args.loss != "huber":
         raise InputError("--huber-threshold: applies to --loss huber")
+    if args.preconditioner is not None and args.engine is not None:
+        raise InputError("--preconditioner: applies without --engine (the engine's cg is two-level)")
+    if args.preconditioner == "two_level" and args.method != "cg":
+        raise InputError(f"--preconditioner two_level: applies to --method cg, not {args.method!r}")
     if args.n_parts is not None and args.engine != "inprocess":
         raise InputError("--n-parts: applies to --engine inprocess (under MPI: one partition per rank)")
     _check_engine_options(args)
@@ -187,7 +191,7 @@ def _default_tolerance() -> float:
 
 
 def _partitioned(args, anchored: AnchoredSystem, initial: np.ndarray | None, options: dict) -> Solution:
-    """ADMM or the gradient law on the partitioned engine (in-process, or one partition per MPI rank)."""
+    """ADMM, the gradient law or two-level CG on the partitioned engine (in-process, or one partition per rank)."""
     from .distributed.engine import solve_partitioned
 
     return solve_partitioned(anchored, method=args.method, engine=args.engine, n_parts=args.n_parts,

@@ -192,7 +192,10 @@ def _add_solve(sub, parents: list) -> None:
     g.add_argument("--tau", type=float, help="flow: seconds to 10%% of the initial error bound")
     g.add_argument("--gain", type=float, help="aperiodic: gain k_c (default 1)")
     g.add_argument("--intervals", type=float, nargs="+", metavar="D", help="aperiodic: intervals of one period")
-    g = s.add_argument_group("partitioned engine (admm, gradient)")
+    g.add_argument("--preconditioner", choices=["none", "block_jacobi", "two_level"],
+                   help="cg (default block_jacobi; two_level: a coarse space per METIS part, fewest rounds), "
+                        "chebyshev and gradient (default none; block_jacobi)")
+    g = s.add_argument_group("partitioned engine (admm, gradient, cg)")
     g.add_argument("--engine", choices=["inprocess", "mpi"],
                    help="run on the partitioned engine (mpi: under mpiexec, one partition per rank)")
     g.add_argument("--n-parts", type=int, help="partitions of --engine inprocess (default 2)")

@@ -111,11 +111,13 @@ METHODS: dict[str, Method] = {
         Method("admm", f"{_DIST}.admm:solve_admm", "consensus ADMM, constraint owners and their members",
                iterative=True, neighbour_only=True, options=("rho",)),
         Method("chebyshev", f"{_DIST}.accelerated:solve_chebyshev",
-               "Chebyshev semi-iteration on the gradient law", iterative=True, neighbour_only=True),
-        Method("cg", f"{_DIST}.cg:solve_cg", "conjugate gradients, block-Jacobi preconditioned (two reductions a step)",
+               "Chebyshev semi-iteration on the gradient law", iterative=True, neighbour_only=True,
+               options=("preconditioner",)),
+        Method("cg", f"{_DIST}.cg:solve_cg", "conjugate gradients: block Jacobi (two reductions a step) or "
+               "two-level with a coarse space per METIS part (one reduction a step, fewest rounds)",
                iterative=True, neighbour_only=True, options=("preconditioner",)),
         Method("gradient", f"{_DIST}.laws:gradient_descent", "sampled gradient law (best fixed step)",
-               iterative=True, neighbour_only=True, options=("step", "gain")),
+               iterative=True, neighbour_only=True, options=("step", "gain", "preconditioner")),
         Method("flow", f"{_DIST}.laws:gradient_flow", "continuous gradient law, integrated (fang2020 (44))",
                neighbour_only=True, options=("tau", "tolerance", "initial", "edges")),
         Method("aperiodic", f"{_DIST}.laws:aperiodic_sampling", "aperiodic sampling (chen2022 section V)",
@@ -136,7 +138,7 @@ ALIASES = {"primal-dual": "primal_dual"}
 #: ``optloc solve`` option (argparse dest) -> library keyword.
 COMMAND_LINE_OPTIONS = {"solver": "solver", "loss": "loss", "huber_threshold": "huber_threshold",
                         "tol": "tolerance", "max_iter": "max_iterations", "tau": "tau", "gain": "gain",
-                        "intervals": "intervals"}
+                        "intervals": "intervals", "preconditioner": "preconditioner"}
 #: Methods the command line offers: those whose required options it can give.
 COMMAND_LINE_METHODS = tuple(name for name, m in METHODS.items()
                              if set(m.required) <= set(COMMAND_LINE_OPTIONS.values()))

@@ -1,4 +1,4 @@
-"""Partitioned execution of ADMM and the gradient law: in-process or on MPI.
+"""Partitioned execution of ADMM, the gradient law and two-level CG: in-process or on MPI.
 
 The free nodes are split into ``P`` partitions (:func:`partition_nodes`).
 Partition ``p`` owns its nodes and holds every constraint touching one of
@@ -62,12 +62,14 @@ from numpy.typing import ArrayLike
 from .._utils.checks import choice
 from ..exceptions import CheckpointError, InputError, OptlocWarning, RankFailure, SolverError
 from ..solvers.closed_form import solve_closed_form
-from ..solvers.result import MAX_ITERATIONS, OPTIMAL, Solution
+from ..solvers.result import INACCURATE, MAX_ITERATIONS, OPTIMAL, Solution
 from ..system import AnchoredSystem
 from ._schedules import LocalGradient
 from .admm import default_rho
 from .base import DEFAULT_TOLERANCE
 from .blocks import ConstraintBlock
+from .coarse import DEFAULT_PART_SIZE, DEFAULT_THRESHOLD, CoarseSpace, coarse_space
+from .engine_cg import CGPart
 from .spectral import SpectralBounds, anchor_extent, checked_bounds, relative_error_bound
 
 __all__ = ["partition_nodes", "coupling_graph", "Part", "InProcessTransport", "solve_partitioned", "mpi_rank",
@@ -214,6 +216,11 @@ class Part:
         """Values for each neighbour partition from the current owned estimates."""
         return {q: self.x[idx] for q, idx in self.send.items()}
 
+    def checkpoint_shapes(self) -> dict:
+        """Float fields of :meth:`state` and their shapes (what a checkpoint to resume from must hold)."""
+        return {"x": (self.n_own, 3), "x_prev": (self.n_own, 3), "z": (self.slots.size, 3),
+                "u": (self.slots.size, 3)}
+
     def state(self) -> dict:
         return {"x": self.x[:self.n_own], "x_prev": self.x_prev, "z": self.z, "u": self.u,
                 "round": np.array(self.round_index)}
@@ -269,7 +276,6 @@ def _sq(a: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------- checkpoints
-_STATE_KEYS = ("x", "x_prev", "z", "u", "round")
 _RUN_KEYS = ("problem", "partition", "n_parts", "method", "rho", "step")
 
 
@@ -302,7 +308,7 @@ def _save(directory: Path, rank: int, every: int, st: dict, stamp: dict) -> None
 
 def _mismatch(path: Path, rank: int, data: Mapping[str, np.ndarray], stamp: dict, shapes: dict) -> str | None:
     """Why the checkpoint ``data`` read from ``path`` cannot restart partition ``rank`` of this run (None: it can)."""
-    missing = [k for k in _STATE_KEYS + _RUN_KEYS + ("rank",) if k not in data]
+    missing = [k for k in (*shapes, "round") + _RUN_KEYS + ("rank",) if k not in data]
     if missing:
         return f"{path}: not a checkpoint of this engine (no field {', '.join(missing)})"
     if int(data["rank"]) != rank:
@@ -331,7 +337,7 @@ def _mismatch(path: Path, rank: int, data: Mapping[str, np.ndarray], stamp: dict
 
 def _read_checkpoints(directory: Path, part: Part, stamp: dict) -> tuple[list[str], dict[int, dict]]:
     """This partition's checkpoints: the problems found (never raised) and the usable states by round."""
-    shapes = {"x": (part.n_own, 3), "x_prev": (part.n_own, 3), "z": (part.slots.size, 3), "u": (part.slots.size, 3)}
+    shapes = part.checkpoint_shapes()
     errors, states = [], {}
     for gen in (0, 1):
         path = _checkpoint_path(directory, part.rank, gen)
@@ -473,17 +479,21 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
                       checkpoint_dir: str | PathLike | None = None, checkpoint_every: int = 0,
                       resume: bool = False, check: bool = False, initial: ArrayLike | None = None,
                       comm: Any = None, seed: int | np.random.Generator | None = 0,
-                      transport: Transport | None = None, bounds: SpectralBounds | None = None) -> Solution:
-    """Run ADMM or the gradient law partitioned, in-process or on MPI (one partition per rank).
+                      transport: Transport | None = None, bounds: SpectralBounds | None = None,
+                      part_size: int = DEFAULT_PART_SIZE, threshold: float = DEFAULT_THRESHOLD) -> Solution:
+    """Run ADMM, the gradient law or two-level CG partitioned, in-process or on MPI (one partition per rank).
 
     Parameters
     ----------
     anchored : AnchoredSystem
         The constraints, anchors and anchor positions; under MPI every rank
         passes the same (SPMD).
-    method : {"admm", "gradient"}
+    method : {"admm", "gradient", "cg"}
         ADMM as :func:`~optloc.distributed.admm.solve_admm` (fixed ``rho``),
-        or the sampled gradient law ``x <- x - step (M_ff x + M_fa p_a)``.
+        the sampled gradient law ``x <- x - step (M_ff x + M_fa p_a)``, or
+        two-level CG as ``solve_cg(preconditioner="two_level")``, a step a
+        round (:mod:`optloc.distributed.engine_cg`; stops on its recursive
+        residual, then checks the true one: ``inaccurate`` if that fails).
     engine : {"inprocess", "mpi"}
     n_parts : int, optional
         Partitions (in-process; default 2).  Under MPI, the number of ranks.
@@ -528,6 +538,10 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         The transport to run on instead of the one ``engine`` names (its
         ``name`` must be ``engine``); tests pass one that simulates a rank
         failure.
+    part_size, threshold : int, float
+        ``cg``: the coarse space's parts and eigenvalue threshold
+        (:func:`~optloc.distributed.coarse.coarse_space`; a checkpoint's
+        stamp keeps them as ``rho`` = threshold, ``step`` = part size).
     bounds : SpectralBounds, optional
         Spectral bounds of ``M_ff`` from an earlier
         :func:`~optloc.distributed.spectral.checked_bounds` (or given by
@@ -556,7 +570,7 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     ('admm:inprocess', 'optimal', [2.0, 4.0, 6.0])
     """
     t0 = time.perf_counter()
-    method = choice(method, "method", ("admm", "gradient"))
+    method = choice(method, "method", ("admm", "gradient", "cg"))
     engine = choice(engine, "engine", ("inprocess", "mpi"))
     system, free, anchors = anchored.system, anchored.free, anchored.anchors  # not anchored.partition: M_ff
     pa = anchored.require_positions("solve_partitioned")
@@ -572,6 +586,8 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     if lab.shape != (system.n,) or (lab[~mask] < 0).any() or (lab[~mask] >= n_parts).any():
         raise InputError(f"labels: expected one partition 0..{n_parts - 1} per free node")
     setup["labels"], ts = time.perf_counter() - ts, time.perf_counter()
+    if method == "cg":  # its settings, where the stamp of a checkpoint keeps rho and step
+        rho, step = float(threshold), float(part_size)
     if rho is None:
         fidx = np.full(system.n, -1)
         fidx[free] = np.arange(free.size)
@@ -587,7 +603,7 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
         lam_lower = checked_bounds(anchored, bounds=bounds).lower
     extent = anchor_extent(anchored)
     setup["bounds"], ts = time.perf_counter() - ts, time.perf_counter()
-    parts = [Part(anchored, lab, r, method, float(rho), step) for r in ranks]
+    parts, coarse = _make_parts(anchored, lab, ranks, method, float(rho), step)
     setup["parts"] = time.perf_counter() - ts
     x0 = np.zeros((system.n, 3)) if initial is None else np.asarray(initial, float)
     for p in parts:
@@ -603,6 +619,10 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     for rnd in range(start_round + 1, max_iterations + 1):
         ta, ca = time.perf_counter(), time.process_time()
         total, outgoing, exchange = transport.run_round(parts, outgoing)
+        if method == "cg":  # the step ends after the reduction: coarse solve, update, the next y to send
+            for p in parts:
+                p.reduced(total)
+            outgoing = [p.outgoing() for p in parts]
         t_round += time.perf_counter() - ta
         t_cpu += time.process_time() - ca
         t_ex += exchange
@@ -619,20 +639,48 @@ def solve_partitioned(anchored: AnchoredSystem, *, method: str = "admm", engine:
     positions[anchors] = pa
     halos = [p.n_halo for p in parts]
     parts.clear()  # their state (about 1 GiB per 10^6 slots) is not held through the final evaluations
-    if status != OPTIMAL:  # the bound at the estimate returned (the last round's values)
-        bound = relative_error_bound(float(np.linalg.norm(LocalGradient(anchored)(positions[free]))),
-                                     lam_lower, extent)
-        status = OPTIMAL if bound <= tolerance else MAX_ITERATIONS
-        reason = f"reached max_iterations={max_iterations} with error bound {bound:.3g} vs tolerance {tolerance:g}"
+    status, reason, bound = _final_bound(method, status, reason, anchored, positions, lam_lower, extent, tolerance,
+                                         rnd, max_iterations, bound)
     res = _residual_norm(system, positions)
     info = {"rounds": rnd, "n_parts": n_parts, "engine": engine, "rho": float(rho), "step": step,
             "cut_halo": halos, "resumed_from": resumed, "round_time": t_round, "round_cpu_time": t_cpu,
             "exchange_time": t_ex, "lambda_lower": lam_lower, "extent": extent,
             "setup_time": setup}
+    if coarse is not None:
+        info.update(coarse_dim=coarse.dim, coarse_parts=coarse.n_parts, part_size=int(part_size),
+                    threshold=float(threshold))
     return Solution(positions=positions, free=free, labels=system.labels, method=f"{method}:{engine}",
                     status=status, residual_norm=res, solve_time=time.perf_counter() - t0,
                     iterations=rnd - (1 if x_final_from_prev else 0), stop_reason=reason, info=info,
                     error_bound=bound)
+
+
+def _make_parts(anchored: AnchoredSystem, labels: np.ndarray, ranks: list[int], method: str, rho: float,
+                step: float) -> tuple[list, CoarseSpace | None]:
+    """This process's partitions; for ``cg`` also the coarse space (``rho`` = threshold, ``step`` = part size)."""
+    if method != "cg":
+        return [Part(anchored, labels, r, method, rho, step) for r in ranks], None
+    # replicated on every rank, as the spectral bound is (the METIS parts are deterministic)
+    coarse = coarse_space(anchored, part_size=int(step), threshold=rho)
+    return [CGPart(anchored, labels, r, coarse) for r in ranks], coarse
+
+
+def _final_bound(method: str, status: str, reason: str, anchored: AnchoredSystem, positions: np.ndarray,
+                 lam_lower: float, extent: float, tolerance: float, rnd: int, max_iterations: int,
+                 bound: float) -> tuple[str, str, float]:
+    """Status, reason and bound of the estimate returned: recomputed unless the round's bound was exact."""
+    if status == OPTIMAL and method != "cg":
+        return status, reason, bound
+    bound = relative_error_bound(float(np.linalg.norm(LocalGradient(anchored)(positions[anchored.free]))),
+                                 lam_lower, extent)
+    if status == OPTIMAL:  # CG's bound was of its recursive residual
+        if bound <= tolerance:
+            return status, reason, bound
+        return INACCURATE, (f"the recursive residual passed tolerance {tolerance:g} at iteration {rnd - 1} but "
+                            f"the true error bound is {bound:.3g} (rounding floor?)"), bound
+    status = OPTIMAL if bound <= tolerance else MAX_ITERATIONS
+    reason = f"reached max_iterations={max_iterations} with error bound {bound:.3g} vs tolerance {tolerance:g}"
+    return status, reason, bound
 
 
 def _gershgorin(anchored: AnchoredSystem) -> float:
@@ -702,7 +750,8 @@ def _make_directory(directory: Path, transport: Transport, rank: int) -> None:
 
 def _bound(method: str, total: np.ndarray, lam_lower: float, extent: float) -> float:
     """Relative error bound at the round's starting values (``||M_ff x + M_fa p_a||`` is the last partial)."""
-    return relative_error_bound(float(np.sqrt(total[0 if method == "gradient" else 5])), lam_lower, extent)
+    return relative_error_bound(float(np.sqrt(total[{"gradient": 0, "admm": 5}.get(method, -1)])), lam_lower,
+                                extent)
 
 
 def _collect(parts: Sequence[Part], transport: Transport, n: int, from_prev: bool) -> np.ndarray:
