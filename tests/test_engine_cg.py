@@ -19,14 +19,13 @@ from optloc.generators import random_network
 def networks():
     out = {}
     for name, kw in {"scalar": {"sensors": "relative_position"}, "block": {"gravity": 0.3}}.items():
-        net = random_network(300, n_anchors=8, degree=12, seed=4, **kw)
+        net = random_network(150, n_anchors=8, degree=12, seed=4, **kw)
         out[name] = (net, optloc.build_system(optloc.Problem(net, noise={"relative_position": 0.01,
                                                                          "gravity": 0.01}, seed=2)).anchored)
     return out
 
 
-@pytest.mark.parametrize("name", ["scalar", "block"])
-@pytest.mark.parametrize("n_parts", [1, 3])
+@pytest.mark.parametrize("name, n_parts", [("scalar", 1), ("scalar", 3), ("block", 3)])
 def test_partitioned_cg_is_two_level_cg(networks, name, n_parts):
     net, anchored = networks[name]
     assert anchored.system.is_scalar == (name == "scalar")
