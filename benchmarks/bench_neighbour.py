@@ -29,6 +29,7 @@ from optloc.distributed import solve_chebyshev
 from optloc.distributed.admm import solve_admm
 from optloc.distributed.base import NeighbourStructure
 from optloc.distributed.cg import solve_cg
+from optloc.distributed.engine import solve_partitioned
 from optloc.distributed.laws import gradient_descent
 from optloc.distributed.spectral import anchor_extent
 
@@ -51,6 +52,7 @@ METHODS = {
     "cg, two-level, parts 200, threshold 0.05": lambda a, tol, cap: solve_cg(a, preconditioner="two_level",
                                                                              tolerance=tol, part_size=200,
                                                                              threshold=0.05),
+    "engine cg, 2 partitions": lambda a, tol, cap: solve_partitioned(a, method="cg", n_parts=2, tolerance=tol),
     "cg, block Jacobi": lambda a, tol, cap: solve_cg(a, tolerance=tol, max_iterations=cap),
     "chebyshev, block Jacobi": lambda a, tol, cap: solve_chebyshev(a, preconditioner="block_jacobi", tolerance=tol,
                                                                    max_iterations=cap),

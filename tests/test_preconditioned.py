@@ -318,7 +318,7 @@ def test_restart_only_on_update_keeps_the_polynomial(system, pre):
     np.testing.assert_allclose(update.positions, ref.positions, atol=1e-6, rtol=0)
     assert update.iterations <= cycle.iterations
     default = solve_chebyshev(anchored, preconditioner=pre, tolerance=1e-9)
-    assert default.iterations == (cycle if pre == "none" else update).iterations
+    assert default.iterations == update.iterations  # "update" is the default, with or without block Jacobi
 
 
 def test_none_is_the_default_and_the_papers_law():

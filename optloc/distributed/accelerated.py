@@ -337,8 +337,8 @@ class Chebyshev(IterativeMethod):
                  adaptive: bool = True, seed: int | np.random.Generator | None = 0, cycle_min: int = 50,
                  preconditioner: str = "none", restart: str | None = None, **options: Any) -> None:
         self.preconditioner = choice(preconditioner, "preconditioner", PRECONDITIONERS)
-        if restart is None:  # "cycle" keeps the unpreconditioned iterates as they were
-            restart = "cycle" if self.preconditioner == "none" else "update"
+        if restart is None:  # a restart discards the polynomial built so far (1.2-1.7x more steps)
+            restart = "update"
         self.restart = choice(restart, "restart", RESTARTS)
         super().__init__(anchored, **options)
         self.op, gersh = _operator(anchored)
@@ -492,9 +492,8 @@ def solve_chebyshev(anchored: AnchoredSystem, *, bounds: tuple[float, float] | N
         With ``adaptive``: restart the recurrence (one product for the true
         residual) at the end of every cycle (``"cycle"``), or only when the
         check lowers ``a`` (``"update"``; the check then covers every step
-        since the last restart).  Default: ``"cycle"`` without a
-        preconditioner (the iterates as they always were), ``"update"`` with
-        block Jacobi.
+        since the last restart).  Default ``"update"`` (``"cycle"`` took
+        1.2-1.7x the steps: ``benchmarks/PRECONDITIONING.md``).
     preconditioner : {"none", "block_jacobi"}
         ``"none"`` (default): the papers' gradient law, accelerated.
         ``"block_jacobi"``: iterate on ``D^{-1} M_ff`` (``D`` each node's own
