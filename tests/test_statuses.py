@@ -162,3 +162,27 @@ def _solve_help() -> str:
     with contextlib.redirect_stdout(buf), contextlib.suppress(SystemExit):
         cli._parser().parse_args(["solve", "--help"])
     return buf.getvalue()
+
+
+def test_an_exact_measure_that_the_shared_bound_rejects_is_inaccurate_not_a_budget():
+    # a method whose own (exact) evaluation passes while the shared one at its estimate does not (in practice a
+    # rounding disagreement at the floor; here forced) stopped early: "inaccurate", never "max_iterations"
+    from optloc.distributed.base import IterativeMethod
+
+    class Claims(IterativeMethod):
+        method = "claims"
+        exact_measure = True
+
+        def start(self, x0):
+            self.x = x0
+
+        def step(self):
+            return 0.0
+
+        def estimate(self):
+            return self.x
+
+    anchored = optloc.build_system(optloc.load_problem(PROBLEMS / "fang2020_fig4.json")).anchored
+    sol = Claims(anchored, tolerance=1e-8, max_iterations=50).solve()
+    assert sol.status == "inaccurate" and sol.iterations == 1
+    assert "rounding floor" in sol.stop_reason and sol.error_bound > 1e-8

@@ -474,6 +474,10 @@ class IterativeMethod(ABC):
             return INACCURATE, (f"stalled at iteration {it}: the method's residual passed tolerance {tol:g} "
                                 f"{STALL_CHECKS} times but the exact error bound stays at {bound:.3g} "
                                 f"(rounding floor?)")
+        if status == OPTIMAL:  # the method's own evaluation passed; the shared one, summed otherwise, did not
+            return INACCURATE, (f"stopped at iteration {it}: the method's evaluation of the error bound passed "
+                                f"tolerance {tol:g} but the shared evaluation at the estimate returned gives "
+                                f"{bound:.3g} (the two differ only by rounding: at the rounding floor)")
         return MAX_ITERATIONS, f"reached max_iterations={self.max_iterations} with error bound {bound:.3g} > {tol:g}"
 
     def solve(self, initial: ArrayLike | None = None) -> Solution:
