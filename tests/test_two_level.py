@@ -131,6 +131,8 @@ def test_a_bundled_block_problem_and_bad_options():
         coarse_space(anchored, part_size=0)
     with pytest.raises(InputError, match="labels"):
         coarse_space(anchored, labels=np.zeros(3, int))
+    with pytest.raises(InputError, match="part_size: expected an int in 1..1000"):
+        coarse_space(anchored, part_size=5000)
     with pytest.raises(InputError, match="preconditioner"):
         solve_cg(anchored, preconditioner="multigrid")
 
@@ -141,3 +143,12 @@ def test_unlocalizable_is_refused():
     anchored = optloc.build_system(optloc.Problem(net)).anchored
     with pytest.raises(NotLocalizableError):
         solve_cg(anchored, preconditioner="two_level", check=True)
+
+
+def test_a_part_too_big_for_its_dense_eigenproblem_is_refused(monkeypatch):
+    import optloc.distributed.coarse as coarse
+
+    anchored = optloc.build_system(optloc.load_problem(PROBLEMS / "wu_gravity_20.json")).anchored
+    monkeypatch.setattr(coarse, "MAX_PART_UNKNOWNS", 30)  # 20 free nodes x 3 unknowns in one part
+    with pytest.raises(InputError, match=r"labels: part 0 has 20 free nodes; .* at most 10"):
+        coarse.coarse_space(anchored, labels=np.zeros(anchored.n_free, int))

@@ -53,6 +53,8 @@ __all__ = ["CoarseSpace", "coarse_space", "DEFAULT_PART_SIZE", "DEFAULT_THRESHOL
 DEFAULT_PART_SIZE = 100
 #: Generalized eigenvalues of ``(N_p, D_p)`` below this are kept.
 DEFAULT_THRESHOLD = 0.1
+#: Largest part (unknowns) whose eigenproblem is solved densely.
+MAX_PART_UNKNOWNS = 3000
 
 
 @dataclass(frozen=True)
@@ -129,8 +131,8 @@ def coarse_space(anchored: AnchoredSystem, *, part_size: int = DEFAULT_PART_SIZE
     >>> cs.n_parts, cs.dim >= cs.n_parts        # each part keeps at least its affine modes
     (2, True)
     """
-    if not (isinstance(part_size, (int, np.integer)) and part_size >= 1):
-        raise InputError(f"part_size: expected a positive int, got {part_size!r}")
+    if labels is None and not (isinstance(part_size, (int, np.integer)) and 1 <= part_size <= MAX_PART_UNKNOWNS // 3):
+        raise InputError(f"part_size: expected an int in 1..{MAX_PART_UNKNOWNS // 3}, got {part_size!r}")
     if not (np.isfinite(threshold) and threshold > 0):
         raise InputError(f"threshold: expected a positive number, got {threshold!r}")
     part, system = anchored.partition, anchored.system
@@ -174,7 +176,10 @@ def coarse_space(anchored: AnchoredSystem, *, part_size: int = DEFAULT_PART_SIZE
     k0 = 0
     for p in range(n_parts):
         s, e = starts[p], starts[p + 1]
-        n_p = neumann[s:e, s:e].toarray()
+        if e - s > MAX_PART_UNKNOWNS:
+            raise InputError(f"labels: part {p} has {(e - s) // b} free nodes; a part's eigenproblem is solved "
+                             f"densely, so at most {MAX_PART_UNKNOWNS // b} (use smaller parts)")
+        n_p = neumann[s:e, s:e].toarray()  # part-sized: at most MAX_PART_UNKNOWNS square
         d_p = _block_diagonal(diag[s:e, s:e].toarray(), b)
         try:
             w, v = la.eigh(n_p, d_p)  # dense: a part has ~part_size nodes
