@@ -33,7 +33,7 @@ from ..linalg.products import matmul_columns
 from ..solvers.closed_form import solve_closed_form
 from ..solvers.result import Solution
 from ..system import AnchoredSystem
-from .base import DEFAULT_TOLERANCE, IterativeMethod
+from .base import DEFAULT_TOLERANCE, Cost, IterativeMethod
 from .coarse import DEFAULT_PART_SIZE, DEFAULT_THRESHOLD, CoarseSpace, coarse_space
 
 __all__ = ["ConjugateGradient", "TwoLevelCG", "solve_cg", "PRECONDITIONERS", "block_jacobi"]
@@ -226,8 +226,8 @@ class TwoLevelCG(IterativeMethod):
         self.gamma = float(np.vdot(r, y) + np.vdot(ztr, c))
         self.delta = float(np.vdot(my, y) + 2.0 * np.vdot(c, ztmy) + np.vdot(c, g))
 
-    def step_cost(self):
-        return type(self.reduction)(0, 0)  # counted inside the step
+    def step_cost(self) -> Cost:
+        return Cost(0, 0)  # the product and the reduction are counted inside the step
 
     def step(self) -> float:
         if self.first:
