@@ -152,3 +152,11 @@ def test_a_part_too_big_for_its_dense_eigenproblem_is_refused(monkeypatch):
     monkeypatch.setattr(coarse, "MAX_PART_UNKNOWNS", 30)  # 20 free nodes x 3 unknowns in one part
     with pytest.raises(InputError, match=r"labels: part 0 has 20 free nodes; .* at most 10"):
         coarse.coarse_space(anchored, labels=np.zeros(anchored.n_free, int))
+
+
+def test_reduction_trees_are_rooted_near_the_centre():
+    # a chain 0 - 1 - ... - 8 (each constraint owned by its middle node): radius 4, so a reduction is 2 x 4
+    # rounds, not the 2 x 8 of a tree rooted at an end
+    b = ConstraintBatch([[i, i + 1, i + 2] for i in range(7)], weights=[[1.0, -2, 1]] * 7, owner=range(1, 8))
+    s = NeighbourStructure(ConstraintSystem([b], 9).anchored([0, 8]))
+    assert s.reduction_cost().rounds == 8 and s.reduction_cost().messages == 2 * 8
