@@ -11,6 +11,7 @@ from optloc.constraints import ConstraintBatch
 from optloc.distributed.base import NeighbourStructure
 from optloc.distributed.cg import solve_cg
 from optloc.distributed.coarse import coarse_space
+from optloc.distributed.engine import solve_partitioned
 from optloc.exceptions import InputError, NotLocalizableError
 from optloc.generators import random_network
 from optloc.system import ConstraintSystem
@@ -160,3 +161,15 @@ def test_reduction_trees_are_rooted_near_the_centre():
     b = ConstraintBatch([[i, i + 1, i + 2] for i in range(7)], weights=[[1.0, -2, 1]] * 7, owner=range(1, 8))
     s = NeighbourStructure(ConstraintSystem([b], 9).anchored([0, 8]))
     assert s.reduction_cost().rounds == 8 and s.reduction_cost().messages == 2 * 8
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in PROBLEMS.glob("*.json")))
+def test_every_bundled_problem_reaches_the_closed_form(name):
+    prob = optloc.load_problem(PROBLEMS / name)
+    anchored = optloc.build_system(prob).anchored
+    ref = optloc.solve_closed_form(anchored)
+    scale = np.abs(ref.positions).max()
+    for sol in (solve_cg(anchored, preconditioner="two_level", tolerance=1e-9, part_size=8),
+                solve_partitioned(anchored, method="cg", n_parts=2, tolerance=1e-9, part_size=8)):
+        assert sol.status == "optimal", sol.stop_reason
+        np.testing.assert_allclose(sol.positions, ref.positions, atol=1e-6 * scale)
